@@ -1,0 +1,27 @@
+# The two set-up commands of the README. Each creates .venv when it is missing (or pyproject.toml changed).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+OUT ?= quickstart_out
+export MUJOCO_GL ?= egl
+
+.PHONY: venv quickstart test lint clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+venv: $(VENV)/.installed
+
+quickstart: venv
+	$(VENV)/bin/vtdata synth --sessions 3 --seconds 6 --seed 0 --out $(OUT)/recordings
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+test: lint
+	$(VENV)/bin/pytest -q
+
+clean:
+	rm -rf $(OUT) .pytest_cache

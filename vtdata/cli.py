@@ -1,0 +1,30 @@
+"""``vtdata``: recordings in, sharded stores out. Each subcommand lives beside the code it drives."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from vtdata.synth import command as synth_command
+
+COMMANDS = [synth_command]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vtdata",
+        description="vtdex data tools: synthesise, ingest and inspect visual-tactile glove recordings.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in COMMANDS:
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

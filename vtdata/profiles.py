@@ -1,0 +1,121 @@
+"""Recording profiles (``schemas/profiles/*.json``): which topic and message type carries which role.
+
+``detect`` matches a recording's topics to roles by message type when no profile (or a profile whose
+topic names differ) is given, and fails with the topics found and what was expected.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from vtdata.contract import load_json, schemas_dir
+from vtdata.rosmsg import normalize_type
+
+
+@dataclass(frozen=True)
+class Role:
+    name: str
+    required: bool
+    topic: str
+    types: tuple[str, ...]
+    hints: str
+
+    def accepts(self, msgtype: str) -> bool:
+        return normalize_type(msgtype) in {normalize_type(t) for t in self.types}
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    ros_version: int
+    roles: dict[str, Role]
+    segmentation_labels: dict[str, int]
+
+    def topic(self, role: str) -> str:
+        return self.roles[role].topic
+
+
+class ProfileMismatch(ValueError):
+    """A recording lacks a required role; the message lists what was found and what was expected."""
+
+
+def available_profiles() -> list[str]:
+    return sorted(p.stem for p in (schemas_dir() / "profiles").glob("*.json"))
+
+
+def _from_doc(doc: dict) -> Profile:
+    roles = {
+        name: Role(name, bool(r["required"]), r["topic"], tuple(r["types"]), r.get("hints", ""))
+        for name, r in doc["roles"].items()
+    }
+    return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})))
+
+
+@functools.cache
+def load_profile(name_or_path: str = "glove-ros2") -> Profile:
+    """A profile by name (``glove-ros2``) or from a JSON file of the same shape."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" and path.exists():
+        with open(path, encoding="utf-8") as fh:
+            return _from_doc(json.load(fh))
+    if name_or_path not in available_profiles():
+        raise KeyError(f"unknown profile {name_or_path!r}; known: {', '.join(available_profiles())} (or a .json file)")
+    return _from_doc(load_json("profiles", f"{name_or_path}.json"))
+
+
+def detect(topics: dict[str, str], profile: Profile | None = None, source: str = "recording") -> dict[str, str]:
+    """Map roles to topics. ``topics`` is ``{topic: msgtype}``. Returns ``{role: topic}``.
+
+    A role takes the profile's topic when present with an accepted type; otherwise the one topic of an
+    accepted type not already taken, using the role's name hints to break ties.
+    """
+    profiles = [profile] if profile else [load_profile(n) for n in available_profiles()]
+    errors = []
+    for prof in profiles:
+        try:
+            return _match(topics, prof, source)
+        except ProfileMismatch as exc:
+            errors.append(exc)
+    raise errors[0]
+
+
+def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, str]:
+    chosen: dict[str, str] = {}
+    exact = {r.name: r.topic for r in profile.roles.values() if r.topic in topics and r.accepts(topics[r.topic])}
+    chosen.update(exact)
+    for role in profile.roles.values():
+        if role.name in chosen:
+            continue
+        taken = set(chosen.values()) | set(exact.values())
+        candidates = [t for t, ty in topics.items() if role.accepts(ty) and t not in taken]
+        if len(candidates) > 1:
+            candidates = _prefer_hinted(role, candidates, topics, profile) or candidates
+        if len(candidates) == 1:
+            chosen[role.name] = candidates[0]
+        elif len(candidates) > 1 and role.required:
+            raise ProfileMismatch(
+                f"{source}: role {role.name!r} is ambiguous between topics {candidates} "
+                f"(profile {profile.name!r} expects {role.topic!r}); pass --profile FILE to choose"
+            )
+    missing = [r for r in profile.roles.values() if r.required and r.name not in chosen]
+    if missing:
+        found = ", ".join(f"{t} [{ty}]" for t, ty in sorted(topics.items())) or "no topics at all"
+        wanted = "; ".join(f"{r.name}: a topic of type {' or '.join(r.types)} (e.g. {r.topic})" for r in missing)
+        raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}")
+    return chosen
+
+
+def _prefer_hinted(role: Role, candidates: list[str], topics: dict[str, str], profile: Profile) -> list[str]:
+    """Candidates whose name matches this role's hints and no rival role's (camera vs segmentation)."""
+    rivals = [o for o in profile.roles.values() if o.name != role.name and o.hints]
+
+    def belongs_elsewhere(topic: str) -> bool:
+        return any(o.accepts(topics[topic]) and re.search(o.hints, topic, re.I) for o in rivals)
+
+    if not role.hints:
+        return []
+    return [t for t in candidates if re.search(role.hints, t, re.I) and not belongs_elsewhere(t)]

@@ -1,0 +1,42 @@
+"""Arrow schemas of the store's tables, built from ``schemas/tables/*.json`` (the data contract)."""
+
+from __future__ import annotations
+
+import functools
+import re
+
+import pyarrow as pa
+
+from vtdata.contract import load_json
+
+TABLES = ("sessions", "frames", "streams")
+_TYPE = re.compile(r"^(?P<base>[a-z0-9]+)(?:\[(?P<size>\d*)\])?$")
+_BASE = {
+    "string": pa.string(), "bool": pa.bool_(), "int32": pa.int32(), "int64": pa.int64(),
+    "uint8": pa.uint8(), "float32": pa.float32(), "float64": pa.float64(), "binary": pa.binary(),
+}
+
+
+def arrow_type(spec: str) -> pa.DataType:
+    """``float32`` -> float32, ``float32[]`` -> list<float32>, ``uint8[20]`` -> fixed_size_list<uint8, 20>."""
+    m = _TYPE.match(spec)
+    if not m or m["base"] not in _BASE:
+        raise ValueError(f"bad field type {spec!r} in schemas/tables: expected one of {sorted(_BASE)}, optionally with [] or [N]")
+    base = _BASE[m["base"]]
+    if m["size"] is None:
+        return base
+    return pa.list_(base) if m["size"] == "" else pa.list_(base, int(m["size"]))
+
+
+@functools.cache
+def table_schema(name: str) -> pa.Schema:
+    if name not in TABLES:
+        raise KeyError(f"unknown table {name!r}; expected one of {', '.join(TABLES)}")
+    doc = load_json("tables", f"{name}.json")
+    fields = [pa.field(f["name"], arrow_type(f["type"]), nullable=f["nullable"], metadata={"doc": f["doc"]})
+              for f in doc["fields"]]
+    return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(doc["schema_version"])})
+
+
+def schema_version(name: str) -> int:
+    return int(load_json("tables", f"{name}.json")["schema_version"])

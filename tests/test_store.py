@@ -1,0 +1,145 @@
+"""vtdata.Writer: atomic, deterministic stores that validate; failures never corrupt what was written."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tarfile
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from vtdata.store import Frame, Writer
+from vtdata.store.validate import validate_store
+from vtdata.store.writer import npy_bytes
+
+
+def _frames(n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        img = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
+        tac = (rng.random(20) > 0.7).astype(np.uint8)
+        raw = rng.random(20).astype(np.float32)
+        yield Frame({"timestamp_ns": i * 33_000_000, "tactile": tac.tolist(), "tactile_raw": raw.tolist(), "task_id": 0},
+                    {"jpg": cv2.imencode(".jpg", img)[1].tobytes(), "tactile.npy": npy_bytes(tac), "json": b"{}"})
+
+
+def _session(sid: str, split: str = "train") -> dict:
+    return {"session_id": sid, "kind": "sim", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
+            "profile": "none", "layout": "glove20", "split": split, "truncated": False, "repaired": False,
+            "start_ns": 0, "end_ns": 1, "duration_s": 1.0, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
+            "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
+            "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": 32, "image_width": 32, "options": "{}"}
+
+
+def _ids(k: int) -> list[str]:
+    return [hashlib.sha256(str(i).encode()).hexdigest()[:16] for i in range(k)]
+
+
+def _write(root, shard_bytes=40_000):
+    with Writer(root, shard_bytes=shard_bytes) as w:
+        for j, sid in enumerate(_ids(4)):
+            w.add_session(_session(sid, "val" if j == 3 else "train"), _frames(30, j))
+
+
+def _digest(root) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_store_validates_and_is_deterministic(tmp_path):
+    _write(tmp_path / "a")
+    _write(tmp_path / "b")
+    assert validate_store(tmp_path / "a") == []
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
+    doc = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert doc["counts"]["frames"] == 120 and len(doc["sessions"]) == 4
+    assert {s["split"] for s in doc["shards"]} == {"train", "val"}
+    assert len([s for s in doc["shards"] if s["split"] == "train"]) >= 2  # shards close at the target size
+
+
+def test_one_row_group_per_session_and_offsets_point_at_jpegs(tmp_path):
+    _write(tmp_path, shard_bytes=10**9)
+    parts = [pq.ParquetFile(f) for f in sorted((tmp_path / "tables" / "frames").glob("*.parquet"))]
+    assert [p.num_row_groups for p in parts] == [3, 1]  # train (3 sessions) published, then val (1)
+    for p in parts:
+        ids = [p.read_row_group(i, columns=["session_id"]).column(0).unique().to_pylist() for i in range(p.num_row_groups)]
+        assert all(len(i) == 1 for i in ids) and len({i[0] for i in ids}) == p.num_row_groups
+    table = [r for p in parts for r in p.read().to_pylist()]
+    for row in table[::17]:
+        with open(tmp_path / row["shard"], "rb") as fh:
+            fh.seek(row["image_offset"])
+            data = fh.read(row["image_bytes"])
+        assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (32, 32, 3)
+    with tarfile.open(tmp_path / table[0]["shard"]) as tar:
+        m = tar.getmembers()[0]
+        assert m.mtime == 0 and "." not in m.name.split(".", 1)[0]
+
+
+def test_failing_session_leaves_earlier_sessions_intact(tmp_path):
+    ids = _ids(3)
+
+    def broken():
+        yield from _frames(5, 9)
+        raise RuntimeError("decoder crashed")
+
+    with pytest.raises(RuntimeError), Writer(tmp_path, shard_bytes=10**9) as w:
+        w.add_session(_session(ids[0]), _frames(10, 0))
+        w.close()  # publish the first session
+        w.add_session(_session(ids[1]), broken())
+    assert validate_store(tmp_path) == []
+    doc = json.loads((tmp_path / "manifest.json").read_text())
+    assert doc["sessions"] == [ids[0]] and doc["counts"]["frames"] == 10
+    assert not list((tmp_path / "shards").glob(".*"))  # no temporary left behind
+
+
+def test_rewind_keeps_the_shard_usable(tmp_path):
+    ids = _ids(3)
+
+    def broken():
+        yield from _frames(5, 9)
+        raise ValueError("bad frame")
+
+    with Writer(tmp_path, shard_bytes=10**9) as w:
+        w.add_session(_session(ids[0]), _frames(10, 0))
+        with pytest.raises(ValueError):
+            w.add_session(_session(ids[1]), broken())
+        w.add_session(_session(ids[2]), _frames(7, 2))
+    assert validate_store(tmp_path) == []
+    doc = json.loads((tmp_path / "manifest.json").read_text())
+    assert doc["sessions"] == [ids[0], ids[2]] and doc["counts"]["frames"] == 17
+
+
+def test_appending_and_refusing_duplicates(tmp_path):
+    ids = _ids(2)
+    with Writer(tmp_path) as w:
+        w.add_session(_session(ids[0]), _frames(4, 0))
+    with Writer(tmp_path) as w:
+        assert w.has_session(ids[0])
+        with pytest.raises(ValueError, match="already in"):
+            w.add_session(_session(ids[0]), _frames(4, 0))
+        w.add_session(_session(ids[1]), _frames(4, 1))
+    assert validate_store(tmp_path) == []
+    assert json.loads((tmp_path / "manifest.json").read_text())["counts"]["frames"] == 8
+
+
+def test_validate_reports_corruption(tmp_path):
+    _write(tmp_path)
+    shard = next((tmp_path / "shards").glob("train-*.tar"))
+    data = bytearray(shard.read_bytes())
+    data[1000] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    (tmp_path / "tables" / "sessions").joinpath("part-000000.parquet").unlink()
+    problems = validate_store(tmp_path)
+    assert any("sha256" in p and shard.name in p for p in problems)
+    assert any("missing" in p and "sessions/part-000000" in p for p in problems)
+
+
+def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path):
+    _write(tmp_path)
+    stale = tmp_path / "shards" / ".train-000009.tar.tmp"
+    stale.write_bytes(b"half a shard")
+    with Writer(tmp_path):
+        pass
+    assert not stale.exists() and validate_store(tmp_path) == []

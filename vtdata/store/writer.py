@@ -1,0 +1,260 @@
+"""``vtdata.Writer``: append sessions to a store, atomically and deterministically.
+
+Layout of a store::
+
+    manifest.json                         every visible session, table part and shard (sha256, sizes)
+    tables/{sessions,frames,streams}/part-NNNNNN.parquet   one row group per session
+    shards/{train,val}-NNNNNN.tar         WebDataset samples {key}.jpg, {key}.tactile.npy, ...
+
+Shards are written under a temporary name and close only at session boundaries (a long session can
+make a shard larger than the target). When a shard closes, it is renamed into place, the sessions it
+holds get their Parquet parts, and the manifest is replaced last: a crash at any point leaves the
+previous manifest, which lists only complete sessions. Names derive from counters in the manifest,
+so the same inputs in the same order give byte-identical stores.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import webdataset as wds
+
+from vtdata.manifest import validate_manifest
+from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
+from vtdata.tables import table_schema
+
+MANIFEST = "manifest.json"
+SCHEMA_VERSION = 1
+_BLOCK = 512
+
+
+@dataclass
+class Frame:
+    """One training sample: its ``frames`` table row (without store bookkeeping) and its shard members.
+
+    ``members`` maps an extension (``jpg``, ``tactile.npy``, ...) to bytes; ``jpg`` is required.
+    """
+
+    row: dict
+    members: dict[str, bytes]
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _member_bytes(size: int) -> int:
+    return _BLOCK + -(-size // _BLOCK) * _BLOCK
+
+
+@dataclass
+class _OpenShard:
+    name: str
+    tmp: Path
+    fh: io.BufferedWriter
+    tar: wds.TarWriter
+    pos: int = 0
+    samples: int = 0
+    sessions: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Pending:
+    session: dict
+    frames: list[dict]
+    streams: pa.Table | None
+
+
+def load_manifest(root: Path) -> dict | None:
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        return None
+    with open(path, encoding="utf-8") as fh:
+        doc = json.load(fh)
+    validate_manifest(doc, source=str(path))
+    return doc
+
+
+def empty_manifest(layout: str, created_by: str, image_size: tuple[int, int] | None) -> dict:
+    doc = {"format": "vtdex-store", "schema_version": SCHEMA_VERSION, "layout": layout, "created_by": created_by,
+           "sessions": [], "tables": [], "shards": [], "counts": {"sessions": 0, "frames": 0}}
+    if image_size:
+        doc["image_size"] = list(image_size)
+    return doc
+
+
+class Writer:
+    """Append sessions to the store at ``root`` (created if missing). Use as a context manager."""
+
+    def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
+                 created_by: str = "vtdata", image_size: tuple[int, int] | None = None):
+        self.root = Path(root)
+        self.shard_bytes = int(shard_bytes)
+        (self.root / "shards").mkdir(parents=True, exist_ok=True)
+        for t in ("sessions", "frames", "streams"):
+            (self.root / "tables" / t).mkdir(parents=True, exist_ok=True)
+        self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size)
+        self._remove_stale_temporaries()
+        if self.manifest["layout"] != layout:
+            raise ValueError(f"{self.root}: store layout is {self.manifest['layout']!r}, not {layout!r}")
+        self._known = set(self.manifest["sessions"])
+        self._open: dict[str, _OpenShard] = {}
+        self._pending: dict[str, list[_Pending]] = {}
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files of a killed run: never visible (not in the manifest), safe to delete."""
+        for folder in [self.root / "shards", *(self.root / "tables").iterdir()]:
+            for tmp in folder.glob(".*.tmp*"):
+                tmp.unlink(missing_ok=True)
+
+    # -- public -------------------------------------------------------------------------------------
+    def has_session(self, session_id: str) -> bool:
+        return session_id in self._known
+
+    def add_session(self, session: dict, frames: Iterable[Frame], streams: pa.Table | None = None) -> int:
+        """Write one session; ``frames`` may be a generator (samples stream to the shard).
+
+        ``session`` is read after ``frames`` is exhausted, so a producer can fill in its counts while
+        it yields. Returns the number of frames written.
+        """
+        sid, split = session["session_id"], session["split"]
+        if sid in self._known:
+            raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
+        shard = self._shard(split)
+        start_pos, start_samples = shard.pos, shard.samples
+        rows = []
+        try:
+            for i, frame in enumerate(frames):
+                rows.append(self._write_sample(shard, sid, split, i, frame))
+        except BaseException:
+            self._rewind(split, start_pos, start_samples)
+            raise
+        session["n_frames"] = len(rows)
+        shard.sessions.append(sid)
+        self._known.add(sid)
+        self._pending.setdefault(split, []).append(_Pending(dict(session), rows, streams))
+        if shard.pos >= self.shard_bytes:
+            self._close_shard(split)
+        return len(rows)
+
+    def close(self) -> None:
+        """Close open shards and publish everything written."""
+        for split in sorted(self._open):
+            self._close_shard(split)
+
+    def abort(self) -> None:
+        """Drop the open shards' unpublished sessions (they are redone by the next run)."""
+        for shard in self._open.values():
+            self._finish_file(shard)
+            shard.tmp.unlink(missing_ok=True)
+        self._open.clear()
+        self._pending.clear()
+
+    def __enter__(self) -> Writer:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            self.close()  # complete sessions are published, even on Ctrl-C
+        else:
+            self.abort()
+
+    # -- samples --------------------------------------------------------------------------------------
+    def _write_sample(self, shard: _OpenShard, sid: str, split: str, index: int, frame: Frame) -> dict:
+        members = frame.members
+        names = sorted(members)
+        if not names or names[0] != "jpg":
+            raise ValueError(f"session {sid} frame {index}: members must include 'jpg' and sort after it, got {names}")
+        key = f"{sid}_{index:06d}"
+        image_offset = shard.pos + _BLOCK  # the tar header of {key}.jpg, then its data
+        shard.tar.write({"__key__": key, **members})
+        shard.pos += sum(_member_bytes(len(v)) for v in members.values())
+        shard.samples += 1
+        return {**frame.row, "session_id": sid, "frame_index": index, "split": split, "shard": shard.name,
+                "key": key, "image_offset": image_offset, "image_bytes": len(members["jpg"])}
+
+    def _shard(self, split: str) -> _OpenShard:
+        if split not in self._open:
+            n = sum(1 for s in self.manifest["shards"] if s["split"] == split)
+            name = f"shards/{split}-{n:06d}.tar"
+            tmp = self.root / "shards" / f".{split}-{n:06d}.tar.tmp"
+            fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
+            tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+            self._open[split] = _OpenShard(name, tmp, fh, tar)
+        return self._open[split]
+
+    def _rewind(self, split: str, pos: int, samples: int) -> None:
+        """Cut a failed session's samples off the open shard (or drop the shard if it is all there was)."""
+        shard = self._open.pop(split)
+        self._finish_file(shard)
+        if pos == 0:
+            shard.tmp.unlink(missing_ok=True)
+            return
+        with open(shard.tmp, "r+b") as fh:
+            fh.truncate(pos)
+        # reopen for appending further sessions
+        fh = open(shard.tmp, "ab")  # noqa: SIM115
+        tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+        self._open[split] = _OpenShard(shard.name, shard.tmp, fh, tar, pos, samples, shard.sessions)
+
+    @staticmethod
+    def _finish_file(shard: _OpenShard) -> None:
+        shard.tar.close()  # writes the end-of-archive blocks
+        shard.fh.flush()
+        os.fsync(shard.fh.fileno())
+        shard.fh.close()
+
+    def _close_shard(self, split: str) -> None:
+        shard = self._open.pop(split)
+        self._finish_file(shard)
+        pending = self._pending.pop(split, [])
+        if shard.samples == 0:
+            shard.tmp.unlink(missing_ok=True)
+            if not pending:
+                return
+        final = self.root / shard.name
+        if shard.samples:
+            os.replace(shard.tmp, final)
+            fsync_dir(final.parent)
+            self.manifest["shards"].append({"name": shard.name, "split": split, "samples": shard.samples,
+                                            "bytes": final.stat().st_size, "sha256": sha256_file(final),
+                                            "sessions": list(shard.sessions)})
+        self._publish(pending)
+
+    # -- tables and manifest ------------------------------------------------------------------------------
+    def _publish(self, pending: list[_Pending]) -> None:
+        n = sum(1 for t in self.manifest["tables"] if t["kind"] == "sessions")
+        part = f"part-{n:06d}.parquet"
+        self._write_table("sessions", part, [pa.Table.from_pylist([p.session], table_schema("sessions")) for p in pending])
+        self._write_table("frames", part, [pa.Table.from_pylist(p.frames, table_schema("frames")) for p in pending])
+        streams = [p.streams for p in pending if p.streams is not None and p.streams.num_rows]
+        if streams:
+            self._write_table("streams", part, streams)
+        self.manifest["sessions"].extend(p.session["session_id"] for p in pending)
+        counts = self.manifest.setdefault("counts", {})
+        counts["sessions"] = len(self.manifest["sessions"])
+        counts["frames"] = counts.get("frames", 0) + sum(len(p.frames) for p in pending)
+        validate_manifest(self.manifest, source=str(self.root / MANIFEST))
+        atomic_write_json(self.root / MANIFEST, self.manifest)
+
+    def _write_table(self, kind: str, part: str, tables: list[pa.Table]) -> None:
+        """One Parquet file, one row group per session (each input table is one session)."""
+        schema = table_schema(kind)
+        final = self.root / "tables" / kind / part
+        tmp = final.with_name(f".{part}.tmp")
+        with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True) as w:
+            for t in tables:
+                w.write_table(t.cast(schema), row_group_size=max(t.num_rows, 1))
+        os.replace(tmp, final)
+        self.manifest["tables"].append({"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
+                                        "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)})

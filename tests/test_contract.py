@@ -151,4 +151,4 @@ def test_tactile_message_definition_is_in_schemas():
 
 
 def test_tasks_have_stable_ids():
-    assert task_names() == ["bottle_cap", "faucet", "lever", "tabletop_reorientation", "inhand_reorientation"]
+    assert task_names() == ["bottle_cap", "faucet", "lever", "tabletop_reorient", "inhand_reorient"]

@@ -1,0 +1,203 @@
+"""vtpolicy simulation tasks: real MuJoCo, small images, few steps."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from vtdata.layout import load_layout  # noqa: E402
+from vtpolicy.envs import GYM_IDS, SEG_HAND, SEG_OBJECT, TASKS, make, make_vec, objects  # noqa: E402
+from vtpolicy.envs.objects import ObjectVariant  # noqa: E402
+from vtpolicy.envs.tasks import ArticulatedTask, TabletopReorient  # noqa: E402
+
+SIZE = 32
+
+
+def hold(env) -> np.ndarray:
+    """The absolute action that keeps the current actuator targets."""
+    return ((env._target - env._ctrl_mid) / env._ctrl_half).astype(np.float32)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_env_checker_passes(task):
+    env = make(task, image_size=SIZE)
+    check_env(env, skip_render_check=True)
+    assert set(env.observation_space.spaces) == {"image", "tactile", "tactile_force", "proprio", "task_id", "state"}
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_same_seed_same_episode(task):
+    a, b = make(task, image_size=SIZE), make(task, image_size=SIZE)
+    actions = np.random.default_rng(1).uniform(-1, 1, (8, 20)).astype(np.float32)
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    for act in actions:
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+        assert ra == rb
+    for key in oa:
+        np.testing.assert_array_equal(oa[key], ob[key])
+    oc, _ = b.reset(seed=4)
+    assert not np.array_equal(oc["proprio"], a.reset(seed=3)[0]["proprio"])  # the seed matters
+    a.close()
+    b.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_success_fires_past_threshold_only(task):
+    env = make(task, image_size=0)
+    thr = env.success_threshold
+    for value, expect in ((0.8 * thr, False), (thr + 0.04, True)):
+        env.reset(seed=0)
+        if isinstance(env, ArticulatedTask):
+            env.set_progress(value)
+        else:
+            env.set_yaw(min(value, np.pi - 0.02) if expect else value)
+        _, reward, terminated, truncated, info = env.step(hold(env))
+        assert info["is_success"] is expect, (task, value, info)
+        assert terminated is expect and truncated is False
+        if expect:
+            assert reward > env.success_bonus / 2
+
+
+def test_time_out_is_truncation_not_termination():
+    env = make("bottle_cap", image_size=0, episode_steps=3)
+    env.reset(seed=0)
+    flags = [env.step(hold(env))[2:4] for _ in range(3)]
+    assert flags == [(False, False), (False, False), (False, True)]
+
+
+def test_task_ids_and_gym_ids():
+    for i, task in enumerate(TASKS):
+        env = gym.make(GYM_IDS[task], image_size=0)
+        obs, _ = env.reset(seed=0)
+        assert obs["task_id"] == i
+        env.close()
+    assert all(objects(t, "train") and objects(t, "heldout") for t in TASKS)
+    assert not set(objects("bottle_cap", "train")) & set(objects("bottle_cap", "heldout"))
+
+
+class _Probe(TabletopReorient):
+    """The tabletop scene with a tiny free sphere as the object, to poke each pad."""
+
+    variants = (ObjectVariant("probe", "ellipsoid", (0.003, 0.003, 0.003), density=5e7),)  # heavy: firm contact
+    settle_steps = 0
+
+
+def test_touch_pads_follow_the_glove20_order():
+    layout = load_layout("glove20")
+    env = _Probe(image_size=0, reset_noise=0.0)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    qadr = env._joint_qadr
+    assert env.observation_space["tactile"].n == len(layout) == 20
+    for i, sensor in enumerate(layout.sensors):
+        site = m.site(f"hand/pad/{sensor.name}")
+        # Probe: just inside the pad's surface on the site's -y side (palmar for fingers and palm).
+        inward = site.size[1] - 0.002 - 0.0015
+        local = np.array([0.0, -inward, 0.0])
+        d.qpos[qadr:qadr + 3] = d.site_xpos[site.id] + d.site_xmat[site.id].reshape(3, 3) @ local
+        d.qvel[:] = 0
+        mujoco.mj_forward(m, d)
+        force = d.sensordata[env._touch]
+        fired = np.flatnonzero(force > layout.sim_force_threshold_n)
+        assert fired.tolist() == [i], f"probing {sensor.name} fired {[layout.names[j] for j in fired]}"
+
+
+def test_action_mapping_absolute_and_relative():
+    env = make("lever", image_size=0)
+    env.reset(seed=0)
+    env.step(np.full(20, -1.0, np.float32))
+    np.testing.assert_allclose(env.data.ctrl, env.model.actuator_ctrlrange[:, 0])
+    env.step(np.full(20, 2.0, np.float32))  # out of range actions are clipped to [-1, 1]
+    np.testing.assert_allclose(env.data.ctrl, env.model.actuator_ctrlrange[:, 1])
+    rel = make("lever", image_size=0, action_mode="relative", relative_step=0.1)
+    rel.reset(seed=0)
+    before = rel.data.ctrl.copy()
+    rel.step(np.ones(20, np.float32))
+    span = np.diff(rel.model.actuator_ctrlrange, axis=1)[:, 0]
+    np.testing.assert_allclose(rel.data.ctrl, np.minimum(before + 0.1 * span, rel.model.actuator_ctrlrange[:, 1]))
+    assert rel.substeps * rel.model.opt.timestep == pytest.approx(1 / 60)
+
+
+VISUAL = ("mat_rgba", "mat_texid", "light_dir", "light_diffuse", "cam_pos", "cam_quat")
+EXPECT = {
+    "object_color": {"mat_rgba"},
+    "object_texture": {"mat_texid"},
+    "light": {"light_dir", "light_diffuse"},
+    "camera": {"cam_pos", "cam_quat"},
+    "joint_noise": set(),
+    "tactile_threshold": set(),
+}
+
+
+def _only(item: str) -> dict:
+    cfg = {"enabled": True, "object_color": False, "object_texture": False, "light": False,
+           "camera_pos_jitter": 0.0, "camera_rot_jitter": 0.0, "joint_pos_noise": 0.0, "joint_vel_noise": 0.0,
+           "tactile_threshold": None}
+    cfg.update({"object_color": {"object_color": True}, "object_texture": {"object_texture": True},
+                "light": {"light": True}, "camera": {"camera_pos_jitter": 0.02, "camera_rot_jitter": 0.05},
+                "joint_noise": {"joint_pos_noise": 0.01, "joint_vel_noise": 0.1},
+                "tactile_threshold": {"tactile_threshold": (0.02, 0.05)}}[item])
+    return cfg
+
+
+def _rollout(env, seed=5, steps=4):
+    obs, _ = env.reset(seed=seed)
+    snapshot = {k: getattr(env.model, k).copy() for k in VISUAL}
+    acts = np.random.default_rng(0).uniform(-1, 1, (steps, 20)).astype(np.float32)
+    for a in acts:
+        obs, *_ = env.step(a)
+    return obs, snapshot, env.data.qpos.copy()
+
+
+@pytest.mark.parametrize("item", list(EXPECT))
+def test_randomisation_changes_what_it_should_and_nothing_else(item):
+    plain_obs, plain_model, plain_qpos = _rollout(make("bottle_cap", image_size=SIZE))
+    env = make("bottle_cap", image_size=SIZE, randomization=_only(item))
+    obs, model, qpos = _rollout(env)
+    changed = {k for k in VISUAL if not np.array_equal(model[k], plain_model[k])}
+    assert changed == EXPECT[item]
+    np.testing.assert_array_equal(qpos, plain_qpos)  # physics untouched
+    np.testing.assert_array_equal(obs["state"], plain_obs["state"])
+    np.testing.assert_array_equal(obs["tactile_force"], plain_obs["tactile_force"])
+    assert np.array_equal(obs["image"], plain_obs["image"]) == (item in ("joint_noise", "tactile_threshold"))
+    assert np.array_equal(obs["proprio"], plain_obs["proprio"]) == (item != "joint_noise")
+    assert (env.tactile_threshold != 0.01) == (item == "tactile_threshold")
+    again, model2, _ = _rollout(make("bottle_cap", image_size=SIZE, randomization=_only(item)))
+    np.testing.assert_array_equal(again["image"], obs["image"])  # seeded
+    assert all(np.array_equal(model[k], model2[k]) for k in VISUAL)
+    if item == "tactile_threshold":
+        first = env.tactile_threshold
+        env.reset(seed=6)
+        assert 0.02 <= env.tactile_threshold <= 0.05 and env.tactile_threshold != first  # drawn per episode
+
+
+def test_segmentation_labels_hand_and_object():
+    env = make("tabletop_reorient", image_size=64)
+    env.reset(seed=0)
+    seg = env.render_segmentation()
+    assert seg.shape == (64, 64) and seg.dtype == np.uint8
+    assert {SEG_HAND, SEG_OBJECT} <= set(np.unique(seg).tolist())
+    rgb = env.render_camera()  # segmentation mode is switched back off
+    assert rgb.shape == (64, 64, 3) and len(np.unique(rgb.reshape(-1, 3), axis=0)) > 20
+
+
+def test_vector_env_async():
+    envs = make_vec("inhand_reorient", 2, image_size=SIZE)
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs["image"].shape == (2, SIZE, SIZE, 3) and obs["tactile"].shape == (2, 20)
+        obs, reward, term, trunc, _ = envs.step(np.zeros((2, 20), np.float32))
+        assert reward.shape == (2,) and obs["proprio"].shape == (2, 48)
+        assert not np.array_equal(obs["state"][0], obs["state"][1])  # different objects per worker
+    finally:
+        envs.close()

@@ -1,0 +1,115 @@
+"""Record simulated demonstrations as glove-like recordings (``vtpolicy demos``).
+
+Each episode becomes one recording, written through ``vtdata.recording`` exactly like a glove session:
+egocentric JPEG frames at 30 Hz, tactile at 200 Hz as glove volts (the contact force in newtons
+through the layout's calibration law, so that ``vtdata ingest`` with its default profile treats them
+like glove data), hand joints at 60 Hz, and per-frame hand/object segmentation masks.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vtdata.recording import open_recording
+from vtpolicy.envs import make, objects
+from vtpolicy.envs.objects import Split
+from vtpolicy.scripted import ScriptedHand
+
+CAMERA_HZ = 30
+TACTILE_HZ = 200
+START_NS = 1_700_000_000 * 10**9
+"""Recordings start at a fixed epoch, so that the same seed writes the same bytes."""
+
+
+@dataclass
+class EpisodeSummary:
+    path: str
+    task: str
+    object: str
+    seed: int
+    steps: int
+    success: bool
+    progress: float
+    frames: int
+    tactile_samples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap", object: str | None = None,
+                   split: Split = "train", size: int = 224, episode_steps: int | None = None,
+                   policy: Callable[[dict], np.ndarray] | None = None, jpeg_quality: int = 90) -> EpisodeSummary:
+    """Run one episode (scripted hand unless ``policy`` is given) and write it to ``out`` (a file path)."""
+    env = make(task, image_size=0, render_size=size, record_substeps=True, object=object, split=split,
+               episode_steps=episode_steps)
+    layout = env.layout
+    act = policy or ScriptedHand(env)
+    obs, _ = env.reset(seed=seed)
+    step_ns = int(round(env.control_dt * 1e9))
+    sub_ns = step_ns / env.substeps
+    tactile_ns = 10**9 // TACTILE_HZ
+    camera_every = max(1, round(env.config.control_hz / CAMERA_HZ))
+    frames = samples = 0
+    next_tactile = 0
+    with open_recording(out, fmt=fmt) as rec:
+        rec.session_info({"kind": "sim", "task": task, "object": env.variant.name, "split": env.variant.split,
+                          "layout": layout.id, "seed": seed, "control_hz": env.config.control_hz,
+                          "tactile_threshold_n": env.tactile_threshold}, START_NS)
+        rec.camera_info(START_NS, size, size, env.camera_matrix().ravel())
+
+        def write_frame(t_ns: int) -> None:
+            nonlocal frames
+            rgb = env.render_camera()
+            ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            if not ok:
+                raise RuntimeError("JPEG encoding failed")
+            rec.image(START_NS + t_ns, jpeg.tobytes())
+            rec.segmentation(START_NS + t_ns, env.render_segmentation())
+            frames += 1
+
+        write_frame(0)
+        rec.joints(START_NS, env.joint_names, env.data.qpos[env._hand_qadr], env.data.qvel[env._hand_dadr])
+        step = 0
+        info = {"is_success": False, "progress": 0.0}
+        while True:
+            obs, _, terminated, truncated, info = env.step(act(obs))
+            t0, step = step * step_ns, step + 1
+            forces = env.last_substep_forces  # (substeps, 20) newtons
+            # 200 Hz tactile: each tick takes the latest physics substep at or before it (sample and hold).
+            while next_tactile < step * step_ns:
+                k = min(int((next_tactile - t0) // sub_ns), env.substeps - 1)
+                rec.tactile(START_NS + next_tactile, layout.calibration.volts(forces[max(k, 0)]).astype(np.float32))
+                next_tactile += tactile_ns
+                samples += 1
+            t_ns = step * step_ns
+            rec.joints(START_NS + t_ns, env.joint_names, env.data.qpos[env._hand_qadr], env.data.qvel[env._hand_dadr])
+            if step % camera_every == 0:
+                write_frame(t_ns)
+            if terminated or truncated:
+                break
+    env.close()
+    return EpisodeSummary(str(rec.path), task, env.variant.name, seed, step, bool(info["is_success"]),
+                          float(info["progress"]), frames, samples)
+
+
+def record(task: str, episodes: int, out: str | Path, fmt: str = "mcap", seed: int = 0, split: Split = "train",
+           size: int = 224, episode_steps: int | None = None) -> list[EpisodeSummary]:
+    """``episodes`` recordings into folder ``out``, cycling through the split's objects; seeds seed, seed+1, ..."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = objects(task, split)
+    summaries = []
+    for i in range(episodes):
+        obj = names[i % len(names)]
+        path = out / f"{task}_{obj}_seed{seed + i}"
+        summaries.append(record_episode(task, path, seed + i, fmt, obj, split, size, episode_steps))
+    (out / f"{task}_summary.json").write_text(json.dumps([s.as_dict() for s in summaries], indent=1))
+    return summaries

@@ -1,0 +1,469 @@
+"""The one task base class: hand composition, 60 Hz control, touch, camera, observations, randomisation.
+
+A task is a scene in ``assets/scenes/`` plus a small subclass (``vtpolicy.envs.tasks``) that adds its
+procedural object, says how far the task has progressed and when it has succeeded. Everything else --
+composing the Shadow Hand into the scene with ``mujoco.MjSpec``, mapping actions to actuator targets,
+reading the 20 touch pads as one vector, rendering the egocentric camera (``offsamples = 0``),
+gymnasium's terminated/truncated semantics and domain randomisation -- lives here, once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from vtdata.layout import load_layout
+from vtdata.tasks import task_info, task_names
+from vtpolicy.envs.assets import asset_path
+from vtpolicy.envs.hand import HAND_PREFIX, MOUNT, add_touch_sensors, load_hand_spec
+from vtpolicy.envs.objects import ObjectVariant, Split, select
+from vtpolicy.envs.randomization import RandomizationConfig
+
+TASK_ORDER: tuple[str, ...] = tuple(task_names())
+"""Task names from ``schemas/tasks.json``; a task's index is its ``task_id`` (the unified policy's one-hot position)."""
+SEG_BACKGROUND, SEG_HAND, SEG_OBJECT = 0, 1, 2
+"""Segmentation labels: what :meth:`DexTaskEnv.render_segmentation` returns per pixel."""
+OBJECT_ROOT = "object"
+"""Every scene's object (fixture and moving part) is the world child body of this name."""
+OBJECT_PART = "object/part"
+"""The moving part whose pose is the task state (the object itself for free-object tasks)."""
+CAMERA = "ego"
+FINGERTIPS = ("ff", "mf", "rf", "lf", "th")
+_Q_PALM_UP = (0.0, 0.0, -0.70710678, 0.70710678)  # the package's mount orientation: euler (pi/2, 0, pi)
+
+
+@dataclass
+class EnvConfig:
+    """Per-environment options (every task accepts the same ones)."""
+
+    image_size: int = 128
+    """Side of the square egocentric RGB image; 0 disables the camera (state/touch-only experts)."""
+    render_size: int = 224
+    """Side of ``render()`` / ``render_camera()`` images when the camera is not in the observation."""
+    action_mode: Literal["absolute", "relative"] = "absolute"
+    """``absolute``: [-1, 1] maps linearly onto each actuator's control range. ``relative``: the action
+    moves the current target by up to ``relative_step`` of the range per step."""
+    relative_step: float = 0.05
+    tactile_threshold: float | None = None
+    """Binary contact = force above this (N); None takes the layout's simulation default (0.01 N)."""
+    object: str | None = None
+    """Object variant by name; None takes the first object of ``split``."""
+    split: Split = "train"
+    episode_steps: int | None = None
+    """Episode length in control steps (None: the task's length from the design table)."""
+    terminate_on_success: bool = True
+    reset_noise: float = 0.02
+    """Uniform noise (rad) on the initial hand joint positions."""
+    control_hz: float = 60.0
+    physics_timestep: float = 0.002
+    """Nominal physics step; adjusted down so that an integer number of substeps makes one control step."""
+    record_substeps: bool = False
+    """Keep the touch forces of every physics substep (``last_substep_forces``), for 200 Hz recordings."""
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+
+    @classmethod
+    def build(cls, config: EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
+        """A config from a config, a dict or defaults, with keyword overrides (unknown keys raise)."""
+        base = dataclasses.asdict(config) if isinstance(config, cls) else dict(config or {})
+        base.update(overrides)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(base) - known
+        if unknown:
+            raise TypeError(f"unknown environment options: {', '.join(sorted(unknown))}")
+        base["randomization"] = RandomizationConfig.from_any(base.get("randomization"))
+        cfg = cls(**base)
+        if cfg.action_mode not in ("absolute", "relative"):
+            raise ValueError(f"action_mode must be 'absolute' or 'relative', got {cfg.action_mode!r}")
+        if cfg.image_size < 0:
+            raise ValueError("image_size must be >= 0")
+        return cfg
+
+
+def _quat_mul(a, b) -> np.ndarray:
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+    return out
+
+
+def _quat_to_mat(q) -> np.ndarray:
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q, float))
+    return out.reshape(3, 3)
+
+
+def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Quaternion of a MuJoCo camera (looking along its -z, y up) at ``pos`` looking at ``target``."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(-f, x)
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.column_stack([x, y, -f]).ravel())
+    return q
+
+
+@functools.cache
+def _palm_in_mount() -> np.ndarray:
+    """Centre of the palm's collision box in the mount frame (read from the model, not hard-coded)."""
+    model = load_hand_spec().compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    mount = model.body(MOUNT).id
+    palm = model.geom("robot0:C_palm0").id
+    return data.xmat[mount].reshape(3, 3).T @ (data.geom_xpos[palm] - data.xpos[mount])
+
+
+def yaw_of(q: np.ndarray) -> float:
+    """Rotation about the world z axis of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def wrap(angle: float) -> float:
+    """An angle wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class DexTaskEnv(gym.Env):
+    """A Shadow Hand task with egocentric camera and the glove's 20 touch pads (gymnasium API).
+
+    Observations (a dict): ``image`` (H×W×3 uint8, when ``image_size > 0``; never clipped or scaled),
+    ``tactile`` (20 binary, layout order), ``tactile_force`` (20 float, N), ``proprio`` (24 joint
+    positions then 24 velocities, with optional noise), ``task_id`` and the privileged ``state``
+    (part position 3, quaternion 4, linear and angular velocity 6, task progress 1) for state experts.
+
+    Reward (shaped, per step): ``progress_weight × Δprogress − reach_weight × mean fingertip distance
+    to the part + success_bonus on success − fail_penalty on failure``; each task defines progress.
+    Success terminates (``terminate_on_success``); failure (a dropped object) terminates; running out
+    of steps truncates -- it is a time-out, never a terminal state.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 60}
+
+    # -- what a task class sets --------------------------------------------------------------------
+    name: ClassVar[str]
+    scene: ClassVar[str]
+    success_threshold: ClassVar[float]
+    variants: ClassVar[tuple[ObjectVariant, ...]]
+    palm_up: ClassVar[bool] = False
+    palm_pos: ClassVar[tuple[float, float, float]] = (0.0, 0.0, 0.15)
+    camera_pos: ClassVar[tuple[float, float, float]] = (0.0, 0.3, 0.42)
+    camera_target: ClassVar[tuple[float, float, float]] = (0.0, -0.08, 0.05)
+    part_body: ClassVar[str] = OBJECT_PART
+    """The body whose pose is the task state and the reach target."""
+    hand_qpos0: ClassVar[dict[str, float]] = {}
+    """Initial joint positions by short name (``FFJ2``); others start at 0 (clipped to their range)."""
+    settle_steps: ClassVar[int] = 0
+    """Physics steps run at reset with the hand holding its pose (lets a dropped object come to rest)."""
+    progress_weight: ClassVar[float] = 1.0
+    reach_weight: ClassVar[float] = 0.1
+    success_bonus: ClassVar[float] = 10.0
+    fail_penalty: ClassVar[float] = 10.0
+
+    def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        self.config = EnvConfig.build(config, **overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.layout = load_layout("glove20")
+        self.task_id = TASK_ORDER.index(self.name)
+        self.variant = select(self.variants, self.config.object, self.config.split)
+        self.model = self._compile()
+        self.model.vis.quality.offsamples = 0
+        self.data = mujoco.MjData(self.model)
+        self._index_model()
+        self._nominal = {k: getattr(self.model, k).copy() for k in
+                         ("mat_rgba", "mat_texid", "light_dir", "light_pos", "light_diffuse", "cam_pos", "cam_quat")}
+        n = self.model.nu
+        self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+        obs = {}
+        if self.config.image_size:
+            s = self.config.image_size
+            obs["image"] = spaces.Box(0, 255, (s, s, 3), np.uint8)
+        obs["tactile"] = spaces.MultiBinary(len(self.layout))
+        obs["tactile_force"] = spaces.Box(0.0, np.inf, (len(self.layout),), np.float32)
+        obs["proprio"] = spaces.Box(-np.inf, np.inf, (2 * len(self._hand_joints),), np.float32)
+        obs["task_id"] = spaces.Discrete(len(TASK_ORDER))
+        obs["state"] = spaces.Box(-np.inf, np.inf, (14,), np.float32)
+        self.observation_space = spaces.Dict(obs)
+        self._renderer: mujoco.Renderer | None = None
+        self._threshold = self.config.tactile_threshold or self.layout.sim_force_threshold_n
+        self._episode_steps = self.config.episode_steps or task_info(self.name).episode_steps
+        self._dr_rng = np.random.default_rng(0)
+        self._pos_noise = self._vel_noise = 0.0
+        self._elapsed = 0
+        self._progress_value = 0.0
+        self._target = self._ctrl_mid.copy()
+        self._absolute = self.config.action_mode == "absolute"
+        self._rel_scale = self.config.relative_step * 2.0 * self._ctrl_half
+        self.last_substep_forces: np.ndarray | None = None
+
+    # -- model composition -------------------------------------------------------------------------
+    def _build_object(self, spec: mujoco.MjSpec, variant: ObjectVariant) -> None:
+        """Add the task's procedural object to the scene spec (subclasses)."""
+        raise NotImplementedError
+
+    def _compile(self) -> mujoco.MjModel:
+        scene = mujoco.MjSpec.from_file(str(asset_path("scenes", self.scene)))
+        self._build_object(scene, self.variant)
+        scene.worldbody.add_camera(name=CAMERA, pos=list(self.camera_pos),
+                                   quat=list(look_at(self.camera_pos, self.camera_target)), fovy=55)
+        hand = load_hand_spec()
+        add_touch_sensors(hand, "glove20")
+        mount = hand.body(MOUNT)
+        frame_q = np.array([1.0, 0, 0, 0]) if self.palm_up else np.array([0.0, 0, 1.0, 0])  # pi about y
+        q_total = _quat_mul(frame_q, _Q_PALM_UP)
+        frame_pos = np.asarray(self.palm_pos) - _quat_to_mat(q_total) @ _palm_in_mount()
+        mount.pos = [0.0, 0.0, 0.0]
+        frame = scene.worldbody.add_frame(pos=list(frame_pos), quat=list(frame_q))
+        scene.attach(hand, frame=frame, prefix=HAND_PREFIX)
+        control_dt = 1.0 / self.config.control_hz
+        self._substeps = max(1, round(control_dt / self.config.physics_timestep))
+        scene.option.timestep = control_dt / self._substeps
+        scene.option.iterations = 20
+        size = max(self.config.image_size, self.config.render_size)
+        scene.visual.global_.offwidth = max(640, size)
+        scene.visual.global_.offheight = max(480, size)
+        return scene.compile()
+
+    def _index_model(self) -> None:
+        """Look everything up by name once, as index arrays (slices where contiguous) for vector reads."""
+        m = self.model
+        jt = mujoco.mjtJoint
+        hand_prefix = HAND_PREFIX + "robot0:"
+        self._hand_joints = [m.joint(i).name for i in range(m.njnt) if m.joint(i).name.startswith(hand_prefix)]
+        jid = np.array([m.joint(n).id for n in self._hand_joints])
+        if np.any(m.jnt_type[jid] != jt.mjJNT_HINGE):
+            raise ValueError("expected hinge joints only in the hand")
+        self._hand_qadr = _as_index(m.jnt_qposadr[jid])
+        self._hand_dadr = _as_index(m.jnt_dofadr[jid])
+        self._hand_range = m.jnt_range[jid].copy()
+        self.joint_names = [n[len(hand_prefix):] for n in self._hand_joints]
+        act_joint = m.actuator_trnid[:, 0]
+        self._act_qadr = m.jnt_qposadr[act_joint]
+        lo, hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
+        self._ctrl_lo, self._ctrl_hi = lo, hi
+        self._ctrl_mid, self._ctrl_half = (lo + hi) / 2, (hi - lo) / 2
+        self.actuator_names = [m.actuator(i).name[len(hand_prefix):] for i in range(m.nu)]
+        touch = [m.sensor(f"{HAND_PREFIX}touch/{s.name}") for s in self.layout.sensors]
+        self._touch = _as_index(np.array([m.sensor_adr[s.id] for s in touch]))
+        self._tips = np.array([m.site(f"{hand_prefix}S_{f}tip").id for f in FINGERTIPS])
+        self._part = m.body(self.part_body).id
+        root, mount = m.body(OBJECT_ROOT).id, m.body(HAND_PREFIX + MOUNT).id
+        roots = m.body_rootid[m.geom_bodyid]
+        self._geom_label = np.where(roots == mount, SEG_HAND, np.where(roots == root, SEG_OBJECT, SEG_BACKGROUND))
+        self._geom_label = self._geom_label.astype(np.uint8)
+        self._object_mat = m.material("object").id
+        self._object_textures = np.array([i for i in range(m.ntex) if m.texture(i).name.startswith("obj_tex")])
+        self._scene_lights = np.arange(m.nlight)
+        self._camera = m.camera(CAMERA).id
+        self._init_qpos = np.zeros(len(self._hand_joints))
+        for i, name in enumerate(self.joint_names):
+            self._init_qpos[i] = self.hand_qpos0.get(name, 0.0)
+        self._index_task()
+
+    def _index_task(self) -> None:
+        """Look up task-specific model elements by name (subclasses)."""
+
+    # -- task hooks --------------------------------------------------------------------------------
+    def _reset_object(self, rng: np.random.Generator) -> None:
+        """Place the object at reset (default: the articulated joint stays at 0)."""
+
+    def _start_episode(self) -> None:
+        """Called after reset settled the scene (free-object tasks record their reference pose)."""
+
+    def _progress(self) -> float:
+        """Task progress in the success threshold's units (joint angle, displacement, yaw)."""
+        raise NotImplementedError
+
+    def _failed(self) -> bool:
+        return False
+
+    def _is_success(self, progress: float) -> bool:
+        return progress > self.success_threshold
+
+    # -- gymnasium API -----------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        # Separate stream for randomisation: drawn always, so switching it never shifts the physics draws.
+        self._dr_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        noise = self.np_random.uniform(-1.0, 1.0, len(self._hand_joints)) * self.config.reset_noise
+        d.qpos[self._hand_qadr] = np.clip(self._init_qpos + noise, self._hand_range[:, 0], self._hand_range[:, 1])
+        self._reset_object(self.np_random)
+        self._target = np.clip(d.qpos[self._act_qadr], self._ctrl_lo, self._ctrl_hi)
+        d.ctrl[:] = self._target
+        mujoco.mj_forward(m, d)
+        if self.settle_steps:
+            mujoco.mj_step(m, d, nstep=self.settle_steps)
+            d.time = 0.0
+        self._randomize()
+        mujoco.mj_forward(m, d)
+        self._elapsed = 0
+        self._start_episode()
+        self._progress_value = self._progress()
+        self.last_substep_forces = None
+        return self._observation(), {"is_success": False, "progress": self._progress_value}
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # (cheaper than np.clip on 20 values)
+        if self._absolute:
+            self._target = self._ctrl_mid + a * self._ctrl_half
+        else:
+            self._target = np.minimum(np.maximum(self._target + a * self._rel_scale, self._ctrl_lo), self._ctrl_hi)
+        m, d = self.model, self.data
+        d.ctrl[:] = self._target
+        if self.config.record_substeps:
+            forces = np.empty((self._substeps, len(self.layout)), np.float32)
+            for i in range(self._substeps):
+                mujoco.mj_step(m, d)
+                forces[i] = d.sensordata[self._touch]
+            self.last_substep_forces = forces
+        else:
+            mujoco.mj_step(m, d, nstep=self._substeps)
+        self._elapsed += 1
+        prev, progress = self._progress_value, self._progress()
+        self._progress_value = progress
+        success, failed = self._is_success(progress), self._failed()
+        tips = d.site_xpos[self._tips] - d.xpos[self._part]
+        reach = float(np.sqrt(np.einsum("ij,ij->i", tips, tips)).sum()) / len(FINGERTIPS)
+        reward = self.progress_weight * (progress - prev) - self.reach_weight * reach
+        if success:
+            reward += self.success_bonus
+        if failed:
+            reward -= self.fail_penalty
+        terminated = (success and self.config.terminate_on_success) or failed
+        truncated = not terminated and self._elapsed >= self._episode_steps
+        info = {"is_success": success, "progress": progress}
+        return self._observation(), reward, terminated, truncated, info
+
+    def _observation(self) -> dict[str, Any]:
+        d = self.data
+        force = np.asarray(d.sensordata[self._touch], np.float32)
+        qpos, qvel = d.qpos[self._hand_qadr], d.qvel[self._hand_dadr]
+        if self._pos_noise:
+            qpos = qpos + self._dr_rng.normal(0.0, self._pos_noise, qpos.shape)
+        if self._vel_noise:
+            qvel = qvel + self._dr_rng.normal(0.0, self._vel_noise, qvel.shape)
+        proprio = np.concatenate([qpos, qvel], dtype=np.float32)
+        p, cvel = self._part, d.cvel[self._part]
+        state = np.concatenate([d.xpos[p], d.xquat[p], cvel[3:], cvel[:3], (self._progress_value,)],
+                               dtype=np.float32)
+        obs = {}
+        if self.config.image_size:
+            obs["image"] = self.render_camera()
+        obs["tactile"] = (force > self._threshold).view(np.int8)
+        obs["tactile_force"] = force
+        obs["proprio"] = proprio
+        obs["task_id"] = self.task_id
+        obs["state"] = state
+        return obs
+
+    # -- rendering ---------------------------------------------------------------------------------
+    def _get_renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            size = self.config.image_size or self.config.render_size
+            self._renderer = mujoco.Renderer(self.model, size, size)
+        return self._renderer
+
+    def render_camera(self) -> np.ndarray:
+        """The egocentric RGB image (H×W×3 uint8) of the current state."""
+        r = self._get_renderer()
+        r.update_scene(self.data, camera=self._camera)
+        return r.render()
+
+    def render_segmentation(self) -> np.ndarray:
+        """Per-pixel labels (H×W uint8): 0 background, 1 hand, 2 object (MuJoCo segmentation rendering)."""
+        r = self._get_renderer()
+        r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=self._camera)
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        ids, types = seg[..., 0], seg[..., 1]
+        geom = (types == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
+        return np.where(geom, self._geom_label[np.where(geom, ids, 0)], SEG_BACKGROUND).astype(np.uint8)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self.render_camera()
+        return None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- randomisation -----------------------------------------------------------------------------
+    def _randomize(self) -> None:
+        """Restore the nominal visuals, then draw this episode's randomisation (see RandomizationConfig)."""
+        m, cfg, rng = self.model, self.config.randomization, self._dr_rng
+        for key, value in self._nominal.items():
+            getattr(m, key)[:] = value
+        self._threshold = self.config.tactile_threshold or self.layout.sim_force_threshold_n
+        self._pos_noise = self._vel_noise = 0.0
+        if not cfg.enabled:
+            return
+        if cfg.object_color:
+            m.mat_rgba[self._object_mat, :3] = rng.uniform(0.1, 1.0, 3)
+        if cfg.object_texture and len(self._object_textures):
+            m.mat_texid[self._object_mat, mujoco.mjtTextureRole.mjTEXROLE_RGB] = rng.choice(self._object_textures)
+        if cfg.light and len(self._scene_lights):
+            for i in self._scene_lights:
+                axis = rng.normal(size=3)
+                q = np.zeros(4)
+                mujoco.mju_axisAngle2Quat(q, axis / np.linalg.norm(axis), rng.uniform(0, cfg.light_tilt))
+                out = np.zeros(3)
+                mujoco.mju_rotVecQuat(out, self._nominal["light_dir"][i], q)
+                m.light_dir[i] = out
+            m.light_diffuse[self._scene_lights] *= rng.uniform(*cfg.light_intensity)
+        if cfg.camera_pos_jitter or cfg.camera_rot_jitter:
+            c = self._camera
+            m.cam_pos[c] = self._nominal["cam_pos"][c] + rng.uniform(-1, 1, 3) * cfg.camera_pos_jitter
+            axis = rng.normal(size=3)
+            q = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(q, axis / np.linalg.norm(axis), rng.uniform(0, cfg.camera_rot_jitter))
+            m.cam_quat[c] = _quat_mul(self._nominal["cam_quat"][c], q)
+        self._pos_noise, self._vel_noise = cfg.joint_pos_noise, cfg.joint_vel_noise
+        if cfg.tactile_threshold is not None:
+            self._threshold = float(rng.uniform(*cfg.tactile_threshold))
+
+    @property
+    def tactile_threshold(self) -> float:
+        """This episode's binary contact threshold (N)."""
+        return self._threshold
+
+    def camera_matrix(self) -> np.ndarray:
+        """Pinhole intrinsics K (3×3) of the egocentric camera at the rendered image size."""
+        size = self.config.image_size or self.config.render_size
+        f = 0.5 * size / math.tan(math.radians(float(self.model.cam_fovy[self._camera])) / 2)
+        return np.array([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
+
+    @property
+    def substeps(self) -> int:
+        return self._substeps
+
+    @property
+    def control_dt(self) -> float:
+        return self._substeps * self.model.opt.timestep
+
+
+def _as_index(idx: np.ndarray) -> slice | np.ndarray:
+    """A slice when ``idx`` is contiguous (cheaper reads), else the array itself."""
+    idx = np.asarray(idx)
+    if len(idx) and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx

@@ -1,0 +1,283 @@
+"""Ingest one recording: two streaming passes (stamps and small streams, then images) into frames."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from vtdata.ingest.align import (
+    SyncStats,
+    count_reordered,
+    estimate_offset,
+    hold_per_frame,
+    max_gap,
+    tactile_per_frame,
+)
+from vtdata.ingest.options import Binarizer, IngestOptions
+from vtdata.layout import Layout
+from vtdata.store.writer import Frame, npy_bytes
+from vtdata.tables import table_schema
+from vtdata.tasks import task_info
+
+MAX_IMAGE_PIXELS = 64_000_000  # a hostile header must not make us allocate more than this
+
+
+@dataclass
+class Plan:
+    """What pass 1 learned: frame times in order, aligned tactile/joints, counts, warnings."""
+
+    frame_stamps: np.ndarray  # camera stamps of the frames to store, sorted
+    tactile_raw: np.ndarray
+    tactile: np.ndarray
+    proprio: np.ndarray | None
+    streams: pa.Table
+    sync: SyncStats
+    counts: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    session_info: dict = field(default_factory=dict)
+    camera_info: dict | None = None
+    read_stats: object = None  # the reader's stats after pass 1 (pass 2 restarts them)
+
+
+def session_id_for(source_sha256: str) -> str:
+    return source_sha256[:16]
+
+
+def split_for(session_id: str, seed: int, val_fraction: float) -> str:
+    """Seeded hash split: a session is never split, and the same seed gives the same assignment."""
+    h = int(hashlib.sha256(f"{seed}:{session_id}".encode()).hexdigest()[:8], 16) / 2**32
+    return "val" if h < val_fraction else "train"
+
+
+def _stamp(rec) -> int:
+    return rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns
+
+
+def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer) -> Plan:
+    """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted."""
+    n = len(layout)
+    cam_stamp, cam_log, cam_has_header = [], [], True
+    tac_stamp, tac_log, tac_vals = [], [], []
+    jnt_stamp, jnt_log, jnt_vals, joint_names = [], [], [], None
+    counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0}
+    warnings: list[str] = []
+    info, cam_info = {}, None
+    wanted = {r: t for r, t in roles.items() if r in ("camera", "tactile", "joints", "session_info", "camera_info")}
+    for rec in source.read(wanted):
+        if rec.role == "camera":
+            cam_stamp.append(_stamp(rec))
+            cam_log.append(rec.log_ns)
+            cam_has_header &= rec.stamp_ns is not None
+        elif rec.role == "tactile":
+            v = np.asarray(rec.payload.values, dtype=np.float32)
+            if v.shape != (n,):
+                if counts["tactile_wrong_length"] == 0:
+                    warnings.append(f"{source.path}: topic {rec.topic}: tactile array of length {v.size}, expected {n} "
+                                    f"(layout {layout.id}); such messages are dropped")
+                counts["tactile_wrong_length"] += 1
+                continue
+            if not np.all(np.isfinite(v)):
+                if counts["tactile_nonfinite"] == 0:
+                    warnings.append(f"{source.path}: topic {rec.topic}: NaN/inf tactile values; such messages are dropped")
+                counts["tactile_nonfinite"] += 1
+                continue
+            tac_stamp.append(_stamp(rec))
+            tac_log.append(rec.log_ns)
+            tac_vals.append(v)
+        elif rec.role == "joints":
+            pos = np.asarray(rec.payload.position, dtype=np.float32)
+            if joint_names is None:
+                joint_names = list(rec.payload.names)
+            if pos.shape != (len(joint_names),) or not np.all(np.isfinite(pos)):
+                counts["joints_bad"] += 1
+                continue
+            jnt_stamp.append(_stamp(rec))
+            jnt_log.append(rec.log_ns)
+            jnt_vals.append(pos)
+        elif rec.role == "session_info":
+            try:
+                info = json.loads(rec.payload)
+            except (TypeError, json.JSONDecodeError):
+                warnings.append(f"{source.path}: topic {rec.topic}: session info is not JSON; ignored")
+        elif rec.role == "camera_info":
+            cam_info = {"width": rec.payload.width, "height": rec.payload.height, "k": list(map(float, rec.payload.k))}
+
+    cam_stamp_a, cam_log_a = np.asarray(cam_stamp, np.int64), np.asarray(cam_log, np.int64)
+    tac_stamp_a, tac_log_a = np.asarray(tac_stamp, np.int64), np.asarray(tac_log, np.int64)
+    tac_v = np.asarray(tac_vals, np.float32).reshape(-1, n)
+    sync = SyncStats()
+    sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(np.asarray(jnt_stamp, np.int64))
+    if opts.clock_offset_ms is not None:
+        sync.clock_offset_ns = int(opts.clock_offset_ms * 1e6)
+    elif cam_has_header and len(tac_stamp_a):
+        sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, tac_log_a, tac_stamp_a)
+    off = sync.clock_offset_ns
+
+    order = np.argsort(tac_stamp_a, kind="stable")
+    tac_t, tac_v, tac_dev = tac_stamp_a[order] - off, tac_v[order], tac_stamp_a[order]
+    sync.tactile_gap_max_ns = max_gap(tac_t)
+    frames = np.unique(cam_stamp_a)  # sorted; duplicates (re-sent frames) collapse
+    tol = int(opts.tolerance_ms * 1e6)
+    raw, valid = tactile_per_frame(frames, tac_t, tac_v, opts.tactile_align, tol)
+    sync.frames_dropped_sync = int((~valid).sum())
+    proprio = None
+    jnt_t = jnt_v = None
+    if jnt_vals:
+        jo = np.argsort(np.asarray(jnt_stamp, np.int64), kind="stable")
+        jnt_dev = np.asarray(jnt_stamp, np.int64)[jo]
+        jnt_t, jnt_v = jnt_dev - off, np.asarray(jnt_vals, np.float32)[jo]
+        proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
+        proprio = proprio[valid]
+    streams = _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_vals else None, jnt_v)
+    counts.update(camera=len(cam_stamp), tactile=len(tac_vals), joints=len(jnt_vals),
+                  duplicate_frames=len(cam_stamp_a) - len(frames))
+    return Plan(frames[valid], raw[valid], binarize(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
+                copy.deepcopy(source.stats))
+
+
+def _list_array(values: np.ndarray) -> pa.Array:
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    width = values.shape[1] if values.ndim == 2 else 0
+    offsets = np.arange(len(values) + 1, dtype=np.int32) * width
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values.reshape(-1)))
+
+
+def _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev, jnt_v) -> pa.Table:
+    parts = [("tactile", tac_t, tac_dev, tac_v)]
+    if jnt_t is not None:
+        parts.append(("joints", jnt_t, jnt_dev, jnt_v))
+    tables = [pa.table({"session_id": pa.nulls(len(t), pa.string()), "stream": pa.array([name] * len(t)),
+                        "timestamp_ns": pa.array(t, pa.int64()), "stamp_ns": pa.array(d, pa.int64()),
+                        "values": _list_array(v)}) for name, t, d, v in parts]
+    return pa.concat_tables(tables)
+
+
+def with_session_id(streams: pa.Table, sid: str) -> pa.Table:
+    col = pa.array([sid] * streams.num_rows, pa.string())
+    return streams.set_column(0, "session_id", col).cast(table_schema("streams"))
+
+
+# -- pass 2: images ----------------------------------------------------------------------------------------
+def decode_image(payload) -> np.ndarray | None:
+    """BGR (or gray) pixels of a camera payload, or None when it cannot be decoded."""
+    if payload.format == "raw":
+        h, w, enc = payload.height or 0, payload.width or 0, (payload.encoding or "").lower()
+        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
+        if channels is None or h * w == 0 or h * w > MAX_IMAGE_PIXELS or len(payload.data) < h * w * channels:
+            return None
+        img = np.frombuffer(payload.data, np.uint8)[: h * w * channels].reshape(h, w, channels)
+        conv = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(enc)
+        return cv2.cvtColor(img, conv) if conv is not None else (img[..., 0] if channels == 1 else img)
+    buf = np.frombuffer(payload.data, np.uint8)
+    if buf.size == 0:
+        return None
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None or img.size > MAX_IMAGE_PIXELS * 4:
+        return None
+    return img if img.ndim == 2 or img.shape[2] == 3 else cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+
+
+def fit(img: np.ndarray, size: int, crop: str, interpolation: int) -> np.ndarray:
+    if crop == "center":
+        h, w = img.shape[:2]
+        s = min(h, w)
+        y0, x0 = (h - s) // 2, (w - s) // 2
+        img = img[y0 : y0 + s, x0 : x0 + s]
+    return cv2.resize(img, (size, size), interpolation=interpolation)
+
+
+def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOptions, session: dict,
+                   task_id: int | None) -> Iterator[Frame]:
+    """Pass 2: decode, fit and re-encode each planned frame, in time order; undecodable ones are counted.
+
+    A small reorder buffer emits frames by stamp even when the camera delivered them out of order, and
+    waits one camera message so that a frame's segmentation mask (same stamp) has arrived.
+    """
+    rank = {int(s): i for i, s in enumerate(plan.frame_stamps)}
+    wanted = {r: roles[r] for r in ("camera", "segmentation") if r in roles}
+    pending: dict[int, object] = {}
+    masks: dict[int, bytes] = {}
+    next_rank, seen_max = 0, -1
+    session.setdefault("frames_dropped_decode", 0)
+    emitted = 0
+
+    def ready(final: bool):
+        nonlocal next_rank, emitted
+        while next_rank in pending and (final or seen_max > next_rank):
+            rec = pending.pop(next_rank)
+            frame = _make_frame(rec, masks.pop(_stamp(rec), None), plan, next_rank, emitted, opts, session, task_id)
+            next_rank += 1
+            if frame is not None:
+                emitted += 1
+                yield frame
+
+    for rec in source.read(wanted):
+        s = _stamp(rec)
+        if rec.role == "segmentation":
+            masks[s] = rec.payload
+            if len(masks) > 512:
+                masks.pop(next(iter(masks)))
+            continue
+        r = rank.get(s)
+        if r is None or r < next_rank or r in pending:
+            continue  # dropped in pass 1 (no tactile in tolerance) or a duplicate
+        pending[r] = rec
+        seen_max = max(seen_max, r)
+        yield from ready(False)
+        if len(pending) > 256:  # a frame that never arrives must not stall the buffer
+            next_rank = min(pending)
+    yield from ready(True)
+    session["frames_missing_pass2"] = len(plan.frame_stamps) - next_rank
+
+
+def _make_frame(rec, mask_payload, plan: Plan, r: int, index: int, opts: IngestOptions, session: dict,
+                task_id: int | None) -> Frame | None:
+    img = decode_image(rec.payload)
+    if img is None:
+        session["frames_dropped_decode"] += 1
+        return None
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    out = fit(img, opts.image_size, opts.crop, cv2.INTER_AREA)
+    ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
+    if not ok:
+        session["frames_dropped_decode"] += 1
+        return None
+    members = {"jpg": jpg.tobytes(), "tactile.npy": npy_bytes(plan.tactile[r]),
+               "tactile_raw.npy": npy_bytes(plan.tactile_raw[r])}
+    stamp = int(plan.frame_stamps[r])
+    meta = {"session_id": session["session_id"], "frame_index": index, "timestamp_ns": stamp, "task_id": task_id}
+    if plan.proprio is not None:
+        members["proprio.npy"] = npy_bytes(plan.proprio[r])
+    has_mask = False
+    if mask_payload is not None:
+        labels = decode_image(mask_payload)
+        if labels is not None:
+            labels = labels if labels.ndim == 2 else labels[..., 0]
+            ok, png = cv2.imencode(".png", fit(labels, opts.image_size, opts.crop, cv2.INTER_NEAREST))
+            if ok:
+                members["mask.png"], has_mask = png.tobytes(), True
+    if opts.keep_original and rec.payload.format in ("jpeg", "jpg"):
+        members["orig.jpg"] = bytes(rec.payload.data)
+    members["json"] = json.dumps(meta, sort_keys=True).encode()
+    row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": plan.tactile_raw[r].tolist(),
+           "tactile": plan.tactile[r].tolist(), "proprio": None if plan.proprio is None else plan.proprio[r].tolist(),
+           "has_mask": has_mask}
+    return Frame(row, members)
+
+
+def task_of(opts: IngestOptions, plan: Plan) -> tuple[str | None, int | None]:
+    name = opts.task or plan.session_info.get("task")
+    if not name:
+        return None, None
+    try:
+        return name, task_info(name).id
+    except KeyError:
+        return name, None

@@ -1,0 +1,124 @@
+"""One accessor layer over every backend's decoded messages, and the role -> payload extraction.
+
+Decoded objects differ by backend: rosbags dataclasses (``stamp.sec/nanosec``), mcap_ros2 dynamic
+classes (same names), genpy-like ROS1 objects from mcap_ros1 (``stamp.secs/nsecs``) and JSON dicts.
+Everything below goes through :func:`get`, so a new backend needs no new extraction code.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from vtdata.readers.records import CameraInfo, Image, Joints, Tactile
+
+_MISSING = object()
+
+
+class PayloadError(ValueError):
+    """A decoded message lacks the fields its role needs (counted as undecodable)."""
+
+
+def get(obj: Any, *names: str, default: Any = _MISSING) -> Any:
+    """The first of ``names`` present on ``obj`` (attribute or mapping key)."""
+    for name in names:
+        if isinstance(obj, Mapping):
+            if name in obj:
+                return obj[name]
+        elif hasattr(obj, name):
+            return getattr(obj, name)
+    if default is _MISSING:
+        raise PayloadError(f"message of type {type(obj).__name__} has none of the fields {', '.join(names)}")
+    return default
+
+
+def stamp_ns(msg: Any) -> int | None:
+    """The header stamp in ns, or None when the message has no header."""
+    header = get(msg, "header", default=None)
+    if header is None:
+        return None
+    stamp = get(header, "stamp", default=None)
+    if stamp is None:
+        return None
+    if isinstance(stamp, int | np.integer):
+        return int(stamp)
+    sec = get(stamp, "sec", "secs")
+    nsec = get(stamp, "nanosec", "nsec", "nsecs", default=0)
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def as_bytes(value: Any) -> bytes:
+    if isinstance(value, bytes):
+        return value
+    if isinstance(value, bytearray | memoryview):
+        return bytes(value)
+    if isinstance(value, np.ndarray):
+        return value.astype(np.uint8, copy=False).tobytes()
+    if isinstance(value, str):  # JSON channels carry byte arrays as base64
+        return base64.b64decode(value)
+    return bytes(bytearray(value))
+
+
+def _image_format(fmt: str, data: bytes) -> str:
+    """CompressedImage.format is free text ("jpeg", "bgr8; jpeg compressed bgr8", ...): -> jpeg/png."""
+    low = fmt.lower()
+    if "png" in low:
+        return "png"
+    if "jpeg" in low or "jpg" in low:
+        return "jpeg"
+    if data[:2] == b"\xff\xd8":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return low or "unknown"
+
+
+def image(msg: Any) -> Image:
+    data = as_bytes(get(msg, "data"))
+    encoding = get(msg, "encoding", default=None)
+    if encoding is not None and get(msg, "width", default=None) is not None:  # sensor_msgs/Image
+        return Image("raw", data, int(get(msg, "height")), int(get(msg, "width")), str(encoding))
+    return Image(_image_format(str(get(msg, "format", default="")), data), data)
+
+
+def tactile(msg: Any) -> Tactile:
+    values = np.asarray(get(msg, "raw", "data"), dtype=np.float32).reshape(-1)
+    layout = get(msg, "layout", default=None)  # Float32MultiArray.layout is a MultiArrayLayout, not a name
+    return Tactile(values, layout if isinstance(layout, str) else None)
+
+
+def joints(msg: Any) -> Joints:
+    return Joints([str(n) for n in get(msg, "name")], np.asarray(get(msg, "position"), dtype=np.float64).reshape(-1))
+
+
+def camera_info(msg: Any) -> CameraInfo:
+    return CameraInfo(int(get(msg, "width")), int(get(msg, "height")), [float(v) for v in get(msg, "k", "K")])
+
+
+def session_info(msg: Any) -> str:
+    return str(get(msg, "data"))
+
+
+EXTRACTORS = {
+    "camera": image,
+    "segmentation": image,
+    "tactile": tactile,
+    "joints": joints,
+    "camera_info": camera_info,
+    "session_info": session_info,
+}
+
+
+def extract(role: str, msg: Any) -> tuple[object, int | None]:
+    """(payload, header stamp) of a decoded message for ``role``; unknown roles get the message itself."""
+    fn = EXTRACTORS.get(role)
+    try:
+        payload = fn(msg) if fn else msg
+        return payload, stamp_ns(msg)
+    except PayloadError:
+        raise
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:
+        raise PayloadError(f"cannot read a {role} payload from {type(msg).__name__}: {exc}") from exc

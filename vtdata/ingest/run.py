@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import webdataset as wds
 from tqdm import tqdm
 
 from vtdata.ingest.options import Binarizer, IngestOptions
@@ -30,7 +29,7 @@ from vtdata.ingest.session import (
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
-from vtdata.store.writer import Frame, Writer
+from vtdata.store.writer import Frame, Writer, tar_writer
 
 
 @dataclass
@@ -142,7 +141,7 @@ def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) ->
     frag = Path(tempfile.mkdtemp(prefix="frag-", dir=out_dir))
     rows = []
     with open(frag / "samples.tar", "wb") as fh:
-        tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+        tar = tar_writer(fh)
         for i, frame in enumerate(produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)):
             tar.write({"__key__": f"f{i:06d}", **frame.members})
             rows.append(frame.row)
@@ -152,6 +151,13 @@ def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) ->
     pq.write_table(pa.Table.from_pylist(rows) if rows else pa.table({}), frag / "frames.parquet")
     pq.write_table(prep.plan.streams, frag / "streams.parquet")
     return None, str(frag)
+
+
+def _worker_init() -> None:
+    """One OpenCV thread per worker process: the processes are the parallelism."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def _frames_from_fragment(frag: Path) -> Iterator[Frame]:
@@ -211,7 +217,7 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
     scratch = Path(tempfile.mkdtemp(prefix=".ingest-", dir=writer.root))
     known = frozenset(writer.manifest["sessions"])
     try:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
             futures = [pool.submit(_fragment, str(p), opts, known, str(scratch)) for p in sources]
             for fut in futures:  # in source order: the store's bytes do not depend on scheduling
                 outcome, frag = fut.result()

@@ -193,6 +193,40 @@ def fit(img: np.ndarray, size: int, crop: str, interpolation: int) -> np.ndarray
     return cv2.resize(img, (size, size), interpolation=interpolation)
 
 
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+class ImageFitter:
+    """Decode a camera payload straight to the store resolution.
+
+    JPEGs are decoded at 1/2, 1/4 or 1/8 scale in the DCT domain whenever the reduced image still
+    covers the target size (learned from the first frame; the session's frames share one size):
+    that is most of the decode and resize work saved, at no visible cost to a downscaled frame.
+    """
+
+    def __init__(self, size: int, crop: str):
+        self.size, self.crop, self.factor = size, crop, None
+
+    def __call__(self, payload) -> np.ndarray | None:
+        img = None
+        if self.factor and self.factor > 1 and payload.format in ("jpeg", "jpg"):
+            img = cv2.imdecode(np.frombuffer(payload.data, np.uint8), _REDUCED[self.factor])
+            if img is not None and self._short(img) < self.size:
+                img = None
+        if img is None:
+            img = decode_image(payload)
+            if img is None:
+                return None
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            if self.factor is None:
+                self.factor = max([f for f in (1, 2, 4, 8) if self._short(img) // f >= self.size] or [1])
+        return fit(img, self.size, self.crop, cv2.INTER_AREA)
+
+    def _short(self, img: np.ndarray) -> int:
+        return min(img.shape[:2])
+
+
 def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOptions, session: dict,
                    task_id: int | None) -> Iterator[Frame]:
     """Pass 2: decode, fit and re-encode each planned frame, in time order; undecodable ones are counted.
@@ -207,12 +241,13 @@ def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOption
     next_rank, seen_max = 0, -1
     session.setdefault("frames_dropped_decode", 0)
     emitted = 0
+    fitter = ImageFitter(opts.image_size, opts.crop)
 
     def ready(final: bool):
         nonlocal next_rank, emitted
         while next_rank in pending and (final or seen_max > next_rank):
             rec = pending.pop(next_rank)
-            frame = _make_frame(rec, masks.pop(_stamp(rec), None), plan, next_rank, emitted, opts, session, task_id)
+            frame = _make_frame(rec, masks.pop(_stamp(rec), None), plan, next_rank, emitted, opts, session, task_id, fitter)
             next_rank += 1
             if frame is not None:
                 emitted += 1
@@ -238,14 +273,11 @@ def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOption
 
 
 def _make_frame(rec, mask_payload, plan: Plan, r: int, index: int, opts: IngestOptions, session: dict,
-                task_id: int | None) -> Frame | None:
-    img = decode_image(rec.payload)
-    if img is None:
+                task_id: int | None, fitter: ImageFitter) -> Frame | None:
+    out = fitter(rec.payload)
+    if out is None:
         session["frames_dropped_decode"] += 1
         return None
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    out = fit(img, opts.image_size, opts.crop, cv2.INTER_AREA)
     ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
     if not ok:
         session["frames_dropped_decode"] += 1

@@ -129,12 +129,31 @@ class McapFile:
     def decodable(self, ch: Channel) -> bool:
         return self._decoder(ch) is not None
 
+    def _rosbags_cdr_decoder(self, ch: Channel) -> Callable[[bytes], Any] | None:
+        """CDR with a ros2msg schema through rosbags' generated deserialisers: a few times faster than
+        mcap_ros2's per-element reads on arrays (JointState, tactile). None when rosbags cannot parse
+        the schema, and mcap_ros2 decodes instead."""
+        schema = self.schemas.get(ch.schema_id)
+        if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg" or not schema.name:
+            return None
+        try:
+            from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+            name = normalize_type(schema.name)
+            store = get_typestore(Stores.EMPTY)  # one per channel: schemas may define a type differently
+            store.register(get_types_from_msg(schema.data.decode(), name))
+        except Exception:  # noqa: BLE001 (schemas rosbags cannot parse fall back to mcap_ros2)
+            return None
+        return lambda data, store=store, name=name: store.deserialize_cdr(data, name)
+
     def _decoder(self, ch: Channel) -> Callable[[bytes], Any] | None:
         if ch.id in self._decoders:
             return self._decoders[ch.id]
         fn: Callable[[bytes], Any] | None = None
         if ch.message_encoding == "json":
             fn = json.loads
+        elif (fn := self._rosbags_cdr_decoder(ch)) is not None:
+            pass
         else:
             if self._factories is None:
                 from mcap_ros1.decoder import DecoderFactory as Ros1Factory

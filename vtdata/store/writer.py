@@ -18,6 +18,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import tarfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,18 @@ def npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
     return buf.getvalue()
+
+
+def tar_writer(fh) -> wds.TarWriter:
+    """A TarWriter with fixed owner, mode and mtime (reproducible bytes) and plain ustar headers.
+
+    webdataset 1.0 computes its ``format`` argument but never passes it to tarfile, which then writes
+    PAX headers (slower; a different layout); setting the stream's format before the first member
+    restores ustar. Our member names are short ASCII, which ustar holds.
+    """
+    tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+    tar.tarstream.format = tarfile.USTAR_FORMAT
+    return tar
 
 
 def _member_bytes(size: int) -> int:
@@ -189,7 +202,7 @@ class Writer:
             name = f"shards/{split}-{n:06d}.tar"
             tmp = self.root / "shards" / f".{split}-{n:06d}.tar.tmp"
             fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
-            tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+            tar = tar_writer(fh)
             self._open[split] = _OpenShard(name, tmp, fh, tar)
         return self._open[split]
 
@@ -204,7 +217,7 @@ class Writer:
             fh.truncate(pos)
         # reopen for appending further sessions
         fh = open(shard.tmp, "ab")  # noqa: SIM115
-        tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
+        tar = tar_writer(fh)
         self._open[split] = _OpenShard(shard.name, shard.tmp, fh, tar, pos, samples, shard.sessions)
 
     @staticmethod

@@ -1,0 +1,112 @@
+"""Ingest throughput against the floor in the same run, parallel speed-up, and peak memory.
+
+Floor: the minimum work for the same frames — read the camera messages, decode the JPEG, resize and
+re-encode — in a tight loop. Targets: ingest (1 worker) >= 0.85 x floor; --workers 2 on >= 4 sessions
+>= 1.6 x one worker; peak RSS of a 30-minute session (54k frames, 360k tactile samples) <= 1 GB and
+about the same as a 5-minute one (the ingest streams; it never holds a session's images).
+
+    python benchmarks/ingest.py [--sessions 4 --seconds 20 --size 640x480] [--memory] [--long-minutes 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+
+from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.run import ingest
+from vtdata.ingest.session import ImageFitter
+from vtdata.profiles import detect
+from vtdata.readers import find_sources, open_source
+
+
+def synth(out: Path, sessions: int, seconds: float, size: str, seed: int = 0) -> Path:
+    if not (out / "done.json").exists():
+        subprocess.run([sys.executable, "-m", "vtdata.cli", "synth", "--sessions", str(sessions), "--seconds",
+                        str(seconds), "--size", size, "--seed", str(seed), "--out", str(out), "--no-segmentation"],
+                       check=True, stdout=subprocess.DEVNULL)
+        (out / "done.json").write_text("{}")
+    return out
+
+
+def floor(src: Path, image_size: int) -> tuple[float, int]:
+    """Frames/s of read + decode + center-crop + resize + encode, nothing else."""
+    t0, n = time.perf_counter(), 0
+    for path in find_sources([src]):
+        source = open_source(path)
+        roles = detect(source.topics)
+        fitter = ImageFitter(image_size, "center")  # the same decode-to-size the ingest uses
+        for rec in source.read({"camera": roles["camera"]}):
+            cv2.imencode(".jpg", fitter(rec.payload), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            n += 1
+    return n / (time.perf_counter() - t0), n
+
+
+def timed_ingest(src: Path, workers: int, image_size: int) -> tuple[float, int]:
+    store = Path(tempfile.mkdtemp(prefix="bench-store-"))
+    try:
+        t0 = time.perf_counter()
+        report = ingest([src], store / "s", IngestOptions(image_size=image_size), workers=workers, progress=False)
+        dt = time.perf_counter() - t0
+        frames = sum(o.frames for o in report.outcomes)
+        return frames / dt, frames
+    finally:
+        shutil.rmtree(store, ignore_errors=True)
+
+
+def peak_rss_mb(src: Path, image_size: int) -> float:
+    """Peak RSS of a separate `vtdata ingest` process (children's maxrss, in MB)."""
+    store = Path(tempfile.mkdtemp(prefix="bench-mem-"))
+    code = ("import resource, sys; from vtdata.cli import main; rc = main(sys.argv[1:]); "
+            "print('MAXRSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    try:
+        res = subprocess.run([sys.executable, "-c", code, "ingest", str(src), "--out", str(store / "s"), "--image-size",
+                              str(image_size), "--no-progress"], capture_output=True, text=True, check=True)
+        line = next(ln for ln in res.stdout.splitlines() if ln.startswith("MAXRSS"))
+        return int(line.split()[1]) / 1024
+    finally:
+        shutil.rmtree(store, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sessions", type=int, default=4)
+    p.add_argument("--seconds", type=float, default=20)
+    p.add_argument("--size", default="640x480")
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "vtdex-bench")
+    p.add_argument("--memory", action="store_true", help="also measure peak RSS for a long and a 5-minute session")
+    p.add_argument("--long-minutes", type=float, default=30)
+    p.add_argument("--memory-size", default="160x120", help="frame size of the long sessions (synth time)")
+    args = p.parse_args(argv)
+
+    src = synth(args.cache / f"thr-{args.sessions}x{args.seconds}-{args.size}", args.sessions, args.seconds, args.size)
+    floor_fps, n = floor(src, args.image_size)
+    one_fps, n1 = timed_ingest(src, 1, args.image_size)
+    two_fps, n2 = timed_ingest(src, 2, args.image_size)
+    out = {"frames": n, "floor_fps": round(floor_fps, 1), "ingest_1w_fps": round(one_fps, 1),
+           "ingest_2w_fps": round(two_fps, 1), "ratio_1w_vs_floor": round(one_fps / floor_fps, 3),
+           "ratio_2w_vs_1w": round(two_fps / one_fps, 3)}
+    print(f"frames {n} (ingested {n1}, {n2})   floor {floor_fps:.1f} fps   ingest 1 worker {one_fps:.1f} fps "
+          f"({one_fps / floor_fps:.2f} x floor, target >= 0.85)   2 workers {two_fps:.1f} fps "
+          f"({two_fps / one_fps:.2f} x 1 worker, target >= 1.6)")
+    if args.memory:
+        for minutes in (5, args.long_minutes):
+            msrc = synth(args.cache / f"mem-{minutes}min-{args.memory_size}", 1, minutes * 60, args.memory_size, seed=9)
+            rss = peak_rss_mb(msrc, args.image_size)
+            out[f"peak_rss_mb_{minutes:g}min"] = round(rss, 1)
+            print(f"peak RSS, {minutes:g}-minute session: {rss:.0f} MB (target <= 1024)")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""``vtdata.open``: one way to read stores, for PyTorch, pandas and Jupyter.
+
+A :class:`Dataset` spans one store or several (a glove store plus DAgger rounds). Tables are read
+through pyarrow datasets with filters pushed down (one row group per session), images by random
+access through the frames' shard offsets, and training samples stream from the WebDataset shards.
+"""
+
+from __future__ import annotations
+
+import builtins
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+
+from vtdata.layout import load_layout
+from vtdata.store.writer import MANIFEST, load_manifest
+from vtdata.tables import table_schema
+
+FILTER_KEYS = {"split": "split", "task": "task_id", "session": "session_id", "round": "round"}
+
+
+class StoreError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Store:
+    root: Path
+    manifest: dict
+
+    def files(self, kind: str) -> list[str]:
+        return [str(self.root / t["name"]) for t in self.manifest["tables"] if t["kind"] == kind]
+
+    def shards(self, split: str | None = None) -> list[dict]:
+        return [dict(s, path=str(self.root / s["name"])) for s in self.manifest["shards"] if split in (None, s["split"])]
+
+
+def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vtdata.open reads like builtins' open)
+    """A :class:`Dataset` over one store or several."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    stores = []
+    for p in paths:
+        root = Path(p)
+        manifest = load_manifest(root)
+        if manifest is None:
+            raise StoreError(f"{root}: no {MANIFEST} here; not a vtdex store (make one with `vtdata ingest`)")
+        stores.append(Store(root, manifest))
+    if not stores:
+        raise StoreError("vtdata.open: no store given")
+    return Dataset(stores)
+
+
+class Dataset:
+    def __init__(self, stores: list[Store]):
+        self.stores = stores
+        self.layout = load_layout(stores[0].manifest["layout"])
+        self._files: dict[str, list] = {}
+
+    # -- tables --------------------------------------------------------------------------------------
+    def _dataset(self, kind: str) -> pads.Dataset | None:
+        files = [f for s in self.stores for f in s.files(kind)]
+        if not files:
+            return None
+        return pads.dataset(files, schema=table_schema(kind), format="parquet")
+
+    @functools.cached_property
+    def sessions(self) -> pd.DataFrame:
+        """One row per session over all stores, with the store it lives in."""
+        parts = []
+        for s in self.stores:
+            files = s.files("sessions")
+            if files:
+                t = pa.concat_tables([pq.read_table(f, schema=table_schema("sessions")) for f in files]).to_pandas()
+                t["store"] = str(s.root)
+                parts.append(t)
+        if not parts:
+            return pd.DataFrame(columns=[*table_schema("sessions").names, "store"])
+        df = pd.concat(parts, ignore_index=True)
+        return df.set_index("session_id", drop=False)
+
+    def frames(self, columns: Sequence[str] | None = None, filter: dict | None = None, pandas: bool = False):  # noqa: A002
+        """The frames table (no image bytes), filtered by ``split``, ``task`` (name or id), ``session``,
+        ``source`` (source path) or ``round``. A pyarrow Table, or pandas with ``pandas=True``."""
+        ds = self._dataset("frames")
+        if ds is None:
+            table = table_schema("frames").empty_table()
+        else:
+            table = ds.to_table(columns=list(columns) if columns else None, filter=self._expression(filter or {}))
+        return table.to_pandas() if pandas else table
+
+    def iter_frames(self, columns: Sequence[str] | None = None, filter: dict | None = None, batch_size: int = 65536):  # noqa: A002
+        """Record batches of the frames table: bounded memory however large the store."""
+        ds = self._dataset("frames")
+        if ds is not None:
+            yield from ds.to_batches(columns=list(columns) if columns else None, filter=self._expression(filter or {}),
+                                     batch_size=batch_size)
+
+    def _expression(self, filter: dict):  # noqa: A002
+        expr = None
+        for key, value in filter.items():
+            if key == "source":
+                ids = self.sessions.loc[self.sessions.source_path.isin(_as_list(value)), "session_id"].tolist()
+                key, value = "session", ids
+            if key == "task":
+                from vtdata.tasks import task_info
+
+                value = [task_info(v).id if isinstance(v, str) else int(v) for v in _as_list(value)]
+            if key not in FILTER_KEYS:
+                raise KeyError(f"unknown frame filter {key!r}; expected one of {', '.join([*FILTER_KEYS, 'source'])}")
+            e = pc.field(FILTER_KEYS[key]).isin(_as_list(value))
+            expr = e if expr is None else expr & e
+        return expr
+
+    def stream(self, session: str, name: str = "tactile") -> tuple[np.ndarray, np.ndarray]:
+        """A full-rate stream of one session: (timestamps_ns on the camera clock, values[n, d])."""
+        ds = self._dataset("streams")
+        if ds is None:
+            raise KeyError(f"no streams in {self}")
+        t = ds.to_table(columns=["timestamp_ns", "values"],
+                        filter=(pc.field("session_id") == session) & (pc.field("stream") == name))
+        if t.num_rows == 0:
+            self._session_row(session)
+            raise KeyError(f"session {session} has no stream {name!r}")
+        values = t["values"].combine_chunks()
+        width = len(values[0]) if len(values) else 0
+        return t["timestamp_ns"].to_numpy(), np.asarray(values.flatten(), np.float32).reshape(-1, width)
+
+    # -- random access -------------------------------------------------------------------------------
+    def _session_row(self, session: str) -> pd.Series:
+        if session not in self.sessions.index:
+            raise KeyError(f"unknown session {session!r}; this dataset has {len(self.sessions)} sessions")
+        return self.sessions.loc[session]
+
+    @functools.cache  # noqa: B019 (a dataset lives as long as its caches should)
+    def _locations(self, session: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """(shard paths, shard index per frame, image offset, image bytes) of one session's frames.
+
+        Reads only that session's row group, found from the Parquet statistics, never the whole table.
+        """
+        store = Path(self._session_row(session)["store"])
+        for f in next(s for s in self.stores if s.root == store).files("frames"):
+            pf = pq.ParquetFile(f)
+            col = pf.schema_arrow.get_field_index("session_id")
+            for i in range(pf.num_row_groups):
+                st = pf.metadata.row_group(i).column(col).statistics
+                if st is not None and st.has_min_max and st.min <= session <= st.max:
+                    t = pf.read_row_group(i, columns=["session_id", "frame_index", "shard", "image_offset", "image_bytes"])
+                    t = t.filter(pc.equal(t["session_id"], session)).sort_by("frame_index")
+                    if t.num_rows:
+                        shards = t["shard"].to_pylist()
+                        names = sorted(set(shards))
+                        index = np.array([names.index(s) for s in shards])
+                        return ([str(store / n) for n in names], index, t["image_offset"].to_numpy(),
+                                t["image_bytes"].to_numpy())
+        raise KeyError(f"session {session} has no frames")
+
+    def image_bytes(self, session: str, index: int) -> bytes:
+        paths, shard, offset, size = self._locations(session)
+        if not 0 <= index < len(offset):
+            raise IndexError(f"session {session} has {len(offset)} frames; index {index} is out of range")
+        fh = self._file(paths[shard[index]])
+        fh.seek(int(offset[index]))
+        return fh.read(int(size[index]))
+
+    def image(self, session: str, index: int) -> np.ndarray:
+        """Frame ``index`` of ``session`` as RGB uint8 (H, W, 3), read directly at its shard offset."""
+        img = cv2.imdecode(np.frombuffer(self.image_bytes(session, index), np.uint8), cv2.IMREAD_COLOR)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def _file(self, path: str):
+        if path not in self._files:
+            self._files[path] = builtins.open(path, "rb")  # noqa: SIM115 (kept open for random access; see close())
+        return self._files[path]
+
+    # -- summaries -----------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Frames, durations, per-sensor activation frequency and contact-segment durations per sensor."""
+        n_sensors = len(self.layout)
+        active = np.zeros(n_sensors)
+        total = 0
+        segments: list[list[float]] = [[] for _ in range(n_sensors)]
+        for sid in self.sessions.session_id:
+            f = self.frames(columns=["timestamp_ns", "tactile"], filter={"session": [sid]})
+            if f.num_rows == 0:
+                continue
+            t = f["timestamp_ns"].to_numpy()
+            tac = np.asarray(f["tactile"].combine_chunks().flatten(), np.uint8).reshape(-1, n_sensors)
+            active += tac.sum(axis=0)
+            total += len(t)
+            dt = np.median(np.diff(t)) / 1e9 if len(t) > 1 else 0.0
+            for k in range(n_sensors):
+                segments[k].extend((_runs(tac[:, k]) * dt).tolist())
+        dur = self.sessions.duration_s.astype(float) if len(self.sessions) else pd.Series(dtype=float)
+        return {
+            "sessions": len(self.sessions), "frames": int(total),
+            "duration_s": float(dur.sum()), "session_duration_s": dur.describe().to_dict(),
+            "activation_frequency": pd.Series(active / max(total, 1), index=self.layout.names),
+            "contact_segments_s": {name: np.asarray(seg) for name, seg in zip(self.layout.names, segments)},
+        }
+
+    def __len__(self) -> int:
+        return sum(s.manifest.get("counts", {}).get("frames", 0) for s in self.stores)
+
+    def __repr__(self) -> str:
+        roots = ", ".join(str(s.root) for s in self.stores)
+        return f"Dataset({roots}: {len(self.sessions)} sessions, {len(self)} frames)"
+
+    def close(self) -> None:
+        for fh in self._files.values():
+            fh.close()
+        self._files.clear()
+
+    # -- training --------------------------------------------------------------------------------------
+    def torch(self, split: str = "train", **kwargs):
+        """A PyTorch-ready iterable over ``split`` (see :func:`vtdata.loader.make_loader`)."""
+        from vtdata.loader import make_loader
+
+        shards = [s for st in self.stores for s in st.shards(split)]
+        if not shards:
+            raise StoreError(f"{self}: no shards in split {split!r}")
+        return make_loader(shards, layout=self.layout, **kwargs)
+
+    # -- views -----------------------------------------------------------------------------------------
+    def _repr_html_(self) -> str:
+        from vtdata.display import dataset_html
+
+        return dataset_html(self)
+
+    def session(self, session_id: str):
+        """A :class:`vtdata.display.SessionView` of one session (HTML in Jupyter, text elsewhere)."""
+        from vtdata.display import SessionView
+
+        return SessionView(self, session_id)
+
+
+def _runs(x: np.ndarray) -> np.ndarray:
+    """Lengths of runs of ones."""
+    padded = np.concatenate([[0], x.astype(np.int8), [0]])
+    d = np.diff(padded)
+    return np.flatnonzero(d == -1) - np.flatnonzero(d == 1)
+
+
+def _as_list(value) -> list:
+    return list(value) if isinstance(value, (list, tuple, set, np.ndarray, pd.Series)) else [value]
+

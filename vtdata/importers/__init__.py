@@ -1,0 +1,1 @@
+"""Importers of released datasets of the prior work into vtdex stores (each is a ``vtdata`` subcommand)."""

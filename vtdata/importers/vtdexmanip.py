@@ -1,0 +1,458 @@
+"""``vtdata import-vtdexmanip DIR --out STORE``: the released VTDexManip / M2VTP layout into a store.
+
+The release layout::
+
+    videos/<id>/<id>_idx=<i>.png   one PNG per frame, i = 0..n-1
+    tactile/<id>.pkl               a pickle of n glove grids (4 rows x 5 columns of floats), one per frame
+    info/*.json                    {"id": <id>, "class_id": <int>, optional "fps": <number>}
+
+Grid values are already normalised in the prior work, so they are stored as ``tactile_raw`` as they are
+and binarised against the threshold directly (default: the layout's glove threshold, 0.2). Grids map to
+the 20-vector through the layout (``load_layout().grid_to_vector``), never through a hand-written order.
+
+The pickles are untrusted input. :class:`RestrictedUnpickler` refuses every global (so no class, function
+or ``__reduce__`` payload can run or even be looked up); only the builtin containers and scalars that the
+pickle opcodes build by themselves can appear, and :func:`grids_from` then refuses anything that is not
+a list of grids of the layout's shape. Sizes are bounded before anything is parsed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import math
+import pickle
+import re
+import struct
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from vtdata.ingest.run import IngestReport, SessionOutcome
+from vtdata.ingest.session import MAX_IMAGE_PIXELS, _list_array, decode_image, fit, split_for
+from vtdata.layout import Layout, load_layout
+from vtdata.readers.records import Image
+from vtdata.store.writer import Frame, Writer, npy_bytes
+from vtdata.synth.command import print_table
+from vtdata.tables import table_schema
+from vtdata.tasks import task_info, task_names
+
+SOURCE_FORMAT = "vtdexmanip"
+MAX_PICKLE_BYTES = 256 << 20  # a tactile pickle larger than this is refused unread
+MAX_GRIDS = 1_000_000  # frames per session
+MAX_INFO_BYTES = 1 << 20
+MAX_PNG_BYTES = 64 << 20
+DEFAULT_FPS = 30.0  # frame i at i * 33_333_333 ns unless the info gives "fps"
+_PNG_NAME = re.compile(r"^(?P<id>.+)_idx=(?P<i>\d{1,9})\.png$")
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-.]{0,199}$")  # ids name files: no separators, no '..'
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a tactile value
+
+
+class PickleRefused(pickle.UnpicklingError):
+    """The pickle asked for something a plain list of numbers never needs (a global, a persistent id)."""
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Unpickle builtin data only: every global is refused, so nothing can be imported or called.
+
+    Without globals the opcodes can only build None, bools, ints, floats, strings, bytes, lists, tuples,
+    dicts and sets; :func:`grids_from` accepts only the lists/tuples of numbers among them.
+    """
+
+    def find_class(self, module: str, name: str):
+        raise PickleRefused(f"the pickle needs the global {module}.{name}; only plain lists of numbers are accepted "
+                            "(a numpy array must be saved as array.tolist())")
+
+    def persistent_load(self, pid):
+        raise PickleRefused("the pickle uses a persistent id; only plain lists of numbers are accepted")
+
+
+def restricted_loads(data: bytes, source: str) -> object:
+    """Decode untrusted pickle bytes with :class:`RestrictedUnpickler`; errors name ``source``."""
+    try:
+        return RestrictedUnpickler(io.BytesIO(data)).load()
+    except PickleRefused as exc:
+        raise ValueError(f"{source}: refused: {exc}") from None
+    except Exception as exc:  # any failure of a hostile or broken stream is a refusal
+        raise ValueError(f"{source}: not a readable pickle ({type(exc).__name__}: {exc})") from None
+
+
+def _describe(obj: object) -> str:
+    if isinstance(obj, list | tuple | dict | set | frozenset | str | bytes | bytearray):
+        return f"{type(obj).__name__} of length {len(obj)}"
+    return f"{type(obj).__name__} {obj!r}"[:80]
+
+
+def grids_from(obj: object, source: str, shape: tuple[int, int]) -> np.ndarray:
+    """``(n, rows, cols)`` float32 from a decoded list of grids, or ValueError naming ``source`` and what was found."""
+    rows, cols = shape
+    if not isinstance(obj, list | tuple):
+        raise ValueError(f"{source}: expected a list of {rows}x{cols} grids (one per frame), found {_describe(obj)}")
+    if len(obj) > MAX_GRIDS:
+        raise ValueError(f"{source}: {len(obj)} grids, more than the limit of {MAX_GRIDS} frames per session")
+    out = np.empty((len(obj), rows, cols), np.float64)
+    for i, grid in enumerate(obj):
+        if not isinstance(grid, list | tuple) or len(grid) != rows:
+            raise ValueError(f"{source}: grid {i}: expected {rows} rows of {cols} numbers, found {_describe(grid)}")
+        for r, row in enumerate(grid):
+            if not isinstance(row, list | tuple) or len(row) != cols:
+                raise ValueError(f"{source}: grid {i} row {r}: expected {cols} numbers, found {_describe(row)}")
+            for c, v in enumerate(row):
+                if type(v) not in _NUMBER:
+                    raise ValueError(f"{source}: grid {i} cell [{r}][{c}]: expected a number, found {_describe(v)}")
+            try:
+                out[i, r] = row
+            except OverflowError:
+                raise ValueError(f"{source}: grid {i} row {r}: a value is too large for float32") from None
+    out32 = out.astype(np.float32)
+    bad = np.argwhere(~np.isfinite(out32))
+    if len(bad):
+        i, r, c = (int(v) for v in bad[0])
+        raise ValueError(f"{source}: grid {i} cell [{r}][{c}]: {float(out[i, r, c])!r} is not a finite float32 "
+                         f"({len(bad)} such cells)")
+    return out32
+
+
+def load_grids(path: Path, layout: Layout, data: bytes | None = None) -> np.ndarray:
+    """The grids of one tactile pickle, validated against the layout's grid shape."""
+    data = read_bounded(path, MAX_PICKLE_BYTES, "pickle") if data is None else data
+    return grids_from(restricted_loads(data, str(path)), str(path), layout.grid_shape)
+
+
+def read_bounded(path: Path, limit: int, what: str) -> bytes:
+    """A regular file's bytes, refused (unread past ``limit``) when larger."""
+    if not path.is_file():
+        raise ValueError(f"{path}: not a regular file")
+    if path.stat().st_size > limit:
+        raise ValueError(f"{path}: {path.stat().st_size} bytes, larger than the {limit >> 20} MB limit for a {what}")
+    with open(path, "rb") as fh:
+        data = fh.read(limit + 1)
+    if len(data) > limit:  # grew while we looked
+        raise ValueError(f"{path}: larger than the {limit >> 20} MB limit for a {what}")
+    return data
+
+
+# -- discovery ---------------------------------------------------------------------------------------------
+@dataclass
+class Candidate:
+    """One session of the release tree; ``error`` when it cannot be imported at all."""
+
+    name: str
+    info_path: Path | None = None
+    info: dict = field(default_factory=dict)
+    pickle_path: Path | None = None
+    video_dir: Path | None = None
+    error: str | None = None
+
+
+def _read_info(path: Path) -> tuple[str, dict]:
+    try:
+        doc = json.loads(read_bounded(path, MAX_INFO_BYTES, "info file"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object with 'id' and 'class_id', found {type(doc).__name__}")
+    sid = doc.get("id")
+    if isinstance(sid, bool) or not isinstance(sid, str | int):
+        raise ValueError(f"{path}: 'id' must be a string or an integer, found {sid!r}"[:200])
+    sid = str(sid)
+    if not _SAFE_ID.match(sid) or ".." in sid:
+        raise ValueError(f"{path}: id {sid!r} is not a safe file name (letters, digits, '_', '-', '.')"[:200])
+    cls = doc.get("class_id")
+    if isinstance(cls, bool) or not isinstance(cls, int):
+        raise ValueError(f"{path}: 'class_id' must be an integer, found {cls!r}"[:200])
+    fps = doc.get("fps")
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps <= 10_000
+                            or not math.isfinite(fps)):
+        raise ValueError(f"{path}: 'fps' must be a number within (0, 10000], found {fps!r}"[:200])
+    return sid, doc
+
+
+def discover(root: Path) -> list[Candidate]:
+    """Every session named by an info file, a pickle or a PNG folder, in id order."""
+    root = Path(root)
+    parts = {name: root / name for name in ("videos", "tactile", "info")}
+    if not root.is_dir() or not any(p.is_dir() for p in parts.values()):
+        raise ValueError(f"{root}: not a VTDexManip tree (expected folders videos/, tactile/ and info/)")
+    by_id: dict[str, Candidate] = {}
+    broken: list[Candidate] = []
+    if parts["info"].is_dir():
+        for path in sorted(parts["info"].glob("*.json")):
+            try:
+                sid, doc = _read_info(path)
+            except (ValueError, OSError) as exc:
+                broken.append(Candidate(path.name, info_path=path, error=str(exc)))
+                continue
+            if sid in by_id:
+                broken.append(Candidate(path.name, info_path=path,
+                                        error=f"{path}: id {sid!r} is also given by {by_id[sid].info_path}"))
+                continue
+            by_id[sid] = Candidate(sid, info_path=path, info=doc)
+    pickles = {p.stem: p for p in sorted(parts["tactile"].glob("*.pkl"))} if parts["tactile"].is_dir() else {}
+    videos = {p.name: p for p in sorted(parts["videos"].iterdir()) if p.is_dir()} if parts["videos"].is_dir() else {}
+    for sid in sorted(set(by_id) | set(pickles) | set(videos)):
+        cand = by_id.setdefault(sid, Candidate(sid))
+        cand.pickle_path = pickles.get(sid)
+        cand.video_dir = videos.get(sid)
+        if cand.info_path is None:
+            found = cand.pickle_path or cand.video_dir
+            cand.error = f"{found}: no info/*.json gives the id {sid!r}"
+        elif cand.pickle_path is None:
+            cand.error = f"{parts['tactile'] / (sid + '.pkl')}: missing (the tactile pickle of {cand.info_path.name})"
+        elif cand.video_dir is None:
+            cand.error = f"{parts['videos'] / sid}: missing PNG folder (the frames of {cand.info_path.name})"
+    return [by_id[k] for k in sorted(by_id)] + broken
+
+
+def list_pngs(folder: Path, sid: str) -> tuple[list[tuple[int, Path]], list[str]]:
+    """``(index, path)`` sorted numerically by ``_idx=<i>``, and warnings about names that do not fit."""
+    found: dict[int, Path] = {}
+    strangers = 0
+    warnings: list[str] = []
+    for p in folder.iterdir():
+        m = _PNG_NAME.match(p.name)
+        if not m or m["id"] != sid or not p.is_file():
+            strangers += p.suffix.lower() == ".png"
+            continue
+        i = int(m["i"])
+        if i in found:
+            raise ValueError(f"{folder}: two PNGs for frame {i}: {found[i].name} and {p.name}")
+        found[i] = p
+    if strangers:
+        warnings.append(f"{folder}: {strangers} PNG file(s) not named {sid}_idx=<i>.png are ignored")
+    pngs = sorted(found.items())
+    if pngs and [i for i, _ in pngs] != list(range(len(pngs))):
+        missing = len(range(pngs[-1][0] + 1)) - len(pngs)
+        warnings.append(f"{folder}: frame indices are not 0..{len(pngs) - 1} ({missing} missing up to {pngs[-1][0]}); "
+                        "each PNG is paired with the grid of its own index")
+    return pngs, warnings
+
+
+# -- options, one session ----------------------------------------------------------------------------------
+@dataclass
+class ImportOptions:
+    image_size: int = 224
+    jpeg_quality: int = 90
+    threshold: float | None = None  # on the normalised grid values; default the layout's glove threshold
+    task: str | None = None
+    split_seed: int = 0
+    val_fraction: float = 0.2
+    shard_bytes: int = 256 << 20
+
+    def fingerprint(self, layout: Layout) -> dict:
+        return {"importer": SOURCE_FORMAT, "image_size": self.image_size, "crop": "center",
+                "jpeg_quality": self.jpeg_quality, "threshold": self.threshold_for(layout), "task": self.task,
+                "split_seed": self.split_seed, "val_fraction": self.val_fraction}
+
+    def threshold_for(self, layout: Layout) -> float:
+        return float(layout.glove_threshold if self.threshold is None else self.threshold)
+
+
+class _NoFrames(ValueError):
+    pass
+
+
+def content_digest(pickle_bytes: bytes, pngs: list[tuple[int, Path]]) -> str:
+    """sha256 over the pickle's bytes and, in frame order, each PNG's index and sha256."""
+    h = hashlib.sha256(pickle_bytes)
+    for i, p in pngs:
+        h.update(f"{i}:".encode())
+        h.update(hashlib.sha256(read_bounded(p, MAX_PNG_BYTES, "PNG frame")).digest())
+    return h.hexdigest()
+
+
+def _png_too_large(data: bytes) -> bool:
+    if data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return w * h > MAX_IMAGE_PIXELS
+    return False
+
+
+def _encode(path: Path, opts: ImportOptions) -> bytes | None:
+    try:
+        data = read_bounded(path, MAX_PNG_BYTES, "PNG frame")
+    except (ValueError, OSError):
+        return None
+    if _png_too_large(data):
+        return None
+    img = decode_image(Image("png", data))
+    if img is None:
+        return None
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        return None
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    out = fit(img, opts.image_size, "center", cv2.INTER_AREA)
+    ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
+    return jpg.tobytes() if ok else None
+
+
+def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout: Layout,
+                   disable: bool | None = None) -> SessionOutcome:
+    """One candidate into the writer; every failure becomes a ``failed`` outcome naming the file."""
+    if cand.error:
+        return SessionOutcome(cand.name, "failed", message=cand.error)
+    warnings: list[str] = []
+    try:
+        pngs, warnings = list_pngs(cand.video_dir, cand.name)
+        if not pngs:
+            raise ValueError(f"{cand.video_dir}: no PNG frames named {cand.name}_idx=<i>.png")
+        pickle_bytes = read_bounded(cand.pickle_path, MAX_PICKLE_BYTES, "tactile pickle")
+        digest = content_digest(pickle_bytes, pngs)
+        sid = digest[:16]
+        if writer.has_session(sid):
+            return SessionOutcome(cand.name, "present", sid)
+        grids = load_grids(cand.pickle_path, layout, pickle_bytes)
+        del pickle_bytes
+    except (ValueError, OSError) as exc:
+        return SessionOutcome(cand.name, "failed", message=str(exc), warnings=warnings)
+    raw = layout.grid_to_vector(grids).astype(np.float32)  # (n, 20) in layout order
+    n_grids = len(raw)
+    if len(pngs) != n_grids:
+        warnings.append(f"{cand.video_dir}: {len(pngs)} PNG frames but {n_grids} tactile grids in "
+                        f"{cand.pickle_path.name}; storing {min(len(pngs), n_grids)} frames")
+    frames = [(i, p) for i, p in pngs if i < n_grids]
+    if not frames:
+        return SessionOutcome(cand.name, "failed", sid, message=f"{cand.pickle_path}: nothing to store "
+                              f"({len(pngs)} PNG frames, {n_grids} tactile grids)", warnings=warnings)
+    binary = (raw > opts.threshold_for(layout)).astype(np.uint8)
+    period = int(round(1e9 / float(cand.info.get("fps") or DEFAULT_FPS)))
+    task_id = task_info(opts.task).id if opts.task else None
+    session = {
+        "session_id": sid, "kind": "glove", "source_path": str(cand.pickle_path), "source_sha256": digest,
+        "source_format": SOURCE_FORMAT, "profile": SOURCE_FORMAT,
+        "topics": json.dumps({"camera": str(cand.video_dir), "tactile": str(cand.pickle_path),
+                              "info": str(cand.info_path)}, sort_keys=True),
+        "task": opts.task, "task_id": task_id, "subject": None, "object": f"class-{cand.info['class_id']}",
+        "layout": layout.id, "calibration": None, "camera_info": None,
+        "split": split_for(sid, opts.split_seed, opts.val_fraction), "round": None,
+        "truncated": False, "repaired": False, "n_tactile": n_grids, "n_joints": 0,
+        "frames_dropped_decode": 0, "frames_dropped_sync": max(0, len(pngs) - len(frames)),
+        "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
+        "tactile_gap_max_ns": period if n_grids > 1 else 0, "clock_offset_ns": 0,
+        "image_height": opts.image_size, "image_width": opts.image_size,
+        "options": json.dumps(opts.fingerprint(layout), sort_keys=True),
+    }
+
+    def produce() -> Iterator[Frame]:
+        stamps = []
+        for i, path in tqdm(frames, desc=cand.name[:30], unit="frame", leave=False, disable=disable):
+            jpg = _encode(path, opts)
+            if jpg is None:
+                session["frames_dropped_decode"] += 1
+                if session["frames_dropped_decode"] == 1:
+                    warnings.append(f"{path}: cannot be decoded as an image; such frames are dropped")
+                continue
+            stamp = i * period
+            meta = {"session_id": sid, "frame_index": len(stamps), "timestamp_ns": stamp, "task_id": task_id}
+            stamps.append(stamp)
+            yield Frame({"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": raw[i].tolist(),
+                         "tactile": binary[i].tolist(), "proprio": None, "has_mask": False},
+                        {"jpg": jpg, "tactile.npy": npy_bytes(binary[i]), "tactile_raw.npy": npy_bytes(raw[i]),
+                         "json": json.dumps(meta, sort_keys=True).encode()})
+        if not stamps:
+            raise _NoFrames(f"{cand.video_dir}: none of {len(frames)} PNG frames could be decoded")
+        session.update(start_ns=stamps[0], end_ns=stamps[-1], duration_s=(stamps[-1] - stamps[0]) / 1e9)
+
+    t = np.arange(n_grids, dtype=np.int64) * period
+    streams = pa.table({"session_id": pa.array([sid] * n_grids, pa.string()), "stream": pa.array(["tactile"] * n_grids),
+                        "timestamp_ns": pa.array(t, pa.int64()), "stamp_ns": pa.array(t, pa.int64()),
+                        "values": _list_array(raw)}).cast(table_schema("streams"))
+    try:
+        n = writer.add_session(session, produce(), streams)
+    except (ValueError, OSError) as exc:  # the writer has cut the session off its shard
+        return SessionOutcome(cand.name, "failed", sid, message=str(exc), warnings=warnings)
+    return SessionOutcome(cand.name, "ingested", sid, n, session["frames_dropped_decode"] + session["frames_dropped_sync"],
+                          0, session["duration_s"], warnings=warnings)
+
+
+def import_vtdexmanip(root: str | Path, store: str | Path, opts: ImportOptions | None = None,
+                      progress: bool | None = None) -> IngestReport:
+    """Import every session of a VTDexManip tree into ``store``; failures are reported, never fatal."""
+    opts = opts or ImportOptions()
+    t0 = time.perf_counter()
+    layout = load_layout("glove20")
+    candidates = discover(Path(root))
+    report = IngestReport()
+    disable = None if progress is None else not progress
+    with Writer(store, shard_bytes=opts.shard_bytes, layout=layout.id, created_by="vtdata import-vtdexmanip",
+                image_size=(opts.image_size, opts.image_size)) as writer:
+        for cand in tqdm(candidates, desc="import-vtdexmanip", unit="session", disable=disable):
+            report.outcomes.append(import_session(cand, writer, opts, layout, disable))
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+# -- command line ------------------------------------------------------------------------------------------
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "import-vtdexmanip",
+        help="import a released VTDexManip / M2VTP dataset folder into a store",
+        description="Import the prior work's released layout (videos/<id>/<id>_idx=<i>.png, tactile/<id>.pkl with "
+        "one 4x5 glove grid per frame, info/*.json with id and class_id) into a store. Pickles are untrusted: "
+        "only plain lists of numbers are accepted, nothing is imported or called. Frames are paired by index, "
+        "timed at 30 Hz unless the info gives fps, center-cropped and resized. Sessions already in the store are "
+        "skipped; a malformed session is reported and the others go on (exit status 1).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("dir", type=Path, help="the dataset folder (holding videos/, tactile/, info/)")
+    p.add_argument("--out", required=True, type=Path, help="store folder (created or appended to)")
+    p.add_argument("--image-size", type=int, default=224, help="stored image size in pixels (square, center crop)")
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of stored frames")
+    p.add_argument("--threshold", type=float, help="binarisation threshold on the normalised grid values "
+                   "(default: the layout's glove threshold, 0.2)")
+    p.add_argument("--task", choices=task_names(), help="task of every session (default: none)")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the per-session train/val split")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="fraction of sessions in the val split")
+    p.add_argument("--shard-mb", type=float, default=256, help="target shard size in MB")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 16 <= args.image_size <= 4096:
+        raise SystemExit("vtdata import-vtdexmanip: --image-size must be within 16..4096")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise SystemExit("vtdata import-vtdexmanip: --jpeg-quality must be within 1..100")
+    if args.threshold is not None and not math.isfinite(args.threshold):
+        raise SystemExit("vtdata import-vtdexmanip: --threshold must be a finite number")
+    opts = ImportOptions(image_size=args.image_size, jpeg_quality=args.jpeg_quality, threshold=args.threshold,
+                         task=args.task, split_seed=args.split_seed, val_fraction=args.val_fraction,
+                         shard_bytes=int(args.shard_mb * (1 << 20)))
+    try:
+        report = import_vtdexmanip(args.dir, args.out, opts, progress=False if args.no_progress else None)
+    except ValueError as exc:
+        raise SystemExit(f"vtdata import-vtdexmanip: {exc}") from None
+    except KeyboardInterrupt:
+        print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
+        return 130
+    print_report(report, sys.stdout, sys.stderr)
+    return 1 if report.failed else 0
+
+
+def print_report(report: IngestReport, out, err) -> None:
+    rows = [dict(id=o.source, status="imported" if o.status == "ingested" else o.status, session=o.session_id or "-",
+                 frames=o.frames, dropped_frames=o.dropped_frames, seconds=round(o.duration_s, 1))
+            for o in report.outcomes]
+    print_table(rows, out)
+    done = [o for o in report.outcomes if o.status == "ingested"]
+    out.write(f"\n{len(done)} imported, {report.count('present')} already present, {report.failed} failed; "
+              f"{sum(o.frames for o in done)} frames, {sum(o.dropped_frames for o in done)} dropped frames, "
+              f"{report.seconds:.1f} s taken\n")
+    for o in report.outcomes:
+        for w in o.warnings:
+            err.write(f"warning: {w}\n")
+        if o.status == "failed":
+            err.write(f"error: {o.message}\n")

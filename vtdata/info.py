@@ -1,0 +1,159 @@
+"""``vtdata info STORE [STORE...]``: a dataset's summary in the terminal.
+
+The same numbers as the Jupyter view (``vtdata.display``): stores, sessions, frames, duration, splits
+and tasks; one row per session with flags and dropped counts; per sensor the activation frequency
+(with a bar) and the median / p90 duration of contact segments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vtdata.display import counts_text, format_duration, session_rows, summary
+
+BAR = 20
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "info",
+        help="summarise one or more stores (sessions, frames, splits, tasks, sensor activity)",
+        description="Print the summary of a dataset made of one or more stores: stores, sessions, frames, "
+        "recorded duration, splits and tasks; a table of sessions (frames, duration, task, split, truncated/"
+        "repaired flags, dropped counts); and per tactile sensor its activation frequency (share of frames in "
+        "contact) and the median and 90th percentile duration of its contact segments.",
+    )
+    p.add_argument("stores", nargs="+", type=Path, metavar="STORE", help="store directory (made by vtdata ingest)")
+    p.add_argument("--max-sessions", type=int, default=50,
+                   help="list at most this many sessions (default 50; 0 lists none)")
+    p.add_argument("--no-sensors", action="store_true", help="skip the per-sensor table (reads every frame)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vtdata.dataset import StoreError
+    from vtdata.dataset import open as open_dataset
+    from vtdata.manifest import ManifestError
+    from vtdata.store.writer import MANIFEST, load_manifest
+
+    for p in args.stores:
+        if not p.is_dir():
+            print(f"vtdata info: {p}: not a directory; expected a vtdex store (make one with `vtdata ingest`)",
+                  file=sys.stderr)
+            return 1
+    for p in args.stores:
+        try:
+            if load_manifest(p) is None:
+                raise StoreError(f"{p}: no {MANIFEST} here; not a vtdex store (make one with `vtdata ingest`)")
+        except json.JSONDecodeError as exc:
+            print(f"vtdata info: {p / MANIFEST}: not valid JSON ({exc}); not a vtdex store?", file=sys.stderr)
+            return 1
+        except (StoreError, ManifestError, OSError) as exc:
+            print(f"vtdata info: {exc}", file=sys.stderr)
+            return 1
+    try:
+        ds = open_dataset(args.stores)
+    except (StoreError, ManifestError, OSError) as exc:
+        print(f"vtdata info: {exc}", file=sys.stderr)
+        return 1
+    try:
+        write_info(ds, sys.stdout, max_sessions=args.max_sessions, sensors=not args.no_sensors)
+        sys.stdout.flush()
+    except BrokenPipeError:  # `vtdata info STORE | head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    finally:
+        ds.close()
+    return 0
+
+
+def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
+    sm = summary(ds)
+    pairs = [
+        ("stores", "\n".join(sm["stores"])),
+        ("layout", sm["layout"]),
+        ("sessions", str(sm["sessions"])),
+        ("frames", str(sm["frames"])),
+        ("duration", format_duration(sm["duration_s"])),
+        ("splits", counts_text(sm["splits"])),
+        ("tasks", counts_text(sm["tasks"])),
+        ("image size", ", ".join(sm["image_sizes"]) or "-"),
+    ]
+    width = max(len(k) for k, _ in pairs)
+    for k, v in pairs:
+        lines = v.split("\n")
+        out.write(f"{k.ljust(width)}  {lines[0]}\n")
+        for line in lines[1:]:
+            out.write(f"{' ' * width}  {line}\n")
+    rows = session_rows(ds)
+    if rows and max_sessions > 0:
+        out.write("\nsessions\n")
+        write_table(rows[:max_sessions], out)
+        if len(rows) > max_sessions:
+            out.write(f"... and {len(rows) - max_sessions} more sessions (--max-sessions)\n")
+    if sensors and sm["sessions"]:
+        out.write("\nsensors (activation = share of frames in contact; segments = contact runs)\n")
+        write_table(sensor_rows(ds.stats(), unicode=_can_write(out, "█▏·")), out)
+
+
+def sensor_rows(stats: dict, unicode: bool = True) -> list[dict]:
+    rows = []
+    for name, freq in stats["activation_frequency"].items():
+        seg = np.asarray(stats["contact_segments_s"][name], float)
+        rows.append({
+            "sensor": name,
+            "active_%": f"{100 * freq:.1f}",
+            "activation": bar(freq) if unicode else ascii_bar(freq),
+            "segments": len(seg),
+            "median_s": f"{np.median(seg):.2f}" if len(seg) else "-",
+            "p90_s": f"{np.percentile(seg, 90):.2f}" if len(seg) else "-",
+        })
+    return rows
+
+
+def bar(fraction: float, width: int = BAR) -> str:
+    """``fraction`` in [0, 1] as a fixed-width bar of eighth blocks."""
+    eighths = int(round(max(0.0, min(1.0, float(fraction))) * width * 8))
+    full, rest = divmod(eighths, 8)
+    return ("█" * full + (" ▏▎▍▌▋▊▉"[rest] if rest else "")).ljust(width, "·")
+
+
+def ascii_bar(fraction: float, width: int = BAR) -> str:
+    return ("#" * int(round(max(0.0, min(1.0, float(fraction))) * width))).ljust(width, ".")
+
+
+def _can_write(out, text: str) -> bool:
+    try:
+        text.encode(getattr(out, "encoding", None) or "utf-8")
+    except (UnicodeEncodeError, LookupError):
+        return False
+    return True
+
+
+def write_table(rows: list[dict], out) -> None:
+    cols = list(rows[0])
+    cells = [[str(r[c]) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    numeric = [all(_is_number(row[i]) for row in cells) for i in range(len(cols))]
+
+    def line(values: list[str]) -> str:
+        return "  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(values, widths, numeric)).rstrip()
+
+    out.write(line(cols) + "\n")
+    for row in cells:
+        out.write(line(row) + "\n")
+
+
+def _is_number(text: str) -> bool:
+    if text == "-":
+        return True
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

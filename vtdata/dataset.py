@@ -48,9 +48,12 @@ def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vt
     """A :class:`Dataset` over one store or several."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
-    stores = []
+    stores, seen = [], set()
     for p in paths:
         root = Path(p)
+        if root.resolve() in seen:
+            continue  # the same store twice would count its sessions twice
+        seen.add(root.resolve())
         manifest = load_manifest(root)
         if manifest is None:
             raise StoreError(f"{root}: no {MANIFEST} here; not a vtdex store (make one with `vtdata ingest`)")

@@ -185,13 +185,16 @@ class Writer:
     # -- samples --------------------------------------------------------------------------------------
     def _write_sample(self, shard: _OpenShard, sid: str, split: str, index: int, frame: Frame) -> dict:
         members = frame.members
-        names = sorted(members)
-        if not names or names[0] != "jpg":
-            raise ValueError(f"session {sid} frame {index}: members must include 'jpg' and sort after it, got {names}")
+        if "jpg" not in members:
+            raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
         key = f"{sid}_{index:06d}"
-        image_offset = shard.pos + _BLOCK  # the tar header of {key}.jpg, then its data
+        image_offset, pos = 0, shard.pos
+        for name in sorted(members):  # TarWriter writes members in sorted order: header, then data
+            if name == "jpg":
+                image_offset = pos + _BLOCK
+            pos += _member_bytes(len(members[name]))
         shard.tar.write({"__key__": key, **members})
-        shard.pos += sum(_member_bytes(len(v)) for v in members.values())
+        shard.pos = pos
         shard.samples += 1
         return {**frame.row, "session_id": sid, "frame_index": index, "split": split, "shard": shard.name,
                 "key": key, "image_offset": image_offset, "image_bytes": len(members["jpg"])}

@@ -1,0 +1,211 @@
+"""vtdata.open: tables, streams, random-access images, stats, and the PyTorch loader (DDP-safe)."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import webdataset as wds
+
+import vtdata
+from vtdata.dataset import StoreError
+from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.run import ingest
+from vtdata.loader import assign_shards
+from vtdata.synth import SynthConfig, synth_session
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds")
+    for k in range(5):
+        synth_session(root / "src" / f"s{k}", "mcap", seed=60 + k, task=["faucet", "lever"][k % 2],
+                      cfg=SynthConfig(seconds=2, width=128, height=96))
+    synth_session(root / "src2" / "t0", "ros1", seed=70, task="bottle_cap", cfg=SynthConfig(seconds=2, width=128, height=96))
+    opts = IngestOptions(image_size=48, shard_bytes=60_000, val_fraction=0.3, split_seed=1)
+    ingest([root / "src"], root / "a", opts, progress=False)
+    ingest([root / "src2"], root / "b", opts, progress=False)
+    return root / "a", root / "b"
+
+
+def test_open_refuses_what_is_not_a_store(tmp_path):
+    with pytest.raises(StoreError, match="not a vtdex store"):
+        vtdata.open(tmp_path)
+
+
+def test_sessions_and_frames_over_several_stores(stores):
+    ds = vtdata.open(list(stores))
+    assert len(ds.sessions) == 6 and set(ds.sessions.store) == {str(s) for s in stores}
+    frames = ds.frames()
+    assert frames.num_rows == len(ds) == ds.sessions.n_frames.sum()
+    lever = ds.frames(columns=["session_id", "task_id"], filter={"task": "lever"}, pandas=True)
+    assert set(lever.task_id) == {2} and len(lever) == ds.sessions[ds.sessions.task == "lever"].n_frames.sum()
+    val = ds.frames(columns=["split"], filter={"split": "val"}, pandas=True)
+    assert len(val) == ds.sessions[ds.sessions.split == "val"].n_frames.sum() > 0
+    one = ds.sessions.iloc[2]
+    by_source = ds.frames(columns=["session_id"], filter={"source": one.source_path}, pandas=True)
+    assert set(by_source.session_id) == {one.session_id}
+    with pytest.raises(KeyError, match="unknown frame filter"):
+        ds.frames(filter={"colour": "red"})
+
+
+def test_stream_is_full_rate_and_sorted(stores):
+    ds = vtdata.open(stores[0])
+    sid = ds.sessions.session_id.iloc[0]
+    t, v = ds.stream(sid, "tactile")
+    assert v.shape == (ds.sessions.loc[sid].n_tactile, 20) and np.all(np.diff(t) > 0)
+    assert 180 < 1e9 / np.median(np.diff(t)) < 220  # 200 Hz
+    tj, vj = ds.stream(sid, "joints")
+    assert vj.shape[1] == 24
+    with pytest.raises(KeyError, match="unknown session"):
+        ds.stream("0" * 16, "tactile")
+
+
+def test_image_random_access_matches_the_shard_sample(stores):
+    ds = vtdata.open(stores[0])
+    sid = ds.sessions.session_id.iloc[1]
+    frames = ds.frames(columns=["key", "shard", "frame_index"], filter={"session": sid}, pandas=True)
+    row = frames.iloc[len(frames) // 2]
+    sample = next(s for s in wds.WebDataset(str(stores[0] / row.shard), shardshuffle=False) if s["__key__"] == row.key)
+    assert ds.image_bytes(sid, int(row.frame_index)) == sample["jpg"]
+    img = ds.image(sid, int(row.frame_index))
+    assert img.shape == (48, 48, 3) and img.dtype == np.uint8
+    with pytest.raises(IndexError):
+        ds.image(sid, len(frames))
+
+
+def test_stats_agree_with_the_frames(stores):
+    ds = vtdata.open(stores[0])
+    st = ds.stats()
+    tac = np.stack(ds.frames(columns=["tactile"], pandas=True).tactile.to_numpy())
+    np.testing.assert_allclose(st["activation_frequency"].to_numpy(), tac.mean(axis=0))
+    assert st["frames"] == len(tac) and st["sessions"] == 5
+    seg = st["contact_segments_s"]["ff_distal"]
+    assert len(seg) > 0 and np.all(seg > 0)
+    # the segments of a sensor add up to its active frames times the frame interval
+    assert seg.sum() == pytest.approx(tac[:, 9].sum() / 30, rel=0.1)
+
+
+def _keys(loader) -> list[str]:
+    return [k for b in loader for k in b["key"]]
+
+
+def test_torch_batches_fields_and_formats(stores):
+    ds = vtdata.open(stores[0])
+    loader = ds.torch("train", fields=("image", "tactile", "proprio", "mask", "key", "task_id"), batch_size=4, seed=3)
+    batch = next(iter(loader))
+    assert batch["image"].shape == (4, 3, 48, 48) and batch["image"].dtype == torch.uint8
+    assert batch["tactile"].shape == (4, 20) and set(batch["tactile"].unique().tolist()) <= {0.0, 1.0}
+    assert batch["proprio"].shape == (4, 24) and batch["mask"].shape == (4, 48, 48)
+    assert batch["task_id"].tolist()[0] in (1, 2) and len(batch["key"]) == 4
+    raw = next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4, image_format="float", tactile="raw",
+                             image_size=32)))
+    assert raw["image"].dtype == torch.float32 and raw["image"].shape == (4, 3, 32, 32)
+    assert raw["tactile"].max() < 3.0 and not set(raw["tactile"].unique().tolist()) <= {0.0, 1.0}
+
+
+def test_torch_is_deterministic_per_seed_and_epoch(stores):
+    ds = vtdata.open(stores[0])
+
+    def make(seed):
+        return ds.torch("train", fields=("key",), batch_size=4, seed=seed, num_workers=2, shuffle_buffer=50)
+
+    a, b = make(5), make(5)
+    assert _keys(a) == _keys(b)
+    first = _keys(a)
+    a.set_epoch(1)
+    assert _keys(a) != first and sorted(set(_keys(a))) != []
+    assert _keys(make(6)) != first
+
+
+def test_every_rank_gets_the_same_number_of_batches_on_uneven_shards(stores):
+    ds = vtdata.open(stores[0])
+    shards = [s for st in ds.stores for s in st.shards("train")]
+    assert len({s["samples"] for s in shards}) > 1  # uneven on purpose
+    counts = []
+    for rank in range(3):
+        loader = ds.torch("train", fields=("key",), batch_size=4, seed=0)
+        loader.dataset.rank, loader.dataset.world = rank, 3
+        per_rank = (sum(s["samples"] for s in shards) // (3 * 4))
+        loader.dataset.batches_per_worker = per_rank
+        counts.append(sum(1 for _ in loader))
+    assert counts == [per_rank] * 3
+
+
+def test_shard_assignment_covers_all_shards_once_per_epoch():
+    for n_shards, slots in [(7, 3), (2, 4), (12, 4)]:
+        dealt = [assign_shards(n_shards, seed=1, epoch=0, slot=s, n_slots=slots) for s in range(slots)]
+        assert all(dealt)
+        if n_shards >= slots:
+            assert sorted(i for d in dealt for i in d) == list(range(n_shards))
+    assert assign_shards(9, 1, 0, 0, 2) != assign_shards(9, 1, 1, 0, 2)
+
+
+def _ddp_worker(rank: int, world: int, init: str, store: str, out: str) -> None:
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    ds = vtdata.open(store)
+    loader = ds.torch("train", fields=("key",), batch_size=3, seed=0, num_workers=1)
+    n = sum(1 for _ in loader)
+    torch.distributed.barrier()  # a rank with fewer batches would hang here or in an all-reduce
+    t = torch.tensor([n])
+    torch.distributed.all_reduce(t)
+    with open(f"{out}.{rank}", "w") as fh:
+        json.dump({"batches": n, "sum": int(t.item()), "len": len(loader)}, fh)
+    torch.distributed.destroy_process_group()
+
+
+def test_real_ddp_ranks_get_equal_batches(stores, tmp_path):
+    out = str(tmp_path / "r")
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, f"file://{tmp_path}/init", str(stores[0]), out), nprocs=2, join=True)
+    a, b = (json.loads(Path(f"{out}.{r}").read_text()) for r in range(2))
+    assert a["batches"] == b["batches"] == a["len"] > 0 and a["sum"] == 2 * a["batches"]
+
+
+def test_writer_is_public_and_extra_fields_round_trip(tmp_path):
+    import cv2
+
+    from vtdata.store.writer import npy_bytes
+
+    jpg = cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes()
+    session = {"session_id": "abcdef0123456789", "kind": "dagger", "source_path": "rollout", "source_sha256": "0" * 64,
+               "source_format": "writer", "profile": "none", "layout": "glove20", "split": "train", "round": 2,
+               "truncated": False, "repaired": False, "start_ns": 0, "end_ns": 3, "duration_s": 0.1, "n_tactile": 0,
+               "n_joints": 0, "frames_dropped_decode": 0, "frames_dropped_sync": 0, "messages_dropped": 0,
+               "messages_lost": 0, "messages_reordered": 0, "tactile_gap_max_ns": 0, "clock_offset_ns": 0,
+               "image_height": 16, "image_width": 16, "options": "{}"}
+    frames = [vtdata.Frame({"timestamp_ns": i, "tactile": [0] * 20, "tactile_raw": [0.0] * 20, "action": [0.1 * i] * 20,
+                            "expert_action": [0.2] * 20, "reward": 1.0, "round": 2, "episode_step": i},
+                           {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8)), "action.npy": npy_bytes(np.full(20, i, np.float32))})
+              for i in range(4)]
+    with vtdata.Writer(tmp_path / "dagger", shard_bytes=10**6) as w:
+        w.add_session(session, frames)
+    ds = vtdata.open(tmp_path / "dagger")
+    f = ds.frames(filter={"round": 2}, pandas=True)
+    assert len(f) == 4 and f.action.iloc[3][0] == pytest.approx(0.3) and f.reward.tolist() == [1.0] * 4
+    batch = next(iter(ds.torch("train", fields=("action",), batch_size=4, shuffle_buffer=0)))
+    assert sorted(batch["action"][:, 0].tolist()) == [0.0, 1.0, 2.0, 3.0]
+
+
+def test_parquet_tables_open_in_duckdb_and_datasets(stores):
+    duckdb = pytest.importorskip("duckdb")
+    ds = vtdata.open(stores[0])
+    n = duckdb.sql(f"select count(*) from read_parquet('{stores[0]}/tables/frames/*.parquet')").fetchall()[0][0]
+    assert n == len(ds)
+    per = duckdb.sql(f"select session_id, count(*) c from read_parquet('{stores[0]}/tables/frames/*.parquet') group by 1").df()
+    assert dict(zip(per.session_id, per.c)) == ds.sessions.n_frames.to_dict()
+    try:
+        import datasets  # noqa: F401
+    except ImportError:
+        return  # optional: Hugging Face datasets is not installed here
+    hf = datasets.load_dataset("parquet", data_files=str(stores[0] / "tables/frames/*.parquet"), split="train")
+    assert hf.num_rows == len(ds)
+
+
+def test_npy_members_are_plain_arrays(stores):
+    sample = next(iter(wds.WebDataset(str(next((stores[0] / "shards").glob("*.tar"))), shardshuffle=False)))
+    arr = np.load(io.BytesIO(sample["tactile.npy"]), allow_pickle=False)
+    assert arr.dtype == np.uint8 and arr.shape == (20,)

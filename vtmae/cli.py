@@ -1,0 +1,141 @@
+"""``vtmae``: pretrain the visual-tactile fusion MAE, encode frames to h_IPL, draw reconstructions."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from vtmae.model import MODALITIES, PRESETS
+
+MODEL_FLAGS = {  # flag -> (MAEConfig field, type, help)
+    "--image-size": ("image_size", int, "input size in pixels (square)"),
+    "--patch-size": ("patch_size", int, "patch size in pixels"),
+    "--embed-dim": ("embed_dim", int, "encoder width"),
+    "--depth": ("depth", int, "encoder blocks"),
+    "--num-heads": ("num_heads", int, "encoder attention heads"),
+    "--decoder-dim": ("decoder_embed_dim", int, "decoder width"),
+    "--decoder-depth": ("decoder_depth", int, "decoder blocks"),
+    "--decoder-heads": ("decoder_num_heads", int, "decoder attention heads"),
+    "--mask-ratio-image": ("mask_ratio_image", float, "fraction of image patches masked (paper: 0.75)"),
+    "--mask-ratio-tactile": ("mask_ratio_tactile", float, "fraction of tactile tokens masked (paper: 0.5)"),
+    "--lambda-v": ("lambda_v", float, "image loss weight"),
+    "--lambda-c": ("lambda_c", float, "tactile loss weight (paper: 10)"),
+}
+
+
+def _train_parser(sub) -> None:
+    p = sub.add_parser("train", help="pretrain the MAE on store shards (DDP under torchrun)",
+                       description="Pretrain the fusion MAE on the train split of one or more stores; validation "
+                                   "loss on the val split every epoch. Writes RUN/metrics.csv (and TensorBoard "
+                                   "events when tensorboard is installed), RUN/checkpoints/step_*/ (safetensors "
+                                   "+ JSON) and RUN/latest.json. Multi-GPU / multi-node: "
+                                   "`torchrun --nproc-per-node N -m vtmae.cli train ...`.")
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE", help="store directories")
+    p.add_argument("--out", required=True, metavar="RUN", help="run directory")
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
+                   help="tiny: 112 px, dim 192, depth 4 (CPU); vits: the paper's ViT-S/16 at 224 px")
+    p.add_argument("--modalities", default=None, choices=MODALITIES, help="VT fusion (default), V or T ablations")
+    for flag, (_, typ, text) in MODEL_FLAGS.items():
+        p.add_argument(flag, type=typ, default=None, help=text + " (default: the preset's)")
+    p.add_argument("--tactile-loss", choices=("mse", "bce"), default=None, help="tactile loss (default mse)")
+    p.add_argument("--loss-on", choices=("masked", "all"), default=None, help="loss on masked tokens only (default) or all")
+    p.add_argument("--no-norm-pix-loss", action="store_true", help="raw pixels as the image target")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps (sets the schedule)")
+    p.add_argument("--batch-size", type=int, default=64, help="per process and micro-batch")
+    p.add_argument("--accum-steps", type=int, default=1, help="gradient accumulation micro-batches per step")
+    p.add_argument("--lr", type=float, default=None, help="absolute peak lr (default: base-lr x effective batch / 256)")
+    p.add_argument("--base-lr", type=float, default=1.5e-4)
+    p.add_argument("--min-lr", type=float, default=0.0)
+    p.add_argument("--warmup-epochs", type=float, default=1.0)
+    p.add_argument("--warmup-steps", type=int, default=None, help="overrides --warmup-epochs")
+    p.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay, on weight matrices only")
+    p.add_argument("--num-workers", type=int, default=2, help="loader worker processes")
+    p.add_argument("--shuffle-buffer", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=0, metavar="N",
+                   help="also checkpoint every N optimizer steps (checkpoints are always written at epoch ends)")
+    p.add_argument("--keep", type=int, default=2, help="checkpoints to keep")
+    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
+                   help="continue exactly from a checkpoint (default: RUN's latest)")
+    p.add_argument("--amp", choices=("auto", "bf16", "none"), default="auto",
+                   help="auto: bf16 autocast on CUDA devices that support it, float32 otherwise")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--no-val", action="store_true", help="skip validation")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--log-every", type=int, default=1, help="train rows in metrics.csv every N steps")
+
+
+def _run_train(args) -> int:
+    from vtmae.train import NonFiniteLoss, TrainConfig, cleanup_distributed, train
+
+    model = {field: getattr(args, flag[2:].replace("-", "_")) for flag, (field, _, _) in MODEL_FLAGS.items()}
+    model.update(modalities=args.modalities, tactile_loss=args.tactile_loss, loss_on=args.loss_on)
+    if args.no_norm_pix_loss:
+        model["norm_pix_loss"] = False
+    model = {k: v for k, v in model.items() if v is not None}
+    tc = TrainConfig(
+        data=args.data, out=args.out, preset=args.preset, model=model, epochs=args.epochs, max_steps=args.max_steps,
+        batch_size=args.batch_size, accum_steps=args.accum_steps, lr=args.lr, base_lr=args.base_lr,
+        min_lr=args.min_lr, warmup_epochs=args.warmup_epochs, warmup_steps=args.warmup_steps,
+        weight_decay=args.weight_decay, num_workers=args.num_workers, shuffle_buffer=args.shuffle_buffer,
+        seed=args.seed, save_every=args.save_every, keep=args.keep,
+        resume=(args.out if args.resume == "" else args.resume), amp=args.amp, device=args.device,
+        val=not args.no_val, progress=not args.no_progress, log_every=args.log_every)
+    try:
+        summary = train(tc)
+    except NonFiniteLoss as exc:
+        print(f"vtmae train: {exc}", file=sys.stderr)
+        return 3
+    finally:
+        cleanup_distributed()
+    first, last = summary["val_first"], summary["val_last"]
+    if first and last:
+        print(f"val loss {first['loss']:.4f} -> {last['loss']:.4f}")
+    print(f"{summary['steps']} steps; checkpoint {summary['checkpoint']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vtmae", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _train_parser(sub)
+
+    p = sub.add_parser("encode", help="h_IPL of every frame to Parquet",
+                       description="Encode every frame (image + tactile, nothing masked) to h_IPL. Output columns: "
+                                   "session_id, frame_index, timestamp_ns, split, task_id, h_ipl (float32[D]).")
+    p.add_argument("--checkpoint", required=True, help="a run directory (its latest checkpoint) or a checkpoint")
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE")
+    p.add_argument("--out", required=True, metavar="FILE.parquet")
+    p.add_argument("--split", default=None, help="train or val (default: every frame)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--device", default="cpu")
+
+    p = sub.add_parser("reconstruct", help="the MAE figure: original, masked, reconstruction, tactile pads (PNG)",
+                       description="Draw original / masked / reconstruction images and the tactile pads observed, "
+                                   "masked and predicted, for a few frames, to OUT/reconstruction.png.")
+    p.add_argument("--checkpoint", required=True, help="a run directory (its latest checkpoint) or a checkpoint")
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--frames", type=int, default=6, help="rows in the figure")
+    p.add_argument("--split", default="val", help="split to draw frames from (falls back to all)")
+    p.add_argument("--seed", type=int, default=0, help="frame choice and masks")
+    p.add_argument("--device", default="cpu")
+
+    args = parser.parse_args(argv)
+    if args.command == "train":
+        return _run_train(args)
+    if args.command == "encode":
+        from vtmae.encode import encode_store
+
+        n = encode_store(args.checkpoint, args.data, args.out, args.split, args.batch_size, args.device)
+        print(f"{n} frames -> {args.out}")
+        return 0
+    from vtmae.reconstruct import reconstruct
+
+    print(reconstruct(args.checkpoint, args.data, args.out, args.frames, args.split, args.seed, args.device))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""``vtmae reconstruct``: the classic MAE figure, with the tactile pads.
+
+One row per frame: original | masked | reconstruction | reconstruction + visible | pads observed |
+pads masked (grey = masked) | pads predicted (visible pads shown as observed, masked ones predicted).
+Pads are drawn on the glove's grid (rows distal, middle, proximal, knuckle; columns little..thumb).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vtmae.checkpoint import load_model
+from vtmae.encode import frame_images, frames_table, normalise
+from vtmae.train import IMAGENET_MEAN, IMAGENET_STD
+
+
+def _to_rgb(x: torch.Tensor) -> np.ndarray:
+    """ImageNet-normalised (3, H, W) -> (H, W, 3) in [0, 1]."""
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (x.float().cpu() * std + mean).clamp(0, 1).permute(1, 2, 0).numpy()
+
+
+def pick_frames(df, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(df), size=min(n, len(df)), replace=False))
+    return df.iloc[idx].reset_index(drop=True)
+
+
+@torch.no_grad()
+def reconstruct(checkpoint: str | Path, data: list[str], out: str | Path, n: int = 6, split: str | None = "val",
+                seed: int = 0, device: str = "cpu") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import vtdata
+
+    model, cfg = load_model(checkpoint, device)
+    ds = vtdata.open(data)
+    df = frames_table(ds, split)
+    if len(df) == 0 and split:
+        df = frames_table(ds, None)
+    rows = pick_frames(df, n, seed)
+    images = normalise(frame_images(ds, rows, cfg.image_size), device)
+    tactile = torch.from_numpy(np.stack(rows["tactile"].to_numpy()).astype(np.float32)).to(device)
+    g = torch.Generator(device=device)
+    g.manual_seed(seed)
+    res = model(images if model.use_image else None, tactile if model.use_tactile else None, generator=g)
+    layout = ds.layout
+    ds.close()
+
+    cols = []
+    if model.use_image:
+        target = model.patchify(images)
+        pred = res.pred_image
+        if cfg.norm_pix_loss:  # undo the per-patch normalisation with the true patch statistics (for display)
+            pred = pred * (target.var(-1, keepdim=True) + 1e-6) ** 0.5 + target.mean(-1, keepdim=True)
+        m = res.mask_image.unsqueeze(-1)
+        recon = model.unpatchify(pred)
+        pasted = model.unpatchify(target * (1 - m) + pred * m)
+        grey = torch.tensor([(0.5 - a) / s for a, s in zip(IMAGENET_MEAN, IMAGENET_STD)], device=device)
+        masked = model.unpatchify(target * (1 - m) + grey.repeat(cfg.patch_size**2) * m)
+        cols += [("original", images), ("masked", masked), ("reconstruction", recon), ("reconstruction + visible", pasted)]
+    if model.use_tactile:
+        mt = res.mask_tactile.cpu().numpy().astype(bool)
+        obs = tactile.cpu().numpy()
+        prob = model.tactile_probability(res.pred_tactile).cpu().numpy()
+        hidden = np.where(mt, np.nan, obs)
+        predicted = np.where(mt, prob, obs)
+        cols += [("pads observed", obs), ("pads masked", hidden), ("pads predicted", predicted)]
+
+    fig, axes = plt.subplots(len(rows), len(cols), figsize=(2.2 * len(cols), 2.2 * len(rows)), squeeze=False)
+    cmap = plt.get_cmap("viridis").with_extremes(bad="0.6")
+    for i in range(len(rows)):
+        for j, (title, value) in enumerate(cols):
+            ax = axes[i, j]
+            if isinstance(value, torch.Tensor):
+                ax.imshow(_to_rgb(value[i]))
+            else:
+                ax.imshow(layout.vector_to_grid(value[i], fill=np.nan), cmap=cmap, vmin=0, vmax=1)
+                if title == "pads predicted":  # outline the masked pads
+                    r, c = np.nonzero(layout.vector_to_grid(mt[i].astype(float)) > 0)
+                    ax.scatter(c, r, s=60, facecolors="none", edgecolors="red", linewidths=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(title, fontsize=8)
+        axes[i, 0].set_ylabel(f"{rows['session_id'][i][:8]}:{rows['frame_index'][i]}", fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "reconstruction.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    summary = {"frames": rows[["session_id", "frame_index"]].to_dict("records"), "loss": float(res.loss)}
+    if model.use_tactile:
+        summary["masked_tactile_acc"] = float(((prob > 0.5) == (obs > 0.5))[mt].mean()) if mt.any() else None
+    (out / "reconstruction.json").write_text(json.dumps(summary, indent=1, default=int), encoding="utf-8")
+    return path

@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 quickstart: venv
-	$(VENV)/bin/vtdata synth --sessions 3 --seconds 6 --seed 0 --out $(OUT)/recordings
+	$(PY) pipelines/run.py pipelines/quickstart.toml --set out=$(OUT)
 
 lint: venv
 	$(VENV)/bin/ruff check .

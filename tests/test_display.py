@@ -238,7 +238,9 @@ def test_info_prints_the_summary(store, ds, capsys):
 def test_info_over_two_stores_and_without_sensors(store, capsys):
     assert main(["info", str(store), str(store), "--no-sensors", "--max-sessions", "2"]) == 0
     out = capsys.readouterr().out
-    assert out.count(str(store)) >= 2 and "sensors (" not in out and "more sessions" in out
+    # the same store given twice is read once (its sessions are not counted twice)
+    assert out.count(str(store)) == 1 and "sessions    3\n" in out
+    assert "sensors (" not in out and "more sessions" in out
 
 
 def test_info_rejects_what_is_not_a_store(tmp_path, capsys):

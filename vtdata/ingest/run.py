@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shutil
 import tarfile
 import tempfile
@@ -217,7 +218,9 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
     scratch = Path(tempfile.mkdtemp(prefix=".ingest-", dir=writer.root))
     known = frozenset(writer.manifest["sessions"])
     try:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+        # forkserver: a forked copy of a parent that already runs threads (OpenCV, torch, EGL) can deadlock
+        ctx = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
             futures = [pool.submit(_fragment, str(p), opts, known, str(scratch)) for p in sources]
             for fut in futures:  # in source order: the store's bytes do not depend on scheduling
                 outcome, frag = fut.result()

@@ -2,7 +2,7 @@
 
     python pipelines/run.py pipelines/quickstart.toml [--set out=DIR] [--from STEP] [--dry-run]
 
-Each step is one ``vtdata`` / ``vtmae`` / ``vtpolicy`` command, run in this process in order. The
+Each step is one ``vtdata`` / ``vtmae`` / ``vtpolicy`` command, run in order, each in its own process. The
 run stops at the first failing step, says which, and exits non-zero; what earlier steps wrote stays
 (ingest skips sessions already stored, training resumes with ``--resume``), so ``--from STEP``
 continues a run.
@@ -11,6 +11,7 @@ continues a run.
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 import time
 import tomllib
@@ -41,13 +42,9 @@ def load(path: Path, overrides: list[str]) -> dict:
 
 
 def run_step(argv: list[str]) -> int:
-    import importlib
-
-    main = importlib.import_module(ENTRY[argv[0]]).main
-    try:
-        return int(main(argv[1:]) or 0)
-    except SystemExit as exc:  # argparse errors and explicit exits
-        return exc.code if isinstance(exc.code, int) else 1
+    """One step in its own process: a crash stays in its step, and no OpenGL context or thread pool of
+    one step (MuJoCo rendering, OpenCV, torch) is inherited by the next one's data-loader workers."""
+    return subprocess.run([sys.executable, "-m", ENTRY[argv[0]], *argv[1:]]).returncode
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -95,7 +95,7 @@ def jpeg_floor(ds: vtdata.Dataset, n: int, workers: int = 2) -> float:
             break
     blobs = blobs[:n]
     chunks = [blobs[i::workers] for i in range(workers)]
-    with mp.get_context("fork").Pool(workers) as pool:
+    with mp.get_context("forkserver").Pool(workers) as pool:
         t = time.perf_counter()
         total = sum(pool.map(_decode_all, chunks))
         return total / (time.perf_counter() - t)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import multiprocessing
 import random
 from collections.abc import Callable, Sequence
 
@@ -16,6 +17,9 @@ import webdataset as wds
 from torch.utils.data import IterableDataset, get_worker_info
 
 from vtdata.layout import Layout
+
+# workers fork from a server that has already imported the heavy modules, but started no threads
+multiprocessing.set_forkserver_preload(["torch", "cv2", "webdataset", "vtdata.loader"])
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -139,10 +143,14 @@ def _collate(samples: list[dict]) -> dict:
 class StoreLoader:
     """Iterate batches; call :meth:`set_epoch` before each epoch for a new, reproducible order."""
 
-    def __init__(self, dataset: ShardSamples, num_workers: int):
+    def __init__(self, dataset: ShardSamples, num_workers: int, mp_context: str | None = "forkserver"):
         self.dataset = dataset
+        # forkserver by default: a forked copy of a process whose OpenCV thread pool (or EGL context)
+        # is running can deadlock in its first cv2 call
+        ctx = mp_context if num_workers > 0 else None
         self.loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=num_workers,
-                                                  pin_memory=torch.cuda.is_available(), persistent_workers=False)
+                                                  pin_memory=torch.cuda.is_available(), persistent_workers=False,
+                                                  multiprocessing_context=ctx)
 
     def set_epoch(self, epoch: int) -> None:
         self.dataset.set_epoch(epoch)
@@ -157,14 +165,15 @@ class StoreLoader:
 def make_loader(shards: Sequence[dict], layout: Layout, fields: Sequence[str] = ("image", "tactile"),
                 image_size: int | None = None, augment: Callable | None = None, shuffle_buffer: int = 1000,
                 batch_size: int = 32, num_workers: int = 0, seed: int = 0, epoch_length: int | None = None,
-                image_format: str = "uint8", tactile: str = "binary") -> StoreLoader:
+                image_format: str = "uint8", tactile: str = "binary", mp_context: str | None = "forkserver") -> StoreLoader:
     """Batches of ``fields`` (image, tactile, mask, proprio, key, session_id, frame_index, timestamp_ns,
     task_id, or any ``.npy`` member). ``image_format`` uint8 (CHW) or float (ImageNet-normalised);
-    ``tactile`` binary or raw. ``epoch_length`` in samples over all ranks (default: the split's size)."""
+    ``tactile`` binary or raw. ``epoch_length`` in samples over all ranks (default: the split's size).
+    ``mp_context`` starts the worker processes ("forkserver", "spawn" or "fork")."""
     if image_format not in ("uint8", "float"):
         raise ValueError(f"image_format {image_format!r}: expected 'uint8' or 'float'")
     if tactile not in ("binary", "raw"):
         raise ValueError(f"tactile {tactile!r}: expected 'binary' or 'raw'")
     ds = ShardSamples(shards, fields, layout, batch_size, image_size, image_format, tactile, augment,
                       shuffle_buffer, seed, epoch_length, num_workers)
-    return StoreLoader(ds, num_workers)
+    return StoreLoader(ds, num_workers, mp_context)

@@ -9,7 +9,7 @@ import tarfile
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -188,9 +188,7 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
     with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size)) as writer:
         overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
         if workers <= 1:
-            for path in sources:
-                report.outcomes.append(_ingest_one(path, writer, opts, disable))
-                overall.update()
+            _ingest_sequential(sources, writer, opts, disable, report, overall)
         else:
             _ingest_parallel(sources, writer, opts, workers, report, overall)
         overall.close()
@@ -198,13 +196,27 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
     return report
 
 
-def _ingest_one(path: Path, writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
-    prep = prepare(path, opts, writer.has_session)
+def _ingest_sequential(sources, writer: Writer, opts: IngestOptions, disable, report: IngestReport, overall) -> None:
+    """One process. The next session's first pass (pure Python: tactile and joint messages) runs in a
+    thread while this session's images are decoded and encoded (OpenCV releases the GIL)."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vtdata-plan") as planner:
+        upcoming = planner.submit(prepare, sources[0], opts, writer.has_session) if sources else None
+        for i, path in enumerate(sources):
+            prep = upcoming.result()
+            if i + 1 < len(sources):
+                upcoming = planner.submit(prepare, sources[i + 1], opts, writer.has_session)
+            report.outcomes.append(_write_prepared(path, prep, writer, opts, disable))
+            overall.update()
+
+
+def _write_prepared(path: Path, prep: Prepared | SessionOutcome, writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
     if isinstance(prep, SessionOutcome):
         return prep
-    frames = produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)
-    bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
     session = prep.session
+    if writer.has_session(session["session_id"]):  # the same recording twice in one run
+        return SessionOutcome(str(path), "present", session["session_id"])
+    frames = produce_frames(prep.source, prep.roles, prep.plan, opts, session, prep.task_id)
+    bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
     def finished_frames():
         yield from bar

@@ -1,4 +1,5 @@
-"""``vtmae``: pretrain the visual-tactile fusion MAE, encode frames to h_IPL, draw reconstructions."""
+"""``vtmae``: pretrain the visual-tactile fusion MAE, encode frames to h_IPL, draw reconstructions and
+IPL attention maps."""
 
 from __future__ import annotations
 
@@ -96,6 +97,61 @@ def _run_train(args) -> int:
     return 0
 
 
+def _attention_parser(sub) -> None:
+    p = sub.add_parser("attention", help="where the IPL token looks: attention maps, overlays, video, npz",
+                       description="The IPL token's attention over the image patches (renormalised over image "
+                                   "tokens) and its share on the tactile tokens, per frame, with nothing masked. "
+                                   "Writes OUT/attention.npz (maps on the patch grid, timestamps, sessions), "
+                                   "OUT/summary.json (tactile share; hand/object attention lift where the store "
+                                   "has masks, contact vs no-contact frames) and per session OUT/SESSION/: "
+                                   "overlay_*.png (frame size), frame_*.png (overlay + pads), grid.png and, with "
+                                   "--video, attention.mp4.")
+    p.add_argument("--checkpoint", required=True, help="a run directory (its latest checkpoint) or a checkpoint")
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE")
+    p.add_argument("--out", required=True, metavar="DIR")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--session", nargs="+", default=None, metavar="ID", help="session id(s)")
+    which.add_argument("--split", default=None, help="train or val (default: val, falling back to every frame)")
+    p.add_argument("--layer", default="last",
+                   help="last (default), all (one map per block), or a block index")
+    p.add_argument("--heads", choices=("mean", "each"), default="mean", help="average the heads or one map each")
+    p.add_argument("--rollout", action="store_true", help="attention rollout through the blocks (heads averaged)")
+    p.add_argument("--video", action="store_true", help="also an MP4 per session (OpenCV mp4v)")
+    p.add_argument("--stride", type=int, default=1, help="every N-th frame")
+    p.add_argument("--grid-frames", type=int, default=12, help="evenly spaced frames in each session's grid.png")
+    p.add_argument("--zoom", type=int, default=None, help="integer zoom of the overlays in frame_*.png "
+                                                          "(default: to about 192 px)")
+    p.add_argument("--no-frame-pngs", action="store_true", help="skip the per-frame PNGs (grid, video, npz only)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--device", default="cpu")
+
+
+def _run_attention(args) -> int:
+    from vtmae.attention import attention_command
+
+    layer = args.layer
+    if layer not in ("last", "all"):
+        try:
+            layer = int(layer)
+        except ValueError:
+            print(f"vtmae attention: --layer {layer!r}: expected last, all or a block index", file=sys.stderr)
+            return 2
+    if args.rollout and args.heads == "each":
+        print("vtmae attention: --rollout averages the heads; use it with --heads mean", file=sys.stderr)
+        return 2
+    split = args.split if args.split or args.session else "val"
+    summary = attention_command(args.checkpoint, args.data, args.out, sessions=args.session, split=split,
+                                layer=layer, heads=args.heads, rollout=args.rollout, video=args.video,
+                                stride=args.stride, grid_frames=args.grid_frames, zoom=args.zoom,
+                                batch_size=args.batch_size, device=args.device, frame_pngs=not args.no_frame_pngs)
+    s = summary["summary"]["all"]
+    lift = s["all"]["mean"]
+    share = s["tactile_share"]["all"]["mean"]
+    print(f"{summary['frames']} frames of {len(summary['written']['sessions'])} session(s) -> {args.out}; "
+          f"tactile share {share:.3f}" + (f", hand/object lift {lift:.2f}" if lift is not None else ""))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vtmae", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -122,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="frame choice and masks")
     p.add_argument("--device", default="cpu")
 
+    _attention_parser(sub)
+
     args = parser.parse_args(argv)
+    if args.command == "attention":
+        return _run_attention(args)
     if args.command == "train":
         return _run_train(args)
     if args.command == "encode":

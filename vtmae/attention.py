@@ -1,0 +1,522 @@
+"""Where the IPL token looks: attention maps over the image patches and the 20 tactile tokens.
+
+The paper's central analysis (its Fig. 6B): with touch, the IPL token's attention concentrates on the
+hand and the object and shifts when contact begins; with vision alone it does not. Everything here runs
+the encoder with nothing masked (the whole image and every tactile token visible) and reads the IPL row
+of the attention matrices (:func:`vtmae.model.record_attention`).
+
+* :func:`ipl_attention_maps` -> :class:`AttentionMaps`: per frame, the IPL attention over the patch grid
+  renormalised over the image tokens (sums to 1), the share of the row that goes to tactile tokens, and
+  the attention on each tactile token. Heads averaged (``heads="mean"``) or each; the last block, a
+  chosen one or every block (``layer="last" | int | "all"``); or attention rollout (Abnar & Zuidema 2020:
+  average the heads, add the identity for the residual, renormalise rows, multiply through the blocks).
+* :func:`store_attention` does the same for frames of a store (random access, like ``vtmae encode``).
+* :func:`overlay`, :func:`frame_panel`, :func:`export` draw and write them: an overlay per frame with the
+  20 pads beside it in their hand layout, a grid per session, an MP4 per session, and the raw maps in one
+  ``attention.npz``. ``vtmae attention`` is the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from vtmae.model import FusionMAE, record_attention
+
+LAYERS = ("last", "all")
+HEADS = ("mean", "each")
+
+
+@dataclass
+class AttentionMaps:
+    """IPL attention of N frames. Axes of ``image``: ``dims`` = (frame, [layer], [head], y, x).
+
+    ``image``: renormalised over image tokens (each map sums to 1 over the patch grid).
+    ``tactile``: (frame, [layer], [head], T) the raw attention on each tactile token (its sum over T is
+    ``tactile_share``); ``None`` for an image-only model. ``image_share`` + ``tactile_share`` + the IPL
+    token's attention on itself = 1. Metadata (session ids, frame indices, timestamps, contacts, the
+    frames and masks themselves) is filled by :func:`store_attention` and optional otherwise.
+    """
+
+    image: np.ndarray
+    image_share: np.ndarray
+    tactile_share: np.ndarray
+    tactile: np.ndarray | None
+    dims: tuple[str, ...]
+    layers: list[int]  # block indices along the layer axis (or the one block the maps come from)
+    heads: str = "mean"
+    rollout: bool = False
+    session_id: np.ndarray | None = None
+    frame_index: np.ndarray | None = None
+    position: np.ndarray | None = None  # position of each frame in its session (Dataset.image's index)
+    timestamps_ns: np.ndarray | None = None
+    contact: np.ndarray | None = None  # (N, T) uint8 binary tactile observed
+    frames: np.ndarray | None = None  # (N, H, W, 3) uint8 RGB at store resolution
+    masks: np.ndarray | None = None  # (N, H, W) uint8 labels (255 where a frame has no mask)
+    has_mask: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return self.image.shape[0]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.image.shape[-2], self.image.shape[-1]
+
+    def select(self, index) -> AttentionMaps:
+        """The frames at ``index`` (a boolean mask, indices or a slice)."""
+        pick = {}
+        for name in ("image", "image_share", "tactile_share", "tactile", "session_id", "frame_index", "position",
+                     "timestamps_ns", "contact", "frames", "masks", "has_mask"):
+            v = getattr(self, name)
+            pick[name] = None if v is None else v[index]
+        return replace(self, **pick)
+
+    def sessions(self) -> list[str]:
+        """Session ids in order of first appearance."""
+        if self.session_id is None:
+            return []
+        return list(dict.fromkeys(self.session_id.tolist()))
+
+    def display_maps(self) -> np.ndarray:
+        """(N, k, gh, gw): the maps to draw side by side (every layer, or every head; k = 1 otherwise)."""
+        x = self.image
+        return x.reshape(x.shape[0], -1, *self.grid)
+
+    def display_tactile(self) -> np.ndarray | None:
+        """(N, T): per-pad attention to draw (the last layer's; heads averaged)."""
+        if self.tactile is None:
+            return None
+        t = self.tactile
+        if "layer" in self.dims:
+            t = t[:, -1]
+        if "head" in self.dims:
+            t = t.mean(axis=1)
+        return t
+
+
+# ---- computing ------------------------------------------------------------------------------------------
+def _as_input(model: FusionMAE, images, device) -> torch.Tensor:
+    """Model input from normalised float tensors (as-is) or uint8 frames (N, H, W, 3) / (N, 3, H, W)."""
+    from vtmae.encode import normalise
+
+    if isinstance(images, torch.Tensor) and images.is_floating_point():
+        return images.to(device)
+    x = np.asarray(images.cpu() if isinstance(images, torch.Tensor) else images)
+    if x.ndim == 3:
+        x = x[None]
+    if x.shape[-1] == 3 and x.shape[1] != 3:
+        x = x.transpose(0, 3, 1, 2)
+    s = model.cfg.image_size
+    if x.shape[-2:] != (s, s):
+        x = np.stack([cv2.resize(im.transpose(1, 2, 0), (s, s), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+                      for im in x])
+    return normalise(np.ascontiguousarray(x, np.uint8), device)
+
+
+def attention_rollout(attn: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Attention rollout (Abnar & Zuidema 2020) through blocks in order: per block the head-averaged
+    matrix A, Â = (A + I) with rows renormalised, R_l = Â_l · R_(l-1). Returns R after every block
+    ((B, N, N) each; rows sum to 1)."""
+    out, r = [], None
+    for a in attn:
+        a = a.float().mean(dim=1)
+        eye = torch.eye(a.shape[-1], dtype=a.dtype, device=a.device)
+        a = a + eye
+        a = a / a.sum(dim=-1, keepdim=True)
+        r = a if r is None else a @ r
+        out.append(r)
+    return out
+
+
+def _blocks_for(layer, depth: int, use_rollout: bool) -> tuple[list[int], list[int]]:
+    """(blocks to record, blocks whose maps are returned)."""
+    if layer == "last":
+        chosen = [depth - 1]
+    elif layer == "all":
+        chosen = list(range(depth))
+    else:
+        i = int(layer)
+        if not -depth <= i < depth:
+            raise ValueError(f"layer {layer}: the encoder has {depth} blocks")
+        chosen = [i % depth]
+    record = list(range(max(chosen) + 1)) if use_rollout else chosen
+    return record, chosen
+
+
+def _f32(v: np.ndarray | None) -> np.ndarray | None:
+    return None if v is None else v.astype(np.float32)
+
+
+@torch.no_grad()
+def ipl_attention_maps(model: FusionMAE, images, tactile=None, layer: str | int = "last", heads: str = "mean",
+                       rollout: bool = False, batch_size: int = 64, device=None) -> AttentionMaps:
+    """The IPL token's attention over the image patches and tactile tokens of every frame.
+
+    ``images``: normalised model input (B, 3, S, S) float, or uint8 RGB frames (N, H, W, 3) (resized and
+    normalised like training). ``tactile``: (N, T) binary contacts (required when the model uses touch).
+    ``layer``: "last", a block index, or "all" (a layer axis). ``heads``: "mean" or "each" (a head axis;
+    not with rollout, which averages heads by definition). ``rollout``: attention rollout up to the
+    chosen block(s) instead of the block's own attention.
+    """
+    if layer not in LAYERS and not isinstance(layer, (int, np.integer)):
+        raise ValueError(f"layer {layer!r}: expected 'last', 'all' or a block index")
+    if heads not in HEADS:
+        raise ValueError(f"heads {heads!r}: expected 'mean' or 'each'")
+    if rollout and heads == "each":
+        raise ValueError("rollout averages the heads (Abnar & Zuidema); use heads='mean' with rollout")
+    if not model.use_image:
+        raise ValueError("the model has no image tokens (modalities 'T'): there is no image attention map")
+    device = device or next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    if not isinstance(images, torch.Tensor):
+        images = np.asarray(images)
+        images = images[None] if images.ndim == 3 else images
+    n = images.shape[0]
+    t = None
+    if model.use_tactile:
+        if tactile is None:
+            raise ValueError("the model uses touch: pass the frames' tactile vectors")
+        t = torch.as_tensor(np.asarray(tactile.cpu() if isinstance(tactile, torch.Tensor) else tactile),
+                            dtype=torch.float32).reshape(n, -1)
+    sl = model.token_slices()
+    depth = len(model.blocks)
+    record, chosen = _blocks_for(layer, depth, rollout)
+    rows = []  # per batch: (B, layers, heads or 1, N_tokens)
+    try:
+        with record_attention(model, record) as maps:
+            for start in range(0, n, batch_size):  # frames converted batch by batch: bounded memory
+                x = _as_input(model, images[start:start + batch_size], device)
+                model.encode_tokens(x, None if t is None else t[start:start + batch_size].to(device))
+                if rollout:
+                    r = attention_rollout([maps[i] for i in record])
+                    rows.append(torch.stack([r[i][:, 0] for i in chosen], dim=1)[:, :, None].float().cpu())
+                else:
+                    a = torch.stack([maps[i][:, :, 0] for i in chosen], dim=1).float()
+                    if heads == "mean":
+                        a = a.mean(dim=2, keepdim=True)
+                    rows.append(a.cpu())
+    finally:
+        model.train(was_training)
+    row = torch.cat(rows).numpy().astype(np.float64)  # (N, layers, heads, tokens)
+    img = row[..., sl["image"]]
+    image_share = img.sum(-1)
+    g = model.cfg.image_size // model.cfg.patch_size
+    image = (img / np.maximum(image_share[..., None], 1e-30)).reshape(*img.shape[:-1], g, g)
+    tac = row[..., sl["tactile"]] if "tactile" in sl else None
+    tactile_share = tac.sum(-1) if tac is not None else np.zeros_like(image_share)
+    dims = ["frame", "layer", "head"]
+    if layer != "all":
+        image, image_share, tactile_share = image[:, 0], image_share[:, 0], tactile_share[:, 0]
+        tac = None if tac is None else tac[:, 0]
+        dims.remove("layer")
+    if heads == "mean":
+        ax = 2 if "layer" in dims else 1
+        image, image_share, tactile_share = (np.take(v, 0, axis=ax) for v in (image, image_share, tactile_share))
+        tac = None if tac is None else np.take(tac, 0, axis=ax)
+        dims.remove("head")
+    meta = {"layer": layer if isinstance(layer, str) else int(layer), "heads": heads, "rollout": bool(rollout),
+            "modalities": model.cfg.modalities, "image_size": model.cfg.image_size, "patch_size": model.cfg.patch_size}
+    return AttentionMaps(_f32(image), _f32(image_share), _f32(tactile_share), _f32(tac), (*dims, "y", "x"), chosen,
+                         heads, bool(rollout), meta=meta)
+
+
+def store_attention(model: FusionMAE, data, sessions: list[str] | None = None, split: str | None = None,
+                    stride: int = 1, layer: str | int = "last", heads: str = "mean", rollout: bool = False,
+                    batch_size: int = 64, with_frames: bool = True, with_masks: bool = True,
+                    max_frames: int | None = None) -> AttentionMaps:
+    """:func:`ipl_attention_maps` of a store's frames (``sessions``, or a ``split``, or all; every
+    ``stride``-th frame), with session ids, frame indices, timestamps, contacts and, on request, the
+    frames (store resolution) and hand/object masks. ``data`` is a store path (or list), or a Dataset."""
+    import vtdata
+    from vtmae.encode import frames_table
+
+    ds = vtdata.open(data) if isinstance(data, (str, Path, list, tuple)) else data
+    try:
+        df = frames_table(ds, None if sessions else split)
+        if sessions:
+            unknown = set(sessions) - set(ds.sessions.index)
+            if unknown:
+                raise KeyError(f"unknown session(s) {', '.join(sorted(unknown))}")
+            df = df[df.session_id.isin(sessions)].reset_index(drop=True)
+        if stride > 1:
+            df = df[df.position % stride == 0].reset_index(drop=True)
+        if max_frames is not None:
+            df = df.iloc[:max_frames].reset_index(drop=True)
+        if not len(df):
+            raise ValueError(f"no frames selected (sessions={sessions}, split={split!r})")
+        frames = np.stack([ds.image(s, int(p)) for s, p in zip(df.session_id, df.position)])  # RGB, store size
+        tactile = np.stack(df["tactile"].to_numpy()).astype(np.uint8)
+        maps = ipl_attention_maps(model, frames, tactile if model.use_tactile else None, layer=layer, heads=heads,
+                                  rollout=rollout, batch_size=batch_size)
+        maps.session_id = df.session_id.to_numpy().astype(str)
+        maps.frame_index = df.frame_index.to_numpy().astype(np.int64)
+        maps.position = df.position.to_numpy().astype(np.int64)
+        maps.timestamps_ns = df.timestamp_ns.to_numpy().astype(np.int64)
+        maps.contact = tactile
+        if with_frames:
+            maps.frames = np.ascontiguousarray(frames)
+        if with_masks:
+            from vtmae.analysis import read_masks
+
+            maps.masks, maps.has_mask = read_masks(ds, df.session_id, df.position)
+    finally:
+        if ds is not data:
+            ds.close()
+    return maps
+
+
+# ---- drawing --------------------------------------------------------------------------------------------
+def _lut(cmap: str) -> np.ndarray:
+    import matplotlib as mpl
+
+    return (mpl.colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+
+
+def upsample(grid: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A (gh, gw) map to (H, W) by bilinear interpolation (values keep their scale, not their sum)."""
+    h, w = size
+    return cv2.resize(np.asarray(grid, np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def overlay(frame: np.ndarray, grid: np.ndarray, alpha: float = 0.5, cmap: str = "jet", vmax: float | None = None,
+            vmin: float = 0.0) -> np.ndarray:
+    """The map upsampled to the frame and blended over it: (H, W, 3) uint8, the frame's own size.
+
+    Colour scale ``[vmin, vmax]`` (default: the map's maximum, so the map's peak is the hottest colour).
+    """
+    frame = np.asarray(frame, np.uint8)
+    h, w = frame.shape[:2]
+    up = upsample(grid, (h, w))
+    top = float(up.max()) if vmax is None else float(vmax)
+    scaled = np.clip((up - vmin) / max(top - vmin, 1e-12), 0.0, 1.0)
+    colour = _lut(cmap)[(scaled * 255).astype(np.uint8)]
+    rgb = frame if frame.ndim == 3 else np.repeat(frame[..., None], 3, axis=2)
+    return ((1.0 - alpha) * rgb + alpha * colour).round().clip(0, 255).astype(np.uint8)
+
+
+class HandPanel:
+    """Renders the 20 pads in their hand layout (``vtdata.plot.hand_diagram``) to RGB arrays of a fixed
+    pixel size: pad colour = attention (``cmap``), pads in contact outlined in red, a caption on top."""
+
+    def __init__(self, layout, height: int, width: int | None = None, cmap: str = "viridis"):
+        import matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        from vtdata.plot import hand_diagram
+
+        self.height, self.width = int(height), int(width or height)
+        dpi = 100
+        self.fig = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)  # no pyplot, no global state
+        self.canvas = FigureCanvasAgg(self.fig)
+        self.ax = self.fig.add_axes((0.02, 0.08, 0.96, 0.72))
+        self.layout = layout
+        self.patches = hand_diagram(self.ax, np.zeros(len(layout)), layout, cmap=cmap)
+        for lbl in self.ax.get_xticklabels():
+            lbl.set_fontsize(max(3, self.height / 45))
+        self.cmap = matplotlib.colormaps[cmap]
+        self.text = self.fig.text(0.5, 0.98, "", ha="center", va="top", fontsize=max(3.5, self.height / 30))
+
+    def render(self, values: np.ndarray | None, contact: np.ndarray | None = None, vmax: float | None = None,
+               caption: str = "") -> np.ndarray:
+        vals = np.zeros(len(self.layout)) if values is None else np.asarray(values, float)
+        top = float(vals.max()) if vmax is None else float(vmax)
+        for k, p in enumerate(self.patches.values()):
+            p.set_facecolor("#dddddd" if values is None else self.cmap(float(np.clip(vals[k] / max(top, 1e-12), 0, 1))))
+            on = contact is not None and bool(contact[k])
+            p.set_edgecolor("#e00000" if on else "#444444")
+            p.set_linewidth(max(1.0, self.height / 60) if on else 0.6)
+        self.text.set_text(caption)
+        self.canvas.draw()
+        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
+
+
+def auto_zoom(frame_height: int, target: int = 192) -> int:
+    """An integer zoom that makes small store frames readable (1 for frames of ``target`` px or more)."""
+    return max(1, math.ceil(target / max(frame_height, 1)))
+
+
+def frame_panel(frame: np.ndarray, maps: np.ndarray, pads: HandPanel | None, pad_values=None, contact=None,
+                zoom: int = 1, alpha: float = 0.5, cmap: str = "jet", vmax: float | None = None,
+                pad_vmax: float | None = None, caption: str = "") -> np.ndarray:
+    """One frame: the overlay of every map in ``maps`` ((k, gh, gw) or (gh, gw)) side by side, each
+    ``zoom`` × the frame's size, then the hand panel. (zoom·H, k·zoom·W + panel width, 3) uint8."""
+    maps = np.asarray(maps)
+    maps = maps[None] if maps.ndim == 2 else maps
+    tiles = [overlay(frame, m, alpha, cmap, vmax) for m in maps]
+    if zoom > 1:
+        tiles = [cv2.resize(t, (t.shape[1] * zoom, t.shape[0] * zoom), interpolation=cv2.INTER_NEAREST) for t in tiles]
+    if pads is not None:
+        tiles.append(pads.render(pad_values, contact, pad_vmax, caption))
+    return np.concatenate(tiles, axis=1)
+
+
+def tile(images: list[np.ndarray], cols: int) -> np.ndarray:
+    """Images of one size on a grid, ``cols`` wide (blank tiles fill the last row)."""
+    h, w = images[0].shape[:2]
+    rows = math.ceil(len(images) / cols)
+    out = np.full((rows * h, cols * w, 3), 255, np.uint8)
+    for i, im in enumerate(images):
+        r, c = divmod(i, cols)
+        out[r * h:(r + 1) * h, c * w:(c + 1) * w] = im
+    return out
+
+
+def write_video(path: str | Path, images: list[np.ndarray], fps: float) -> Path:
+    """RGB frames to an MP4 (OpenCV's ``mp4v``); odd sizes are padded to even."""
+    h, w = images[0].shape[:2]
+    he, we = h + h % 2, w + w % 2
+    path = Path(path)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (we, he))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV cannot write MP4 (mp4v) to {path}")
+    try:
+        for im in images:
+            if (he, we) != im.shape[:2]:
+                im = cv2.copyMakeBorder(im, 0, he - h, 0, we - w, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+            writer.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    return path
+
+
+def _imwrite(path: Path, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise RuntimeError(f"cannot write {path}")
+
+
+def save_npz(path: str | Path, maps: AttentionMaps, **attrs) -> Path:
+    """The raw maps in one ``.npz`` (loads with ``allow_pickle=False``): ``maps`` (frames, [layer], [head],
+    gh, gw) on the patch grid, ``image_share``, ``tactile_share``, ``tactile_attention`` (touch models),
+    ``session_id``, ``frame_index``, ``timestamps_ns``, ``contact``, ``dims``, ``layers`` and ``attrs`` (JSON)."""
+    arrays = {"maps": maps.image, "image_share": maps.image_share, "tactile_share": maps.tactile_share,
+              "dims": np.array(maps.dims), "layers": np.array(maps.layers, np.int64),
+              "attrs": np.array(json.dumps({**maps.meta, **attrs}, default=str))}
+    if maps.tactile is not None:
+        arrays["tactile_attention"] = maps.tactile
+    for name in ("session_id", "frame_index", "timestamps_ns", "contact"):
+        v = getattr(maps, name)
+        if v is not None:
+            arrays[name] = v
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def export(maps: AttentionMaps, out: str | Path, layout=None, video: bool = False, frame_pngs: bool = True,
+           grid_frames: int = 12, grid_cols: int = 4, zoom: int | None = None, alpha: float = 0.5,
+           cmap: str = "jet", scale: str = "session", attrs: dict | None = None) -> dict:
+    """Write ``OUT/attention.npz`` and per session ``OUT/<session>/``: ``overlay_<frame>.png`` (the overlay
+    alone at the frame's size; k maps side by side for layer='all' / heads='each'), ``frame_<frame>.png``
+    (overlay zoomed + the pads in their hand layout), ``grid.png`` (``grid_frames`` evenly spaced panels)
+    and, with ``video``, ``attention.mp4`` (every panel). ``scale``: "session" (one colour scale per
+    session, so intensities compare across its frames) or "frame". Returns the paths written."""
+    from vtdata.layout import load_layout
+    from vtdata.plot import pick_frames
+
+    if maps.frames is None or maps.session_id is None:
+        raise ValueError("export needs frames and session ids (use store_attention, with_frames=True)")
+    if scale not in ("session", "frame"):
+        raise ValueError(f"scale {scale!r}: expected 'session' or 'frame'")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    layout = layout or load_layout()
+    written: dict = {"npz": str(save_npz(out / "attention.npz", maps, **(attrs or {}))), "sessions": {}}
+    h = maps.frames.shape[1]
+    zoom = zoom or auto_zoom(h)
+    pads = HandPanel(layout, h * zoom)
+    disp = maps.display_maps()
+    pad_vals = maps.display_tactile()
+    for sid in maps.sessions():
+        idx = np.flatnonzero(maps.session_id == sid)
+        sdir = out / sid
+        sdir.mkdir(exist_ok=True)
+        vmax = float(disp[idx].max()) if scale == "session" else None
+        pvmax = float(pad_vals[idx].max()) if (pad_vals is not None and scale == "session") else None
+        t0 = int(maps.timestamps_ns[idx[0]]) if maps.timestamps_ns is not None else 0
+        panels = []
+        for i in idx:
+            fi = int(maps.frame_index[i]) if maps.frame_index is not None else int(i)
+            t = (int(maps.timestamps_ns[i]) - t0) / 1e9 if maps.timestamps_ns is not None else 0.0
+            n_on = int(maps.contact[i].sum()) if maps.contact is not None else 0
+            share = (f"tactile share {maps.tactile_share[i].mean():.3f}" if maps.tactile is not None
+                     else "image-only model")
+            caption = f"frame {fi}  {t:.2f} s\n{share}  ({n_on} pad{'' if n_on == 1 else 's'} on)"
+            strip = np.concatenate([overlay(maps.frames[i], m, alpha, cmap, vmax) for m in disp[i]], axis=1)
+            if frame_pngs:
+                _imwrite(sdir / f"overlay_{fi:06d}.png", strip)
+            panel = frame_panel(maps.frames[i], disp[i], pads, None if pad_vals is None else pad_vals[i],
+                                None if maps.contact is None else maps.contact[i], zoom, alpha, cmap, vmax, pvmax,
+                                caption)
+            if frame_pngs:
+                _imwrite(sdir / f"frame_{fi:06d}.png", panel)
+            panels.append(panel)
+        picked = pick_frames(len(panels), grid_frames)
+        rows = math.ceil(len(picked) / grid_cols)
+        grid = tile([panels[j] for j in picked], math.ceil(len(picked) / rows))  # balanced: 6 -> 2 x 3
+        _imwrite(sdir / "grid.png", grid)
+        entry = {"frames": len(idx), "grid": str(sdir / "grid.png")}
+        if video:
+            ts = maps.timestamps_ns[idx] if maps.timestamps_ns is not None else None
+            fps = 1e9 / float(np.median(np.diff(ts))) if ts is not None and len(ts) > 1 else 10.0
+            entry["video"] = str(write_video(sdir / "attention.mp4", panels, fps))
+        written["sessions"][sid] = entry
+    return written
+
+
+def summarise(maps: AttentionMaps) -> dict:
+    """Per session and overall: tactile share and (where masks exist) hand/object lift, contact vs not."""
+    from vtmae.analysis import frame_lifts, lift_report
+
+    def reduce(x):  # per frame: average the head/layer axes
+        return x.reshape(len(x), -1).mean(axis=1) if x.ndim > 1 else x
+
+    share = reduce(maps.tactile_share)
+    lifts = np.full(len(maps), np.nan)
+    if maps.masks is not None:
+        lifts = reduce(frame_lifts(maps, maps.masks, maps.has_mask))
+    contact = maps.contact if maps.contact is not None else np.zeros((len(maps), 1))
+    report = {"all": lift_report(lifts, contact, share), "sessions": {}}
+    for sid in maps.sessions():
+        sel = maps.session_id == sid
+        report["sessions"][sid] = lift_report(lifts[sel], contact[sel], share[sel])
+    return report
+
+
+def attention_command(checkpoint, data, out, sessions=None, split=None, layer="last", heads="mean",
+                      rollout=False, video=False, stride=1, grid_frames=12, zoom=None, batch_size=64,
+                      device="cpu", frame_pngs=True) -> dict:
+    """``vtmae attention``: :func:`store_attention` + :func:`export` + ``summary.json``."""
+    import vtdata
+    from vtmae.checkpoint import load_model, resolve
+
+    model, _ = load_model(checkpoint, device)
+    ds = vtdata.open(data)
+    try:
+        if not sessions and split:
+            from vtmae.encode import frames_table
+
+            if not len(frames_table(ds, split)):
+                split = None  # like `vtmae reconstruct`: fall back to every frame
+        maps = store_attention(model, ds, sessions=sessions, split=split, stride=stride, layer=layer, heads=heads,
+                               rollout=rollout, batch_size=batch_size)
+        layout = ds.layout
+    finally:
+        ds.close()
+    attrs = {"checkpoint": str(resolve(checkpoint))}
+    written = export(maps, out, layout, video=video, grid_frames=grid_frames, zoom=zoom, frame_pngs=frame_pngs,
+                     attrs=attrs)
+    summary = {**maps.meta, **attrs, "frames": len(maps), "summary": summarise(maps), "written": written}
+    Path(out, "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
+    return summary

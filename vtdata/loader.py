@@ -43,8 +43,27 @@ def assign_shards(n_shards: int, seed: int, epoch: int, slot: int, n_slots: int)
     return mine or [order[slot % n_shards]]
 
 
+_NPY_HEADERS: dict[bytes, tuple[int, np.dtype, tuple]] = {}
+
+
 def _npy(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    """A ``.npy`` member. Each distinct header is parsed once by numpy (no pickles), then reused: the
+    samples of a store share a handful of headers, and np.load's per-call parsing was a third of a
+    small member's cost."""
+    key = bytes(data[:128])
+    hit = _NPY_HEADERS.get(key)
+    if hit is None:
+        buf = io.BytesIO(data)
+        version = np.lib.format.read_magic(buf)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(buf)
+        if fortran or dtype.hasobject:
+            return np.load(io.BytesIO(data), allow_pickle=False)
+        hit = (buf.tell(), dtype, shape)
+        if len(_NPY_HEADERS) < 64 and hit[0] <= 128:
+            _NPY_HEADERS[key] = hit
+    offset, dtype, shape = hit
+    return np.frombuffer(data, dtype=dtype, offset=offset, count=int(np.prod(shape))).reshape(shape)
 
 
 class ShardSamples(IterableDataset):
@@ -121,10 +140,11 @@ class ShardSamples(IterableDataset):
 
 
 def _image_tensor(img: np.ndarray, fmt: str) -> torch.Tensor:
+    """CHW as a view: the batch's stack makes the one contiguous copy."""
     if fmt == "uint8":
-        return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+        return torch.from_numpy(img).permute(2, 0, 1)
     x = (img.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+    return torch.from_numpy(x).permute(2, 0, 1)
 
 
 def _collate(samples: list[dict]) -> dict:

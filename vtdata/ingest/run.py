@@ -30,7 +30,7 @@ from vtdata.ingest.session import (
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
-from vtdata.store.writer import Frame, Writer, tar_writer
+from vtdata.store.writer import Frame, SampleTar, Writer
 
 
 @dataclass
@@ -142,9 +142,9 @@ def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) ->
     frag = Path(tempfile.mkdtemp(prefix="frag-", dir=out_dir))
     rows = []
     with open(frag / "samples.tar", "wb") as fh:
-        tar = tar_writer(fh)
+        tar = SampleTar(fh)
         for i, frame in enumerate(produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)):
-            tar.write({"__key__": f"f{i:06d}", **frame.members})
+            tar.write(f"f{i:06d}", frame.members)
             rows.append(frame.row)
         tar.close()
     session = finish_session(prep)

@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import webdataset as wds
 
 from vtdata.manifest import validate_manifest
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
@@ -54,16 +53,31 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def tar_writer(fh) -> wds.TarWriter:
-    """A TarWriter with fixed owner, mode and mtime (reproducible bytes) and plain ustar headers.
+class SampleTar:
+    """WebDataset samples into a tar: members ``{key}.{ext}`` in sorted order, fixed owner, mode and
+    mtime (reproducible bytes), plain ustar headers.
 
-    webdataset 1.0 computes its ``format`` argument but never passes it to tarfile, which then writes
-    PAX headers (slower; a different layout); setting the stream's format before the first member
-    restores ustar. Our member names are short ASCII, which ustar holds.
+    Written with the standard library rather than ``webdataset.TarWriter``: importing webdataset
+    imports torch (half a gigabyte of resident memory and a second of start-up in every ingest worker,
+    for a writer that needs neither), and its TarWriter ignores its ``format`` argument. The readers
+    (``Dataset.torch``) are webdataset's.
     """
-    tar = wds.TarWriter(fh, user="", group="", mode=0o444, mtime=0)
-    tar.tarstream.format = tarfile.USTAR_FORMAT
-    return tar
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.tar = tarfile.open(fileobj=fh, mode="w", format=tarfile.USTAR_FORMAT)  # noqa: SIM115 (closed in close())
+
+    def write(self, key: str, members: dict[str, bytes]) -> None:
+        for ext in sorted(members):
+            data = members[ext]
+            info = tarfile.TarInfo(f"{key}.{ext}")
+            info.size, info.mtime, info.mode = len(data), 0, 0o444
+            info.uid = info.gid = 0
+            info.uname = info.gname = ""
+            self.tar.addfile(info, io.BytesIO(data))
+
+    def close(self) -> None:
+        self.tar.close()  # the end-of-archive blocks; the file object stays open
 
 
 def _member_bytes(size: int) -> int:
@@ -75,7 +89,7 @@ class _OpenShard:
     name: str
     tmp: Path
     fh: io.BufferedWriter
-    tar: wds.TarWriter
+    tar: SampleTar
     pos: int = 0
     samples: int = 0
     sessions: list[str] = field(default_factory=list)
@@ -193,7 +207,7 @@ class Writer:
             if name == "jpg":
                 image_offset = pos + _BLOCK
             pos += _member_bytes(len(members[name]))
-        shard.tar.write({"__key__": key, **members})
+        shard.tar.write(key, members)
         shard.pos = pos
         shard.samples += 1
         return {**frame.row, "session_id": sid, "frame_index": index, "split": split, "shard": shard.name,
@@ -205,7 +219,7 @@ class Writer:
             name = f"shards/{split}-{n:06d}.tar"
             tmp = self.root / "shards" / f".{split}-{n:06d}.tar.tmp"
             fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
-            tar = tar_writer(fh)
+            tar = SampleTar(fh)
             self._open[split] = _OpenShard(name, tmp, fh, tar)
         return self._open[split]
 
@@ -220,7 +234,7 @@ class Writer:
             fh.truncate(pos)
         # reopen for appending further sessions
         fh = open(shard.tmp, "ab")  # noqa: SIM115
-        tar = tar_writer(fh)
+        tar = SampleTar(fh)
         self._open[split] = _OpenShard(shard.name, shard.tmp, fh, tar, pos, samples, shard.sessions)
 
     @staticmethod

@@ -250,3 +250,16 @@ def test_validate_cli_exit_status(store, tmp_path):
     assert _cli("validate", str(root)).returncode == 0
     res = _cli("validate", str(tmp_path / "nothing"))
     assert res.returncode == 1 and "missing" in res.stderr
+
+
+def test_real_sample_bags_without_camera_or_tactile_fail_clearly(samples_dir, tmp_path):
+    """Every file in ../shared/samples lacks the glove roles: each fails with what was found, none crashes."""
+    res = _cli("ingest", str(samples_dir), "--out", str(tmp_path / "store"), "--no-progress")
+    assert res.returncode == 1
+    assert "Traceback" not in res.stderr
+    assert "0 ingested" in res.stdout
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) >= 10
+    role_errors = [e for e in errors if "no topic for required role" in e]
+    assert role_errors and all("Found:" in e for e in role_errors)
+    assert any("/chatter" in e or "std_msgs/msg/String" in e for e in role_errors)

@@ -96,6 +96,7 @@ def jpeg_floor(ds: vtdata.Dataset, n: int, workers: int = 2) -> float:
     blobs = blobs[:n]
     chunks = [blobs[i::workers] for i in range(workers)]
     with mp.get_context("forkserver").Pool(workers) as pool:
+        pool.map(_decode_all, [blobs[:8]] * workers)  # workers started and warm before timing
         t = time.perf_counter()
         total = sum(pool.map(_decode_all, chunks))
         return total / (time.perf_counter() - t)
@@ -113,7 +114,8 @@ def loader_rate(ds: vtdata.Dataset, n: int, workers: int = 2, batch: int = 64) -
 
 
 # -- the prior work's layout: a PNG per frame and a pickle per session -----------------------------------
-def build_png_folder(ds: vtdata.Dataset, root: Path, n: int) -> Path:
+def build_png_folder(ds: vtdata.Dataset, root: Path, n: int, capture: tuple[int, int] = (640, 480)) -> Path:
+    """Frames as PNG files at capture resolution (as the released data holds them), tactile pickled per session."""
     if (root / "done").exists():
         return root
     written = 0
@@ -122,7 +124,8 @@ def build_png_folder(ds: vtdata.Dataset, root: Path, n: int) -> Path:
         frames = ds.frames(columns=["frame_index", "tactile"], filter={"session": sid}, pandas=True)
         grids = []
         for i, tac in zip(frames.frame_index, frames.tactile):
-            cv2.imwrite(str(root / "videos" / sid / f"{sid}_idx={i}.png"), cv2.cvtColor(ds.image(sid, int(i)), cv2.COLOR_RGB2BGR))
+            frame = cv2.resize(cv2.cvtColor(ds.image(sid, int(i)), cv2.COLOR_RGB2BGR), capture, interpolation=cv2.INTER_CUBIC)
+            cv2.imwrite(str(root / "videos" / sid / f"{sid}_idx={i}.png"), frame)
             grids.append([float(v) for v in tac])
             written += 1
             if written >= n:
@@ -137,9 +140,11 @@ def build_png_folder(ds: vtdata.Dataset, root: Path, n: int) -> Path:
 
 
 class PngFolder(torch.utils.data.Dataset):
-    """The baseline reader: list PNG files, unpickle each session's tactile, decode one PNG per item."""
+    """The baseline reader: list PNG files, unpickle each session's tactile, decode one PNG per item and
+    bring it to the training size (224), as a loader over the released layout must."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, size: int = 224):
+        self.size = size
         self.items = []
         self.tactile = {}
         for pkl in sorted((root / "tactile").glob("*.pkl")):
@@ -153,12 +158,17 @@ class PngFolder(torch.utils.data.Dataset):
 
     def __getitem__(self, k: int):
         path, sid, i = self.items[k]
-        img = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        h, w = img.shape[:2]
+        s = min(h, w)
+        img = img[(h - s) // 2 : (h - s) // 2 + s, (w - s) // 2 : (w - s) // 2 + s]
+        img = cv2.cvtColor(cv2.resize(img, (self.size, self.size), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
         return torch.from_numpy(img.transpose(2, 0, 1).copy()), torch.tensor(self.tactile[sid][i])
 
 
 def png_rate(root: Path, workers: int = 2, batch: int = 64) -> float:
-    loader = torch.utils.data.DataLoader(PngFolder(root), batch_size=batch, shuffle=True, num_workers=workers)
+    loader = torch.utils.data.DataLoader(PngFolder(root), batch_size=batch, shuffle=True, num_workers=workers,
+                                         multiprocessing_context="forkserver")
     it = iter(loader)
     next(it)
     t, count = time.perf_counter(), 0
@@ -226,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"frames": len(ds)}
     out["jpeg_floor_sps"] = round(jpeg_floor(ds, args.sample), 1)
     out["loader_sps"] = round(loader_rate(ds, args.sample), 1)
-    png = build_png_folder(ds, args.cache / f"png-{args.sample}", args.sample)
+    png = build_png_folder(ds, args.cache / f"png640-{args.sample}", args.sample)
     out["png_pickle_sps"] = round(png_rate(png), 1)
     out["ratio_loader_vs_floor"] = round(out["loader_sps"] / out["jpeg_floor_sps"], 3)
     out["ratio_loader_vs_png"] = round(out["loader_sps"] / out["png_pickle_sps"], 2)

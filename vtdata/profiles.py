@@ -73,7 +73,8 @@ def detect(topics: dict[str, str], profile: Profile | None = None, source: str =
     A role takes the profile's topic when present with an accepted type; otherwise the one topic of an
     accepted type not already taken, using the role's name hints to break ties.
     """
-    profiles = [profile] if profile else [load_profile(n) for n in available_profiles()]
+    # readers report types in ROS2 form, so a mismatch is best explained against the ROS2 profile
+    profiles = [profile] if profile else sorted((load_profile(n) for n in available_profiles()), key=lambda p: -p.ros_version)
     errors = []
     for prof in profiles:
         try:

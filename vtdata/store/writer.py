@@ -34,6 +34,7 @@ from vtdata.tables import table_schema
 MANIFEST = "manifest.json"
 SCHEMA_VERSION = 1
 _BLOCK = 512
+_ROWS_PER_CHUNK = 4096
 
 
 @dataclass
@@ -98,7 +99,7 @@ class _OpenShard:
 @dataclass
 class _Pending:
     session: dict
-    frames: list[dict]
+    frames: pa.Table
     streams: pa.Table | None
 
 
@@ -159,20 +160,26 @@ class Writer:
             raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
         shard = self._shard(split)
         start_pos, start_samples = shard.pos, shard.samples
-        rows = []
+        rows, chunks, n = [], [], 0
+        schema = table_schema("frames")
         try:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
+                if len(rows) == _ROWS_PER_CHUNK:  # columnar as we go: Python rows of a long session cost ~1 KB each
+                    chunks.append(pa.Table.from_pylist(rows, schema))
+                    n, rows = n + len(rows), []
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             raise
-        session["n_frames"] = len(rows)
+        chunks.append(pa.Table.from_pylist(rows, schema))
+        n += len(rows)
+        session["n_frames"] = n
         shard.sessions.append(sid)
         self._known.add(sid)
-        self._pending.setdefault(split, []).append(_Pending(dict(session), rows, streams))
+        self._pending.setdefault(split, []).append(_Pending(dict(session), pa.concat_tables(chunks), streams))
         if shard.pos >= self.shard_bytes:
             self._close_shard(split)
-        return len(rows)
+        return n
 
     def close(self) -> None:
         """Close open shards and publish everything written."""
@@ -266,14 +273,14 @@ class Writer:
         n = sum(1 for t in self.manifest["tables"] if t["kind"] == "sessions")
         part = f"part-{n:06d}.parquet"
         self._write_table("sessions", part, [pa.Table.from_pylist([p.session], table_schema("sessions")) for p in pending])
-        self._write_table("frames", part, [pa.Table.from_pylist(p.frames, table_schema("frames")) for p in pending])
+        self._write_table("frames", part, [p.frames for p in pending])
         streams = [p.streams for p in pending if p.streams is not None and p.streams.num_rows]
         if streams:
             self._write_table("streams", part, streams)
         self.manifest["sessions"].extend(p.session["session_id"] for p in pending)
         counts = self.manifest.setdefault("counts", {})
         counts["sessions"] = len(self.manifest["sessions"])
-        counts["frames"] = counts.get("frames", 0) + sum(len(p.frames) for p in pending)
+        counts["frames"] = counts.get("frames", 0) + sum(p.frames.num_rows for p in pending)
         validate_manifest(self.manifest, source=str(self.root / MANIFEST))
         atomic_write_json(self.root / MANIFEST, self.manifest)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -46,6 +47,29 @@ class Plan:
     read_stats: object = None  # the reader's stats after pass 1 (pass 2 restarts them)
 
 
+class _Rows:
+    """Append-only float32 rows of a fixed width, stored in numpy blocks."""
+
+    def __init__(self, width: int, block: int = 8192):
+        self.width, self.block = width, block
+        self._blocks: list[np.ndarray] = []
+        self._n = 0
+
+    def append(self, row: np.ndarray) -> None:
+        if self._n % self.block == 0:
+            self._blocks.append(np.empty((self.block, self.width), np.float32))
+        self._blocks[-1][self._n % self.block] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def array(self) -> np.ndarray:
+        if not self._blocks:
+            return np.zeros((0, self.width), np.float32)
+        return np.concatenate(self._blocks)[: self._n]
+
+
 def session_id_for(source_sha256: str) -> str:
     return source_sha256[:16]
 
@@ -63,9 +87,10 @@ def _stamp(rec) -> int:
 def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer) -> Plan:
     """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted."""
     n = len(layout)
-    cam_stamp, cam_log, cam_has_header = [], [], True
-    tac_stamp, tac_log, tac_vals = [], [], []
-    jnt_stamp, jnt_log, jnt_vals, joint_names = [], [], [], None
+    # compact columns: a Python int or small array per message would cost ~10x the bytes on long sessions
+    cam_stamp, cam_log, cam_has_header = array("q"), array("q"), True
+    tac_stamp, tac_log, tac_vals = array("q"), array("q"), _Rows(n)
+    jnt_stamp, jnt_log, jnt_vals, joint_names = array("q"), array("q"), None, None
     counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0}
     warnings: list[str] = []
     info, cam_info = {}, None
@@ -95,6 +120,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
             pos = np.asarray(rec.payload.position, dtype=np.float32)
             if joint_names is None:
                 joint_names = list(rec.payload.names)
+                jnt_vals = _Rows(len(joint_names))
             if pos.shape != (len(joint_names),) or not np.all(np.isfinite(pos)):
                 counts["joints_bad"] += 1
                 continue
@@ -111,7 +137,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
 
     cam_stamp_a, cam_log_a = np.asarray(cam_stamp, np.int64), np.asarray(cam_log, np.int64)
     tac_stamp_a, tac_log_a = np.asarray(tac_stamp, np.int64), np.asarray(tac_log, np.int64)
-    tac_v = np.asarray(tac_vals, np.float32).reshape(-1, n)
+    tac_v = tac_vals.array()
     sync = SyncStats()
     sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(np.asarray(jnt_stamp, np.int64))
     if opts.clock_offset_ms is not None:
@@ -129,14 +155,14 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     sync.frames_dropped_sync = int((~valid).sum())
     proprio = None
     jnt_t = jnt_v = None
-    if jnt_vals:
+    if jnt_vals is not None and len(jnt_vals):
         jo = np.argsort(np.asarray(jnt_stamp, np.int64), kind="stable")
         jnt_dev = np.asarray(jnt_stamp, np.int64)[jo]
-        jnt_t, jnt_v = jnt_dev - off, np.asarray(jnt_vals, np.float32)[jo]
+        jnt_t, jnt_v = jnt_dev - off, jnt_vals.array()[jo]
         proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
         proprio = proprio[valid]
-    streams = _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_vals else None, jnt_v)
-    counts.update(camera=len(cam_stamp), tactile=len(tac_vals), joints=len(jnt_vals),
+    streams = _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
+    counts.update(camera=len(cam_stamp), tactile=len(tac_vals), joints=len(jnt_vals) if jnt_vals is not None else 0,
                   duplicate_frames=len(cam_stamp_a) - len(frames))
     return Plan(frames[valid], raw[valid], binarize(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats))

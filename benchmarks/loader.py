@@ -228,9 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=20_000, help="frames of the 224 px store (>= 20000 for the latency target)")
     p.add_argument("--sample", type=int, default=4000, help="samples timed for throughput")
     p.add_argument("--million", action="store_true", help="also iterate a 1M-frame store and report RSS")
+    p.add_argument("--million-only", action="store_true", help="only the 1M-frame memory check")
     p.add_argument("--cache", type=Path, default=CACHE)
     p.add_argument("--clean", action="store_true", help="delete the cached stores afterwards")
     args = p.parse_args(argv)
+    if args.million_only:
+        print(json.dumps({"million": million(args.cache / "store-1m")}))
+        return 0
     store = build_store(args.cache / f"store-{args.frames}", args.frames, 224)
     ds = vtdata.open(store)
     out = {"frames": len(ds)}

@@ -152,7 +152,7 @@ def test_second_import_skips_everything_and_changes_no_byte(imported, tree, caps
     capsys.readouterr()
     assert main(["import-vtdexmanip", str(tree), "--out", str(store), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "0 imported, 3 already present, 0 failed" in out
+    assert "0 imported, 3 already present, 0 repaired, 0 failed" in out
     assert _digest(store) == before
 
 
@@ -254,7 +254,7 @@ def test_malformed_sessions_fail_and_the_others_go_on(tmp_path, capsys):
     store = tmp_path / "store"
     assert main(["import-vtdexmanip", str(root), "--out", str(store), "--no-progress"]) == 1
     out, err = capsys.readouterr()
-    assert "1 imported, 0 already present, 7 failed" in out
+    assert "1 imported, 0 already present, 0 repaired, 7 failed" in out
     assert not marker.exists()
     tac, vid, info = root / "tactile", root / "videos", root / "info"
     for expected in [f"{tac / 'evil.pkl'}: refused: the pickle needs the global",

@@ -37,12 +37,12 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from vtdata.ingest.command import print_report
 from vtdata.ingest.run import IngestReport, SessionOutcome
 from vtdata.ingest.session import MAX_IMAGE_PIXELS, _list_array, decode_image, fit, split_for
 from vtdata.layout import Layout, load_layout
 from vtdata.readers.records import Image
 from vtdata.store.writer import Frame, Writer, npy_bytes
-from vtdata.synth.command import print_table
 from vtdata.tables import table_schema
 from vtdata.tasks import task_info, task_names
 
@@ -438,21 +438,5 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
         return 130
-    print_report(report, sys.stdout, sys.stderr)
+    print_report(report, sys.stdout, sys.stderr, verb="imported")
     return 1 if report.failed else 0
-
-
-def print_report(report: IngestReport, out, err) -> None:
-    rows = [dict(id=o.source, status="imported" if o.status == "ingested" else o.status, session=o.session_id or "-",
-                 frames=o.frames, dropped_frames=o.dropped_frames, seconds=round(o.duration_s, 1))
-            for o in report.outcomes]
-    print_table(rows, out)
-    done = [o for o in report.outcomes if o.status == "ingested"]
-    out.write(f"\n{len(done)} imported, {report.count('present')} already present, {report.failed} failed; "
-              f"{sum(o.frames for o in done)} frames, {sum(o.dropped_frames for o in done)} dropped frames, "
-              f"{report.seconds:.1f} s taken\n")
-    for o in report.outcomes:
-        for w in o.warnings:
-            err.write(f"warning: {w}\n")
-        if o.status == "failed":
-            err.write(f"error: {o.message}\n")

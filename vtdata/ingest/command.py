@@ -93,15 +93,17 @@ def run(args: argparse.Namespace) -> int:
     return 1 if report.failed else 0
 
 
-def print_report(report: IngestReport, out, err) -> None:
-    rows = [dict(source=Path(o.source).name, status=o.status + (" (repaired)" if o.repaired else "")
+def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None:
+    """The per-session table, the totals line, then warnings and errors (on ``err``)."""
+    rows = [dict(source=Path(o.source).name, status=(verb if o.status == "ingested" else o.status)
+                 + (" (repaired)" if o.repaired else "")
                  + (" (truncated)" if o.truncated else ""), session=o.session_id or "-", frames=o.frames,
                  dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages, seconds=round(o.duration_s, 1))
             for o in report.outcomes]
     print_table(rows, out)
     ingested = [o for o in report.outcomes if o.status == "ingested"]
     out.write(
-        f"\n{len(ingested)} ingested, {report.count('present')} already present, "
+        f"\n{len(ingested)} {verb}, {report.count('present')} already present, "
         f"{sum(o.repaired or o.truncated for o in ingested)} repaired, {report.failed} failed; "
         f"{sum(o.frames for o in ingested)} frames, {sum(o.dropped_frames for o in ingested)} dropped frames, "
         f"{sum(o.dropped_messages for o in ingested)} dropped messages, "

@@ -160,6 +160,11 @@ def _collate(samples: list[dict]) -> dict:
     return out
 
 
+def _one_cv2_thread(_worker_id: int) -> None:
+    """Worker processes are the parallelism: OpenCV's own threads would oversubscribe the cores."""
+    cv2.setNumThreads(1)
+
+
 class StoreLoader:
     """Iterate batches; call :meth:`set_epoch` before each epoch for a new, reproducible order."""
 
@@ -170,7 +175,7 @@ class StoreLoader:
         ctx = mp_context if num_workers > 0 else None
         self.loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=num_workers,
                                                   pin_memory=torch.cuda.is_available(), persistent_workers=False,
-                                                  multiprocessing_context=ctx)
+                                                  multiprocessing_context=ctx, worker_init_fn=_one_cv2_thread)
 
     def set_epoch(self, epoch: int) -> None:
         self.dataset.set_epoch(epoch)

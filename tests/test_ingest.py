@@ -263,3 +263,76 @@ def test_real_sample_bags_without_camera_or_tactile_fail_clearly(samples_dir, tm
     role_errors = [e for e in errors if "no topic for required role" in e]
     assert role_errors and all("Found:" in e for e in role_errors)
     assert any("/chatter" in e or "std_msgs/msg/String" in e for e in role_errors)
+
+
+@pytest.fixture(scope="module")
+def one_recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("one")
+    return synth_session(out / "s", "mcap", seed=31, task="lever", cfg=SynthConfig(seconds=2, width=160, height=120))
+
+
+def _frames_of(store: Path):
+    return _table(store, "frames").to_pylist()
+
+
+def test_thresholds_calibration_and_options(one_recording, tmp_path):
+    """Binary tactile follows the threshold: global, per sensor, or in newtons through a calibration file."""
+    path = one_recording.path
+    base = tmp_path / "base"
+    ingest([path], base, IngestOptions(image_size=32), progress=False)
+    rows = _frames_of(base)
+    raw = np.array([r["tactile_raw"] for r in rows], np.float32)
+    np.testing.assert_array_equal(np.array([r["tactile"] for r in rows]), (raw / LAYOUT.full_scale_v > 0.2).astype(np.uint8))
+    per = [0.2] * 10 + [5.0] * 10  # the second half can never fire
+    ingest([path], tmp_path / "per", IngestOptions(image_size=32, threshold=tuple(per)), progress=False)
+    tac = np.array([r["tactile"] for r in _frames_of(tmp_path / "per")])
+    assert tac[:, 10:].sum() == 0 and tac[:, :10].sum() == np.array([r["tactile"] for r in rows])[:, :10].sum()
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps({"a": 0.7216, "b": 0.5025, "c": 0.0398}))
+    ingest([path], tmp_path / "cal", IngestOptions(image_size=32, calibration=str(cal), threshold=(3.0,)), progress=False)
+    newtons = LAYOUT.calibration.newtons(raw)
+    np.testing.assert_array_equal(np.array([r["tactile"] for r in _frames_of(tmp_path / "cal")]), (newtons > 3.0).astype(np.uint8))
+    session = _table(tmp_path / "cal", "sessions").to_pylist()[0]
+    assert json.loads(session["calibration"])["a"] == [0.7216] * 20
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"a": 0.7, "b": 0.5}))
+    report = ingest([path], tmp_path / "badcal", IngestOptions(image_size=32, calibration=str(bad)), progress=False)
+    assert report.failed == 1 and "missing field 'c'" in report.outcomes[0].message and "bad.json" in report.outcomes[0].message
+
+
+def test_keep_original_crop_and_given_clock_offset(one_recording, tmp_path):
+    import webdataset as wds
+
+    ingest([one_recording.path], tmp_path / "s", IngestOptions(image_size=40, crop="none", keep_original=True,
+                                                                clock_offset_ms=one_recording.clock_offset_ns / 1e6), progress=False)
+    session = _table(tmp_path / "s", "sessions").to_pylist()[0]
+    assert session["clock_offset_ns"] == pytest.approx(one_recording.clock_offset_ns, abs=1)
+    shard = json.loads((tmp_path / "s" / "manifest.json").read_text())["shards"][0]["name"]
+    sample = next(iter(wds.WebDataset(str(tmp_path / "s" / shard), shardshuffle=False)))
+    orig = cv2.imdecode(np.frombuffer(sample["orig.jpg"], np.uint8), cv2.IMREAD_COLOR)
+    assert orig.shape == (120, 160, 3)  # the recording's own frame
+    assert cv2.imdecode(np.frombuffer(sample["jpg"], np.uint8), cv2.IMREAD_COLOR).shape == (40, 40, 3)
+
+
+def test_profile_file_maps_other_topic_names(tmp_path):
+    """A recording with its own topic names: auto-detection by type, or a profile file naming them."""
+    jpg = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
+    prof = json.loads((Path(__file__).parents[1] / "schemas" / "profiles" / "glove-ros2.json").read_text())
+    prof["name"] = "lab-rig"
+    prof["roles"]["camera"]["topic"] = "/rig/cam"
+    prof["roles"]["tactile"]["topic"] = "/rig/touch"
+    (tmp_path / "lab.json").write_text(json.dumps(prof))
+    from vtdata.recording import RecordingWriter
+
+    rec = RecordingWriter(tmp_path / "rig.mcap", "mcap", profile=str(tmp_path / "lab.json"))
+    for k in range(10):
+        rec.image(k * 33_333_333, jpg)
+    for j in range(70):
+        rec.tactile(j * 5_000_000, np.full(20, 0.04, np.float32))
+    rec.close()
+    for opts in (IngestOptions(image_size=32), IngestOptions(image_size=32, profile=str(tmp_path / "lab.json"))):
+        store = tmp_path / f"st-{opts.profile is not None}"
+        report = ingest([tmp_path / "rig.mcap"], store, opts, progress=False)
+        assert report.count("ingested") == 1, report.outcomes[0].message
+        topics = json.loads(_table(store, "sessions").to_pylist()[0]["topics"])
+        assert topics["camera"] == "/rig/cam" and topics["tactile"] == "/rig/touch"

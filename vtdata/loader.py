@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 import webdataset as wds
-from torch.utils.data import IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, default_collate, get_worker_info
 
 from vtdata.layout import Layout
 
@@ -152,7 +152,7 @@ def _collate(samples: list[dict]) -> dict:
     for k in samples[0]:
         vals = [s[k] for s in samples]
         if isinstance(vals[0], torch.Tensor):
-            out[k] = torch.stack(vals)
+            out[k] = default_collate(vals)  # in a worker it stacks straight into shared memory: no copy on transfer
         elif isinstance(vals[0], (int, float)) and not isinstance(vals[0], bool):
             out[k] = torch.tensor(vals)
         else:

@@ -220,7 +220,9 @@ class McapFile:
                 fh.seek(length, io.SEEK_CUR)
             pos += _HEAD.size + length
 
-    def _chunk_records(self, chunk: Chunk, at: int) -> list[Schema | Channel | Message]:
+    def _chunk_records(self, chunk: Chunk, at: int, topics: set[str] | None = None) -> list[Schema | Channel | Message]:
+        """Records of a CRC-checked chunk. Messages of known channels outside ``topics`` are skipped by their
+        channel id before any parsing (most of a chunk is the other streams' messages)."""
         if chunk.uncompressed_size > MAX_RECORD_BYTES:
             raise _too_big(self.path, f"chunk at byte {at} (uncompressed)", chunk.uncompressed_size)
         try:
@@ -253,6 +255,11 @@ class McapFile:
                 if len(body) != length:
                     raise _BadChunk(f"record at chunk offset {pos} runs past the chunk end")
                 if opcode == Opcode.MESSAGE:
+                    if topics is not None and length >= 2:
+                        ch = self.channels.get(body[0] | body[1] << 8)
+                        if ch is not None and ch.topic not in topics:
+                            pos += _HEAD.size + length
+                            continue
                     out.append(Message.read(_stream(body), length))
                 elif opcode == Opcode.CHANNEL:
                     out.append(Channel.read(_stream(body)))
@@ -286,7 +293,7 @@ class McapFile:
                 try:
                     if opcode == Opcode.CHUNK:
                         try:
-                            records = self._chunk_records(Chunk.read(_stream(body)), at)
+                            records = self._chunk_records(Chunk.read(_stream(body)), at, topics)
                         except _BadChunk as exc:
                             stats.chunks_skipped += 1
                             stats.warn(f"{self.path}: chunk at byte {at} is damaged: {exc}; skipped")

@@ -317,13 +317,14 @@ class DexTaskEnv(gym.Env):
         return self._observation(), {"is_success": False, "progress": self._progress_value}
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64)
-        a = np.minimum(np.maximum(a, -1.0), 1.0)  # (cheaper than np.clip on 20 values)
-        if self._absolute:
-            self._target = self._ctrl_mid + a * self._ctrl_half
-        else:
-            self._target = np.minimum(np.maximum(self._target + a * self._rel_scale, self._ctrl_lo), self._ctrl_hi)
+        a = np.minimum(np.maximum(action, -1.0), 1.0)  # float64 out; cheaper than np.clip on 20 values
         m, d = self.model, self.data
+        if self._absolute:  # in place: no temporaries in the hot path
+            np.multiply(a, self._ctrl_half, out=self._target)
+            self._target += self._ctrl_mid
+        else:
+            self._target += a * self._rel_scale
+            np.minimum(np.maximum(self._target, self._ctrl_lo, out=self._target), self._ctrl_hi, out=self._target)
         d.ctrl[:] = self._target
         if self.config.record_substeps:
             forces = np.empty((self._substeps, len(self.layout)), np.float32)
@@ -338,7 +339,7 @@ class DexTaskEnv(gym.Env):
         self._progress_value = progress
         success, failed = self._is_success(progress), self._failed()
         tips = d.site_xpos[self._tips] - d.xpos[self._part]
-        reach = float(np.sqrt(np.einsum("ij,ij->i", tips, tips)).sum()) / len(FINGERTIPS)
+        reach = float(np.sqrt((tips * tips).sum(axis=1)).sum()) / len(FINGERTIPS)
         reward = self.progress_weight * (progress - prev) - self.reach_weight * reach
         if success:
             reward += self.success_bonus

@@ -84,7 +84,8 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool]) -> Pr
         if known(sid):
             return SessionOutcome(str(path), "present", sid)
         layout = load_layout()
-        plan = plan_session(source, roles, layout, opts, Binarizer(layout, opts))
+        binarize = Binarizer(layout, opts)
+        plan = plan_session(source, roles, layout, opts, binarize)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
         return SessionOutcome(str(path), "failed", message=str(exc))
     if len(plan.frame_stamps) == 0:
@@ -100,7 +101,7 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool]) -> Pr
         "source_sha256": sha, "source_format": source.format, "profile": opts.profile or "auto",
         "topics": json.dumps(roles, sort_keys=True), "task": task, "task_id": task_id,
         "subject": plan.session_info.get("subject"), "object": plan.session_info.get("object"),
-        "layout": "glove20", "calibration": json.dumps(Binarizer(load_layout(), opts).calibration) if opts.calibration else None,
+        "layout": layout.id, "calibration": json.dumps(binarize.calibration) if binarize.calibration else None,
         "camera_info": json.dumps(plan.camera_info) if plan.camera_info else None,
         "split": split_for(sid, opts.split_seed, opts.val_fraction), "round": None,
         "start_ns": int(stamps[0]), "end_ns": int(stamps[-1]), "duration_s": float((stamps[-1] - stamps[0]) / 1e9),

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 import vtdata
+from vtdata.loader import decode_rgb
 from vtdata.store.writer import Frame, Writer, npy_bytes
 
 CACHE = Path(tempfile.gettempdir()) / "vtdex-bench-loader"
@@ -78,15 +79,49 @@ def build_store(root: Path, frames: int, size: int, per_session: int = 1000, mem
     return root
 
 
-def _decode_all(blobs: list[bytes]) -> int:
+_BLOBS: list[bytes] = []
+
+
+def _hold(blobs: list[bytes]) -> int:
+    """Give a pool worker its share of the JPEGs before any timing (pickling them through the pool's pipe
+    would otherwise count as decode time)."""
+    _BLOBS[:] = blobs
     cv2.setNumThreads(1)
-    for b in blobs:
-        cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    torch.set_num_threads(1)
     return len(blobs)
 
 
-def jpeg_floor(ds: vtdata.Dataset, n: int, workers: int = 2) -> float:
-    """Samples/s of bare JPEG decoding of the store's own frames, by ``workers`` processes."""
+def _decode_simplejpeg(b: bytes) -> None:
+    decode_rgb(b)  # the loader's decoder
+
+
+def _decode_cv2(b: bytes) -> None:
+    cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR_RGB)
+
+
+def _decode_torchvision(b: bytes) -> None:
+    from torchvision.io import decode_jpeg
+
+    decode_jpeg(torch.frombuffer(bytearray(b), dtype=torch.uint8))
+
+
+DECODERS = {"simplejpeg": _decode_simplejpeg, "cv2": _decode_cv2, "torchvision": _decode_torchvision}
+
+
+def _decode_held(name: str) -> tuple[int, float]:
+    fn = DECODERS[name]
+    for b in _BLOBS[:8]:
+        fn(b)  # warm
+    t = time.perf_counter()
+    for b in _BLOBS:
+        fn(b)
+    return len(_BLOBS), time.perf_counter() - t
+
+
+def jpeg_floor(ds: vtdata.Dataset, n: int, workers: int = 2) -> dict[str, float]:
+    """Samples/s of bare JPEG decoding (to RGB) of the store's own frames by ``workers`` processes at once,
+    with each decoder at hand (simplejpeg, OpenCV, torchvision); the floor is the fastest. Each process
+    times its own loop; the rate is all frames over the slowest process's time."""
     blobs = []
     for sid in ds.sessions.session_id:
         k = int(ds.sessions.loc[sid].n_frames)
@@ -94,23 +129,28 @@ def jpeg_floor(ds: vtdata.Dataset, n: int, workers: int = 2) -> float:
         if len(blobs) >= n:
             break
     blobs = blobs[:n]
-    chunks = [blobs[i::workers] for i in range(workers)]
+    rates = {}
     with mp.get_context("forkserver").Pool(workers) as pool:
-        pool.map(_decode_all, [blobs[:8]] * workers)  # workers started and warm before timing
-        t = time.perf_counter()
-        total = sum(pool.map(_decode_all, chunks))
-        return total / (time.perf_counter() - t)
+        pool.starmap(_hold, [(blobs[i::workers],) for i in range(workers)], chunksize=1)
+        for name in DECODERS:
+            done = pool.map(_decode_held, [name] * workers, chunksize=1)
+            rates[name] = round(sum(c for c, _ in done) / max(t for _, t in done), 1)
+    return rates
 
 
 def loader_rate(ds: vtdata.Dataset, n: int, workers: int = 2, batch: int = 64) -> float:
+    """Steady-state samples/s: timing starts once every worker has delivered (start-up and the first
+    shard opening are not throughput)."""
+    warm = 2 * workers
     loader = ds.torch("train", fields=("image", "tactile"), batch_size=batch, num_workers=workers,
-                      shuffle_buffer=1000, epoch_length=n)
+                      shuffle_buffer=1000, epoch_length=n + warm * batch)
     it = iter(loader)
-    next(it)  # workers started, first shards open
-    t, count = time.perf_counter(), batch
+    for _ in range(warm):
+        next(it)
+    t, count = time.perf_counter(), 0
     for b in it:
         count += len(b["tactile"])
-    return (count - batch) / (time.perf_counter() - t)
+    return count / (time.perf_counter() - t)
 
 
 # -- the prior work's layout: a PNG per frame and a pickle per session -----------------------------------
@@ -226,7 +266,9 @@ def million(root: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=int, default=20_000, help="frames of the 224 px store (>= 20000 for the latency target)")
-    p.add_argument("--sample", type=int, default=4000, help="samples timed for throughput")
+    p.add_argument("--sample", type=int, default=12000, help="samples timed for throughput, per round")
+    p.add_argument("--rounds", type=int, default=3, help="floor/loader rounds, alternated; the median ratio is reported")
+    p.add_argument("--png-sample", type=int, default=4000, help="frames of the PNG + pickle baseline folder")
     p.add_argument("--million", action="store_true", help="also iterate a 1M-frame store and report RSS")
     p.add_argument("--million-only", action="store_true", help="only the 1M-frame memory check")
     p.add_argument("--cache", type=Path, default=CACHE)
@@ -238,14 +280,21 @@ def main(argv: list[str] | None = None) -> int:
     store = build_store(args.cache / f"store-{args.frames}", args.frames, 224)
     ds = vtdata.open(store)
     out = {"frames": len(ds)}
-    out["jpeg_floor_sps"] = round(jpeg_floor(ds, args.sample), 1)
-    out["loader_sps"] = round(loader_rate(ds, args.sample), 1)
-    png = build_png_folder(ds, args.cache / f"png640-{args.sample}", args.sample)
+    rounds = []
+    for _ in range(args.rounds):  # alternated, so drift in the machine's speed hits both sides alike
+        decoders = jpeg_floor(ds, args.sample)
+        rate = loader_rate(ds, args.sample)
+        rounds.append({"decoders_sps": decoders, "floor_sps": max(decoders.values()), "loader_sps": round(rate, 1),
+                       "ratio": round(rate / max(decoders.values()), 3)})
+    out["rounds"] = rounds
+    mid = sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]
+    out["jpeg_floor_sps"], out["loader_sps"], out["ratio_loader_vs_floor"] = mid["floor_sps"], mid["loader_sps"], mid["ratio"]
+    png = build_png_folder(ds, args.cache / f"png640-{args.png_sample}", args.png_sample)
     out["png_pickle_sps"] = round(png_rate(png), 1)
-    out["ratio_loader_vs_floor"] = round(out["loader_sps"] / out["jpeg_floor_sps"], 3)
     out["ratio_loader_vs_png"] = round(out["loader_sps"] / out["png_pickle_sps"], 2)
     out["image_median_ms"] = round(image_latency_ms(ds), 3)
-    print(f"loader {out['loader_sps']} samples/s = {out['ratio_loader_vs_floor']} x JPEG floor ({out['jpeg_floor_sps']}), "
+    print(f"loader {out['loader_sps']} samples/s = {out['ratio_loader_vs_floor']} x JPEG floor (median of {args.rounds} rounds; "
+          f"each: {[r['ratio'] for r in rounds]})  ({out['jpeg_floor_sps']}), "
           f"{out['ratio_loader_vs_png']} x PNG+pickle folder ({out['png_pickle_sps']}); "
           f".image() median {out['image_median_ms']} ms on {len(ds)} frames")
     if args.million:

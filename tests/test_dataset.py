@@ -179,15 +179,20 @@ def test_writer_is_public_and_extra_fields_round_trip(tmp_path):
                "image_height": 16, "image_width": 16, "options": "{}"}
     frames = [vtdata.Frame({"timestamp_ns": i, "tactile": [0] * 20, "tactile_raw": [0.0] * 20, "action": [0.1 * i] * 20,
                             "expert_action": [0.2] * 20, "reward": 1.0, "round": 2, "episode_step": i},
-                           {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8)), "action.npy": npy_bytes(np.full(20, i, np.float32))})
+                           {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8)), "goal.npy": npy_bytes(np.full(3, i, np.float32))})
               for i in range(4)]
     with vtdata.Writer(tmp_path / "dagger", shard_bytes=10**6) as w:
         w.add_session(session, frames)
     ds = vtdata.open(tmp_path / "dagger")
     f = ds.frames(filter={"round": 2}, pandas=True)
     assert len(f) == 4 and f.action.iloc[3][0] == pytest.approx(0.3) and f.reward.tolist() == [1.0] * 4
-    batch = next(iter(ds.torch("train", fields=("action",), batch_size=4, shuffle_buffer=0)))
-    assert sorted(batch["action"][:, 0].tolist()) == [0.0, 1.0, 2.0, 3.0]
+    # a frames column comes from the table, a member the table lacks from the shard; rows stay paired
+    batch = next(iter(ds.torch("train", fields=("action", "goal", "frame_index", "reward"), batch_size=4, shuffle_buffer=0)))
+    assert batch["action"][:, 0].tolist() == pytest.approx([0.0, 0.1, 0.2, 0.3]) and batch["goal"].shape == (4, 3)
+    assert batch["goal"][:, 0].tolist() == batch["frame_index"].tolist() == [0, 1, 2, 3]
+    assert batch["reward"].dtype == torch.float32
+    with pytest.raises(KeyError, match="no member 'nothing.npy'"):
+        next(iter(ds.torch("train", fields=("nothing",), batch_size=4)))
 
 
 def test_parquet_tables_open_in_duckdb_and_datasets(stores):
@@ -209,3 +214,22 @@ def test_npy_members_are_plain_arrays(stores):
     sample = next(iter(wds.WebDataset(str(next((stores[0] / "shards").glob("*.tar"))), shardshuffle=False)))
     arr = np.load(io.BytesIO(sample["tactile.npy"]), allow_pickle=False)
     assert arr.dtype == np.uint8 and arr.shape == (20,)
+
+
+def test_kept_batches_are_never_overwritten_and_match_random_access(stores):
+    """Workers reuse shared batch buffers; a batch still referenced must keep its pixels."""
+    ds = vtdata.open(stores[0])
+
+    def batches():
+        return ds.torch("train", fields=("image", "key"), batch_size=4, seed=2, num_workers=2, shuffle_buffer=50)
+
+    kept = list(batches())  # every batch held: the ring runs out and must hand out fresh buffers
+    copies = [{"image": b["image"].clone(), "key": b["key"]} for b in batches()]  # each dropped at once
+    assert len(kept) == len(copies) > 2 * 7
+    for a, b in zip(kept, copies):
+        assert a["key"] == b["key"] and torch.equal(a["image"], b["image"])
+    view = kept[-1]["image"][1]
+    del kept
+    sid, _, idx = copies[-1]["key"][1].rpartition("_")
+    assert torch.equal(view, torch.from_numpy(ds.image(sid, int(idx))).permute(2, 0, 1))
+    assert copies[0]["image"].shape == (4, 3, 48, 48)

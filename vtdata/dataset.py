@@ -13,7 +13,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 import pyarrow as pa
@@ -177,8 +176,9 @@ class Dataset:
 
     def image(self, session: str, index: int) -> np.ndarray:
         """Frame ``index`` of ``session`` as RGB uint8 (H, W, 3), read directly at its shard offset."""
-        img = cv2.imdecode(np.frombuffer(self.image_bytes(session, index), np.uint8), cv2.IMREAD_COLOR)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        from vtdata.loader import decode_rgb
+
+        return decode_rgb(self.image_bytes(session, index), where=f"session {session} frame {index}")
 
     def _file(self, path: str):
         if path not in self._files:
@@ -226,12 +226,12 @@ class Dataset:
     # -- training --------------------------------------------------------------------------------------
     def torch(self, split: str = "train", **kwargs):
         """A PyTorch-ready iterable over ``split`` (see :func:`vtdata.loader.make_loader`)."""
-        from vtdata.loader import make_loader
+        from vtdata.loader import make_loader, shard_sources
 
-        shards = [s for st in self.stores for s in st.shards(split)]
-        if not shards:
+        sources = shard_sources(self.stores, split)
+        if not sources:
             raise StoreError(f"{self}: no shards in split {split!r}")
-        return make_loader(shards, layout=self.layout, **kwargs)
+        return make_loader(sources, layout=self.layout, **kwargs)
 
     # -- views -----------------------------------------------------------------------------------------
     def _repr_html_(self) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import tarfile
 
@@ -13,7 +14,7 @@ import pytest
 
 from vtdata.store import Frame, Writer
 from vtdata.store.validate import validate_store
-from vtdata.store.writer import npy_bytes
+from vtdata.store.writer import npy_bytes, ustar_header
 
 
 def _frames(n: int, seed: int):
@@ -143,3 +144,18 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tmp_path):
     with Writer(tmp_path):
         pass
     assert not stale.exists() and validate_store(tmp_path) == []
+
+
+@pytest.mark.parametrize("name,size", [("k_000001.jpg", 0), ("abcdef0123456789_000042.tactile_raw.npy", 208),
+                                       ("x" * 100, 5), ("é.json", 8**11 - 1), ("dir/" + "a" * 100, 3)])
+def test_patched_ustar_headers_equal_tarfiles(name, size):
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
+    assert ustar_header(name, size) == info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
+
+
+@pytest.mark.parametrize("array", [np.zeros(20, np.uint8), np.arange(24, dtype=np.float32), np.ones((3, 4)), np.array(2.5)])
+def test_npy_bytes_equal_numpy_save(array):
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    assert npy_bytes(array) == buf.getvalue() and npy_bytes(array) == buf.getvalue()  # cached header too

@@ -48,37 +48,73 @@ class Frame:
     members: dict[str, bytes]
 
 
+_NPY_HEADERS: dict[tuple[str, tuple], bytes] = {}
+
+
 def npy_bytes(array: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return buf.getvalue()
+    """``np.save`` bytes of ``array``. The header is numpy's own, made once per (dtype, shape): a frame
+    carries three small arrays, and np.save's per-call header work was 7 us of each."""
+    array = np.ascontiguousarray(array)
+    key = (array.dtype.str, array.shape)
+    header = _NPY_HEADERS.get(key)
+    if header is None or array.dtype.hasobject:
+        buf = io.BytesIO()
+        np.save(buf, np.zeros(array.shape, array.dtype), allow_pickle=False)
+        header = buf.getvalue()[: buf.tell() - array.nbytes]
+        if len(_NPY_HEADERS) < 256:
+            _NPY_HEADERS[key] = header
+    return header + array.tobytes()
 
 
 class SampleTar:
     """WebDataset samples into a tar: members ``{key}.{ext}`` in sorted order, fixed owner, mode and
     mtime (reproducible bytes), plain ustar headers.
 
-    Written with the standard library rather than ``webdataset.TarWriter``: importing webdataset
-    imports torch (half a gigabyte of resident memory and a second of start-up in every ingest worker,
-    for a writer that needs neither), and its TarWriter ignores its ``format`` argument. The readers
-    (``Dataset.torch``) are webdataset's.
+    Headers are the standard library's ``TarInfo.tobuf`` (ustar) for the first member of each name
+    length and size field, then patched: ``tarfile.addfile`` spent ~25 us a member (copying the
+    TarInfo, rebuilding every field), a third of a frame's writing. A test holds the patched headers
+    equal to tarfile's. Not ``webdataset.TarWriter``: importing webdataset imports torch (half a
+    gigabyte in every ingest worker), and its TarWriter ignores its ``format`` argument.
     """
 
     def __init__(self, fh):
         self.fh = fh
-        self.tar = tarfile.open(fileobj=fh, mode="w", format=tarfile.USTAR_FORMAT)  # noqa: SIM115 (closed in close())
 
     def write(self, key: str, members: dict[str, bytes]) -> None:
+        parts = []
         for ext in sorted(members):
             data = members[ext]
-            info = tarfile.TarInfo(f"{key}.{ext}")
-            info.size, info.mtime, info.mode = len(data), 0, 0o444
-            info.uid = info.gid = 0
-            info.uname = info.gname = ""
-            self.tar.addfile(info, io.BytesIO(data))
+            parts += [ustar_header(f"{key}.{ext}", len(data)), data, b"\0" * (-len(data) % _BLOCK)]
+        self.fh.write(b"".join(parts))
 
     def close(self) -> None:
-        self.tar.close()  # the end-of-archive blocks; the file object stays open
+        self.fh.write(b"\0" * (2 * _BLOCK))  # the end-of-archive blocks; the file object stays open
+
+
+def ustar_header(name: str, size: int) -> bytes:
+    """The 512-byte ustar header tarfile writes for a regular file (mode 0444, uid/gid 0, mtime 0)."""
+    raw = name.encode("utf-8")
+    if len(raw) > 100 or size >= 8**11:
+        info = tarfile.TarInfo(name)
+        info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
+        return info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
+    head = bytearray(_USTAR_TEMPLATE)
+    head[0 : len(raw)] = raw
+    head[124:136] = b"%011o\0" % size
+    head[148:156] = b"%06o\0 " % sum(head)  # the checksum counts its own field as spaces (as in the template)
+    return bytes(head)
+
+
+def _ustar_template() -> bytes:
+    info = tarfile.TarInfo("")
+    info.size, info.mtime, info.mode, info.uname, info.gname = 0, 0, 0o444, "", ""
+    head = bytearray(info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape"))
+    head[124:136] = b"\0" * 12  # size: filled per member
+    head[148:156] = b" " * 8  # checksum: computed per member
+    return bytes(head)
+
+
+_USTAR_TEMPLATE = _ustar_template()
 
 
 def _member_bytes(size: int) -> int:

@@ -54,7 +54,7 @@ _NPY_HEADERS: dict[tuple[str, tuple], bytes] = {}
 def npy_bytes(array: np.ndarray) -> bytes:
     """``np.save`` bytes of ``array``. The header is numpy's own, made once per (dtype, shape): a frame
     carries three small arrays, and np.save's per-call header work was 7 us of each."""
-    array = np.ascontiguousarray(array)
+    array = np.asarray(array, order="C")
     key = (array.dtype.str, array.shape)
     header = _NPY_HEADERS.get(key)
     if header is None or array.dtype.hasobject:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -233,3 +234,39 @@ def test_kept_batches_are_never_overwritten_and_match_random_access(stores):
     sid, _, idx = copies[-1]["key"][1].rpartition("_")
     assert torch.equal(view, torch.from_numpy(ds.image(sid, int(idx))).permute(2, 0, 1))
     assert copies[0]["image"].shape == (4, 3, 48, 48)
+
+
+_KILLED_MAIN = """
+import multiprocessing, os, signal, sys, vtdata
+if __name__ == "__main__":
+    loader = vtdata.open(sys.argv[1]).torch("train", fields=("key",), batch_size=2, num_workers=2)
+    it = iter(loader)
+    next(it)
+    print(" ".join(str(p.pid) for p in multiprocessing.active_children()), flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_workers_end_when_the_main_process_is_killed(stores, tmp_path):
+    """Under forkserver, torch's watchdog watches the fork server, which outlives a killed main."""
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "killed.py"
+    script.write_text(_KILLED_MAIN)
+    res = subprocess.run([sys.executable, str(script), str(stores[0])], capture_output=True, text=True, timeout=120)
+    pids = [int(p) for p in res.stdout.split()]
+    assert len(pids) == 2, res.stderr
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split(")")[-1][:3]
+
+    deadline = time.monotonic() + 15
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in pids)

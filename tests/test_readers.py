@@ -6,6 +6,7 @@ import io
 import json
 import os
 import shutil
+import struct
 from pathlib import Path
 
 import cv2
@@ -20,6 +21,7 @@ from vtdata.cli import main as cli_main
 from vtdata.profiles import ProfileMismatch, detect
 from vtdata.readers import CameraInfo, Image, Joints, SourceError, Tactile, find_sources, open_source
 from vtdata.readers.source import MAX_RECORD_BYTES
+from vtdata.readers.stamps import cdr_stamp, first_field_is_header, ros1_stamp
 from vtdata.recording import FORMATS
 from vtdata.synth import SynthConfig, damage, synth_session
 
@@ -83,6 +85,30 @@ def test_four_formats_read_back_identically(sessions):
         assert values.keys() == ref.keys(), fmt
         for stamp, v in values.items():
             np.testing.assert_array_equal(v, ref[stamp])
+
+
+def test_stamps_read_without_decoding_equal_the_decoded_ones(sessions):
+    for fmt, (_, path) in sessions.items():
+        src = open_source(path)
+        roles = detect(src.topics)
+        wanted = {r: roles[r] for r in ("camera", "tactile", "joints")}
+        full = [(r.role, r.stamp_ns, r.log_ns) for r in src.read(wanted)]
+        peeked = list(src.read(wanted, stamps_only=frozenset({"camera", "joints"})))
+        assert [(r.role, r.stamp_ns, r.log_ns) for r in peeked] == full, fmt
+        assert all(r.payload is None for r in peeked if r.role in ("camera", "joints"))
+        assert all(r.payload is not None for r in peeked if r.role == "tactile")
+        assert sum(r.role == "camera" for r in peeked) > 0 and src.stats.undecodable == 0
+
+
+def test_stamp_peek_needs_a_leading_header():
+    assert first_field_is_header("# comment\nstd_msgs/Header header\nstring format\nuint8[] data\n")
+    assert first_field_is_header("Header header\nfloat32[] raw")
+    assert not first_field_is_header("int32 X=1\nstring data") and not first_field_is_header("string data\nHeader header")
+    assert cdr_stamp(b"\x00\x01\x00\x00" + struct.pack("<iI", 3, 7) + b"\x00" * 8) == 3_000_000_007
+    assert cdr_stamp(b"\x00\x00\x00\x00" + struct.pack(">iI", 3, 7) + b"\x00" * 8) == 3_000_000_007
+    assert ros1_stamp(struct.pack("<III", 9, 3, 7)) == 3_000_000_007
+    with pytest.raises(ValueError, match="too short"):
+        cdr_stamp(b"\x00\x01\x00\x00\x01")
 
 
 def test_read_streams_only_asked_topics_and_rejects_unknown(sessions):
@@ -297,6 +323,8 @@ def test_mcap_ros1_json_and_undecodable_channels(tmp_path):
     assert [r.stamp_ns for r in tacs] == [1_000_000_000 + i for i in range(5)]
     np.testing.assert_array_equal(tacs[3].payload.values, np.full(20, 1.5, np.float32))
     assert src.stats.undecodable == 5 and not [r for r in recs if r.role == "session_info"]
+    peeked = [r.stamp_ns for r in src.read({"camera": "/cam/compressed"}, stamps_only=frozenset({"camera"}))]
+    assert peeked == [r.stamp_ns for r in cams]  # ROS1 serialisation inside MCAP
 
 
 # -- external samples ---------------------------------------------------------------------------------

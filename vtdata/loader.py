@@ -17,8 +17,12 @@ import io
 import itertools
 import mmap
 import multiprocessing
+import os
 import random
+import select
 import tarfile
+import threading
+import time
 import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -247,6 +251,7 @@ class LoaderConfig:
     epoch_length: int | None
     num_workers: int
     ring: BatchRing | None = field(default=None, repr=False)
+    main_pid: int | None = None  # the process iterating the loader; its workers end when it does
 
 
 class ShardSamples(IterableDataset):
@@ -391,9 +396,38 @@ def _as_is(batch: dict) -> dict:
     return batch
 
 
-def _one_cv2_thread(_worker_id: int) -> None:
-    """Worker processes are the parallelism: OpenCV's own threads would oversubscribe the cores."""
+def _init_worker(_worker_id: int) -> None:
+    """One OpenCV thread (the worker processes are the parallelism), and a watch on the main process."""
     cv2.setNumThreads(1)
+    info = get_worker_info()
+    main_pid = info.dataset.cfg.main_pid if info is not None else None
+    if main_pid:
+        threading.Thread(target=_exit_with, args=(main_pid,), name="vtdata-watch-main", daemon=True).start()
+
+
+def _exit_with(pid: int) -> None:
+    """End this worker when the main process is gone (killed, crashed, exited without shutting us down).
+
+    torch's own watchdog checks the worker's parent, which under forkserver is the fork server; and
+    the fork server outlives the main process because every worker holds its liveness pipe. Without
+    this, a SIGKILLed training run left its workers (and their memory) behind for good.
+    """
+    try:
+        fd = os.pidfd_open(pid)
+    except (AttributeError, OSError):
+        fd = None
+    if fd is not None:
+        select.select([fd], [], [])  # readable once the process has exited
+    else:
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            except PermissionError:
+                continue
+    os._exit(0)
 
 
 class StoreLoader:
@@ -411,7 +445,7 @@ class StoreLoader:
         self.pin = torch.cuda.is_available()
         self.loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=num_workers,
                                                   persistent_workers=False, multiprocessing_context=ctx,
-                                                  worker_init_fn=_one_cv2_thread, collate_fn=_as_is,
+                                                  worker_init_fn=_init_worker, collate_fn=_as_is,
                                                   prefetch_factor=PREFETCH if num_workers > 0 else None)
         if "image" in dataset.cfg.fields:
             dataset.cfg.ring = BatchRing(max(num_workers, 1), RING_SLOTS, dataset.image_batch_bytes())
@@ -424,6 +458,7 @@ class StoreLoader:
 
     def __iter__(self) -> Iterator[dict]:
         ring = self.dataset.cfg.ring
+        self.dataset.cfg.main_pid = os.getpid()
         for batch in self.loader:
             for k, v in batch.items():
                 if k == "image" and isinstance(v, tuple):

@@ -95,7 +95,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     warnings: list[str] = []
     info, cam_info = {}, None
     wanted = {r: t for r, t in roles.items() if r in ("camera", "tactile", "joints", "session_info", "camera_info")}
-    for rec in source.read(wanted):
+    for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
         if rec.role == "camera":
             cam_stamp.append(_stamp(rec))
             cam_log.append(rec.log_ns)

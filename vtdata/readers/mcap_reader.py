@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import io
 import json
 import struct
@@ -26,6 +27,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
 
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
+from vtdata.readers.stamps import first_field_is_header, stamp_reader
 from vtdata.rosmsg import normalize_type
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -67,6 +69,7 @@ class McapFile:
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
         self._decoders: dict[int, Callable[[bytes], Any] | None] = {}
+        self._peeks: dict[int, Callable[[bytes], int] | None] = {}
         self._factories: list[Any] | None = None
         with open(self.path, "rb") as fh:
             head = fh.read(8)
@@ -192,7 +195,16 @@ class McapFile:
                 )
             return fn(data)
 
-        return RawMessage(ch.topic, int(msg.log_time), decode)
+        peek = self._stamp_peek(ch)
+        return RawMessage(ch.topic, int(msg.log_time), decode, None if peek is None else functools.partial(peek, data))
+
+    def _stamp_peek(self, ch: Channel) -> Callable[[bytes], int] | None:
+        if ch.id not in self._peeks:
+            schema = self.schemas.get(ch.schema_id)
+            ok = schema is not None and schema.encoding in ("ros2msg", "ros1msg") and first_field_is_header(
+                schema.data.decode("utf-8", "replace"))
+            self._peeks[ch.id] = stamp_reader(ch.message_encoding) if ok else None
+        return self._peeks[ch.id]
 
     # -- the walk -----------------------------------------------------------------------------------
     def _frames(self, fh: io.BufferedReader, state: dict) -> Iterator[tuple[int, int, bytes]]:

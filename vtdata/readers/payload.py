@@ -50,12 +50,16 @@ def stamp_ns(msg: Any) -> int | None:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
-def as_bytes(value: Any) -> bytes:
-    if isinstance(value, bytes):
+def as_bytes(value: Any) -> bytes | memoryview:
+    """The bytes of a byte-array field; a view where the decoder already gave contiguous bytes (an
+    image's 50 KB copied per frame cost more than reading it)."""
+    if isinstance(value, bytes | memoryview):
         return value
-    if isinstance(value, bytearray | memoryview):
+    if isinstance(value, bytearray):
         return bytes(value)
     if isinstance(value, np.ndarray):
+        if value.dtype == np.uint8 and value.ndim == 1 and value.flags.c_contiguous:
+            return memoryview(value)
         return value.astype(np.uint8, copy=False).tobytes()
     if isinstance(value, str):  # JSON channels carry byte arrays as base64
         return base64.b64decode(value)

@@ -23,6 +23,7 @@ from typing import Any
 from vtdata.readers.discover import STORAGE_SUFFIXES, sniff
 from vtdata.readers.mcap_reader import McapFile
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
+from vtdata.readers.stamps import cdr_stamp, ros1_stamp
 from vtdata.rosmsg import ROS2, normalize_type, typestore
 
 
@@ -64,6 +65,7 @@ class Ros1Source(Source):
             if not conns:
                 return
             done = 0
+            peek = {c.id: _starts_with_header(reader.typestore, c.msgtype) for c in conns}
             stream = reader.messages(connections=conns)
             while True:
                 try:
@@ -76,9 +78,19 @@ class Ros1Source(Source):
                 if len(raw) > MAX_RECORD_BYTES:
                     raise SourceError(f"{self.path}: a message on {conn.topic} of {len(raw)} bytes exceeds the limit of {MAX_RECORD_BYTES}")
                 done += 1
-                yield RawMessage(conn.topic, int(t), functools.partial(reader.deserialize, raw, conn.msgtype))
+                yield RawMessage(conn.topic, int(t), functools.partial(reader.deserialize, raw, conn.msgtype),
+                                 functools.partial(ros1_stamp, raw) if peek[conn.id] else None)
         finally:
             reader.close()
+
+
+def _starts_with_header(store: Any, msgtype: str) -> bool:
+    """Whether a type's first field is a std_msgs Header (its stamp can then be read without decoding)."""
+    try:
+        fields = store.fielddefs[normalize_type(msgtype)][1]
+    except (KeyError, AttributeError):
+        return False
+    return bool(fields) and fields[0][1][-1] in ("std_msgs/msg/Header", "std_msgs/Header")
 
 
 # -- rosbag2 -----------------------------------------------------------------------------------------
@@ -324,6 +336,7 @@ class Rosbag2Source(Source):
             if not ids:
                 return
             store = self._store()
+            heads = {tid: _starts_with_header(store, typ) for tid, (_, typ) in ids.items()}
             query = (f"SELECT topic_id, timestamp, CASE WHEN length(data) <= {MAX_RECORD_BYTES} THEN data END, length(data) "
                      f"FROM messages WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY id")
             rows, done = db.execute(query, tuple(ids)), 0
@@ -340,7 +353,8 @@ class Rosbag2Source(Source):
                 if data is None and size:
                     raise SourceError(f"{s.path}: a message on {name} of {size} bytes exceeds the limit of {MAX_RECORD_BYTES}")
                 done += 1
-                yield RawMessage(name, int(t), functools.partial(self._decode_cdr, store, data or b"", typ))
+                yield RawMessage(name, int(t), functools.partial(self._decode_cdr, store, data or b"", typ),
+                                 None if self._message_zstd or not heads[tid] else functools.partial(cdr_stamp, data or b""))
         except apsw.Error as exc:
             raise SourceError(f"{s.path}: cannot be read as rosbag2 sqlite3 storage ({type(exc).__name__}: {exc})") from None
         finally:

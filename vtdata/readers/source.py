@@ -58,6 +58,7 @@ class RawMessage(NamedTuple):
     topic: str
     log_ns: int
     decode: Callable[[], Any]
+    stamp: Callable[[], int] | None = None  # the header stamp without decoding (types that start with a Header)
 
 
 @dataclass
@@ -127,8 +128,11 @@ class Source:
         for name, value in vars(copy.deepcopy(self._baseline)).items():
             setattr(self.stats, name, value)
 
-    def read(self, roles: Mapping[str, str]) -> Iterator[Record]:
-        """Records of the given roles ({role: topic}), streamed in file/arrival order."""
+    def read(self, roles: Mapping[str, str], stamps_only: frozenset[str] = frozenset()) -> Iterator[Record]:
+        """Records of the given roles ({role: topic}), streamed in file/arrival order.
+
+        Roles in ``stamps_only`` yield records without a payload, their stamps read from the bytes
+        where the backend can (no decoding)."""
         by_topic: dict[str, list[str]] = {}
         for role, topic in roles.items():
             if topic not in self.topics:
@@ -137,11 +141,21 @@ class Source:
                     f"topics: {', '.join(sorted(self.topics)) or 'none'}"
                 )
             by_topic.setdefault(topic, []).append(role)
-        return self._read(by_topic)
+        return self._read(by_topic, {t for t, rs in by_topic.items() if set(rs) <= stamps_only})
 
-    def _read(self, by_topic: dict[str, list[str]]) -> Iterator[Record]:
+    def _read(self, by_topic: dict[str, list[str]], peek: set[str]) -> Iterator[Record]:
         self._restart_stats()
         for raw in self._messages(set(by_topic)):
+            if raw.stamp is not None and raw.topic in peek:
+                try:
+                    stamp = raw.stamp()
+                except (ValueError, IndexError, TypeError) as exc:
+                    self.stats.undecodable += 1
+                    self.stats.warn(f"{self.path}: a message on {raw.topic} has no readable header ({exc}); skipped")
+                    continue
+                for role in by_topic[raw.topic]:
+                    yield Record(role, raw.topic, int(raw.log_ns), stamp, None)
+                continue
             try:
                 msg = raw.decode()
             except Exception as exc:  # noqa: BLE001 (every deserialiser fails its own way)

@@ -59,6 +59,37 @@ class McapInfo:
     from_summary: bool = False
 
 
+def _bytes_first(fn: Callable[[bytes], Any]) -> Callable[[Any], Any]:
+    return lambda data: fn(bytes(data))
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time; then the data
+
+
+def _message(body: memoryview) -> Message:
+    """A Message record (mcap's own ``Message.read`` reads field by field through a stream object: a
+    fifth of pass 1 on a 200 Hz tactile recording)."""
+    if len(body) < _MESSAGE_HEAD.size:
+        raise ValueError(f"message record of {len(body)} bytes, expected at least {_MESSAGE_HEAD.size}")
+    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body, 0)
+    return Message(channel_id=channel_id, log_time=log_time, data=body[_MESSAGE_HEAD.size :],
+                   publish_time=publish_time, sequence=sequence)
+
+
+@functools.lru_cache(maxsize=256)
+def _cdr_typestore(name: str, schema: bytes) -> Any:
+    """A rosbags typestore for one schema text, shared by every file that carries the same text: building
+    one and generating its deserialisers took ~0.1 s, paid again for every session of a run."""
+    try:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        store = get_typestore(Stores.EMPTY)  # one per schema text: files may define a type differently
+        store.register(get_types_from_msg(schema.decode(), name))
+    except Exception:  # noqa: BLE001 (schemas rosbags cannot parse fall back to mcap_ros2)
+        return None
+    return store
+
+
 class McapFile:
     """One MCAP file. ``messages`` walks it start to end; damage goes into ``stats``."""
 
@@ -139,13 +170,9 @@ class McapFile:
         schema = self.schemas.get(ch.schema_id)
         if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg" or not schema.name:
             return None
-        try:
-            from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-            name = normalize_type(schema.name)
-            store = get_typestore(Stores.EMPTY)  # one per channel: schemas may define a type differently
-            store.register(get_types_from_msg(schema.data.decode(), name))
-        except Exception:  # noqa: BLE001 (schemas rosbags cannot parse fall back to mcap_ros2)
+        name = normalize_type(schema.name)
+        store = _cdr_typestore(name, bytes(schema.data))
+        if store is None:
             return None
         return lambda data, store=store, name=name: store.deserialize_cdr(data, name)
 
@@ -154,7 +181,7 @@ class McapFile:
             return self._decoders[ch.id]
         fn: Callable[[bytes], Any] | None = None
         if ch.message_encoding == "json":
-            fn = json.loads
+            fn = _bytes_first(json.loads)
         elif (fn := self._rosbags_cdr_decoder(ch)) is not None:
             pass
         else:
@@ -174,6 +201,7 @@ class McapFile:
                     fn = None
                     break
                 if fn is not None:
+                    fn = _bytes_first(fn)  # mcap_ros1/ros2 decoders take bytes; records hold views of the chunk
                     break
         self._decoders[ch.id] = fn
         return fn
@@ -272,7 +300,7 @@ class McapFile:
                         if ch is not None and ch.topic not in topics:
                             pos += _HEAD.size + length
                             continue
-                    out.append(Message.read(_stream(body), length))
+                    out.append(_message(body))
                 elif opcode == Opcode.CHANNEL:
                     out.append(Channel.read(_stream(body)))
                 elif opcode == Opcode.SCHEMA:
@@ -312,7 +340,7 @@ class McapFile:
                             lost_pending = 0
                             continue
                     elif opcode == Opcode.MESSAGE:
-                        records = [Message.read(_stream(body), len(body))]
+                        records = [_message(body)]
                     elif opcode == Opcode.CHANNEL:
                         records = [Channel.read(_stream(body))]
                     else:

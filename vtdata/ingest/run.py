@@ -5,10 +5,9 @@ from __future__ import annotations
 import json
 import multiprocessing
 import shutil
-import tarfile
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,8 @@ from vtdata.ingest.session import (
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
-from vtdata.store.writer import Frame, SampleTar, Writer
+from vtdata.store.writer import SampleTar, Writer, write_sample
+from vtdata.tables import table_schema
 
 
 @dataclass
@@ -135,22 +135,33 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
         s["duration_s"], s["repaired"], s["truncated"], warnings=prep.plan.warnings + list(prep.source.stats.warnings))
 
 
+FRAGMENT_ROWS = 4096  # rows made columnar at a time (Python rows of a long session cost ~1 KB each)
+
+
 # -- workers: pass 2 in another process, written to a fragment the writer copies in ------------------------
 def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) -> tuple[SessionOutcome | None, str | None]:
+    """Pass 1 and 2 of one session in a worker process, into a fragment the writer appends byte for byte:
+    the samples as they will stand in the shard, and their frames rows (offsets relative to the fragment)."""
     prep = prepare(Path(path), opts, known.__contains__)
     if isinstance(prep, SessionOutcome):
         return prep, None
     frag = Path(tempfile.mkdtemp(prefix="frag-", dir=out_dir))
-    rows = []
+    sid, schema = prep.session["session_id"], table_schema("frames")
+    rows, chunks, pos = [], [], 0
     with open(frag / "samples.tar", "wb") as fh:
-        tar = SampleTar(fh)
+        tar = SampleTar(fh)  # not closed: the shard's end-of-archive blocks come when the shard closes
         for i, frame in enumerate(produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)):
-            tar.write(f"f{i:06d}", frame.members)
-            rows.append(frame.row)
-        tar.close()
+            row = write_sample(tar, pos, sid, i, frame)
+            pos += row.pop("_bytes")
+            rows.append({**row, "split": "", "shard": ""})  # filled in by the writer
+            if len(rows) == FRAGMENT_ROWS:
+                chunks.append(pa.Table.from_pylist(rows, schema))
+                rows = []
+    chunks.append(pa.Table.from_pylist(rows, schema))
+    frames = pa.concat_tables(chunks)
     session = finish_session(prep)
-    (frag / "session.json").write_text(json.dumps({"session": session, "outcome": outcome_of(prep, len(rows)).__dict__}))
-    pq.write_table(pa.Table.from_pylist(rows) if rows else pa.table({}), frag / "frames.parquet")
+    (frag / "session.json").write_text(json.dumps({"session": session, "outcome": outcome_of(prep, frames.num_rows).__dict__}))
+    pq.write_table(frames, frag / "frames.parquet")
     pq.write_table(prep.plan.streams, frag / "streams.parquet")
     return None, str(frag)
 
@@ -160,22 +171,6 @@ def _worker_init() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-
-
-def _frames_from_fragment(frag: Path) -> Iterator[Frame]:
-    rows = pq.read_table(frag / "frames.parquet").to_pylist()
-    members: dict[str, bytes] = {}
-    current = None
-    with tarfile.open(frag / "samples.tar") as tar:
-        for info in tar:
-            key, ext = info.name.split(".", 1)
-            if current is not None and key != current:
-                yield Frame(rows[int(current[1:])], members)
-                members = {}
-            current = key
-            members[ext] = tar.extractfile(info).read()
-    if current is not None:
-        yield Frame(rows[int(current[1:])], members)
 
 
 # -- the run -----------------------------------------------------------------------------------------------
@@ -250,7 +245,7 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
                         outcome = SessionOutcome(outcome.source, "present", session["session_id"])
                     else:
                         streams = with_session_id(pq.read_table(frag / "streams.parquet"), session["session_id"])
-                        writer.add_session(session, _frames_from_fragment(frag), streams)
+                        writer.add_session_fragment(session, frag / "samples.tar", pq.read_table(frag / "frames.parquet"), streams)
                     report.outcomes.append(outcome)
                     shutil.rmtree(frag, ignore_errors=True)
                 overall.update()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import tarfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vtdata.manifest import validate_manifest
@@ -121,6 +123,23 @@ def _member_bytes(size: int) -> int:
     return _BLOCK + -(-size // _BLOCK) * _BLOCK
 
 
+def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
+    """Write frame ``index`` of session ``sid`` at byte ``pos`` of ``tar``; its frames row (without split
+    and shard), with ``_bytes``: how far the tar advanced. One place for ingest workers and the Writer."""
+    members = frame.members
+    if "jpg" not in members:
+        raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
+    key = f"{sid}_{index:06d}"
+    image_offset, size = 0, 0
+    for name in sorted(members):  # members in sorted order: header, then data
+        if name == "jpg":
+            image_offset = pos + size + _BLOCK
+        size += _member_bytes(len(members[name]))
+    tar.write(key, members)
+    return {**frame.row, "session_id": sid, "frame_index": index, "key": key, "image_offset": image_offset,
+            "image_bytes": len(members["jpg"]), "_bytes": size}
+
+
 @dataclass
 class _OpenShard:
     name: str
@@ -196,26 +215,29 @@ class Writer:
             raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
         shard = self._shard(split)
         start_pos, start_samples = shard.pos, shard.samples
-        rows, chunks, n = [], [], 0
+        rows, chunks = [], []
         schema = table_schema("frames")
         try:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
                 if len(rows) == _ROWS_PER_CHUNK:  # columnar as we go: Python rows of a long session cost ~1 KB each
                     chunks.append(pa.Table.from_pylist(rows, schema))
-                    n, rows = n + len(rows), []
+                    rows = []
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             raise
         chunks.append(pa.Table.from_pylist(rows, schema))
-        n += len(rows)
-        session["n_frames"] = n
+        return self._session_written(session, shard, split, pa.concat_tables(chunks), streams)
+
+    def _session_written(self, session: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
+        sid = session["session_id"]
+        session["n_frames"] = frames.num_rows
         shard.sessions.append(sid)
         self._known.add(sid)
-        self._pending.setdefault(split, []).append(_Pending(dict(session), pa.concat_tables(chunks), streams))
+        self._pending.setdefault(split, []).append(_Pending(dict(session), frames, streams))
         if shard.pos >= self.shard_bytes:
             self._close_shard(split)
-        return n
+        return frames.num_rows
 
     def close(self) -> None:
         """Close open shards and publish everything written."""
@@ -241,20 +263,36 @@ class Writer:
 
     # -- samples --------------------------------------------------------------------------------------
     def _write_sample(self, shard: _OpenShard, sid: str, split: str, index: int, frame: Frame) -> dict:
-        members = frame.members
-        if "jpg" not in members:
-            raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
-        key = f"{sid}_{index:06d}"
-        image_offset, pos = 0, shard.pos
-        for name in sorted(members):  # TarWriter writes members in sorted order: header, then data
-            if name == "jpg":
-                image_offset = pos + _BLOCK
-            pos += _member_bytes(len(members[name]))
-        shard.tar.write(key, members)
-        shard.pos = pos
+        row = write_sample(shard.tar, shard.pos, sid, index, frame)
+        shard.pos += row.pop("_bytes")
         shard.samples += 1
-        return {**frame.row, "session_id": sid, "frame_index": index, "split": split, "shard": shard.name,
-                "key": key, "image_offset": image_offset, "image_bytes": len(members["jpg"])}
+        return {**row, "split": split, "shard": shard.name}
+
+    def add_session_fragment(self, session: dict, samples: Path, frames: pa.Table, streams: pa.Table | None = None) -> int:
+        """Append a session another process wrote with :func:`write_sample` into its own tar (``samples``,
+        without end-of-archive blocks) and ``frames`` rows (offsets relative to that tar): the bytes are
+        copied as they are, so the store is the same as if :meth:`add_session` had written it."""
+        sid, split = session["session_id"], session["split"]
+        if sid in self._known:
+            raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
+        shard = self._shard(split)
+        start_pos, start_samples = shard.pos, shard.samples
+        try:
+            with open(samples, "rb") as fh:
+                shutil.copyfileobj(fh, shard.fh, 1 << 20)
+            size = Path(samples).stat().st_size
+            n = frames.num_rows
+            cols = {"split": pa.array([split] * n, pa.string()), "shard": pa.array([shard.name] * n, pa.string()),
+                    "image_offset": pc.add(frames["image_offset"], pa.scalar(start_pos, pa.int64()))}
+            for name, col in cols.items():
+                i = frames.schema.get_field_index(name)
+                frames = frames.set_column(i, name, col) if i >= 0 else frames.append_column(name, col)
+            frames = frames.select(table_schema("frames").names).cast(table_schema("frames"))
+        except BaseException:
+            self._rewind(split, start_pos, start_samples)
+            raise
+        shard.pos, shard.samples = start_pos + size, start_samples + n
+        return self._session_written(session, shard, split, frames, streams)
 
     def _shard(self, split: str) -> _OpenShard:
         if split not in self._open:

@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     src = synth(args.cache / f"thr-{args.sessions}x{args.seconds}-{args.size}", args.sessions, args.seconds, args.size)
     warm = synth(args.cache / "warm-1x2-160x120", 1, 2, "160x120", seed=3)
     floor(warm, args.image_size)
-    timed_ingest(warm, 1, args.image_size)  # imports and first-use set-up happen once per process, not per frame
+    timed_ingest(warm, 1, args.image_size)  # imports, fork server and first-use set-up: once per process, not per frame
+    timed_ingest(warm, 2, args.image_size)
     rounds = []
     for _ in range(args.rounds):  # alternated, so drift in the machine's speed hits every side alike
         floor_fps, n = floor(src, args.image_size)

@@ -135,6 +135,8 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
         s["duration_s"], s["repaired"], s["truncated"], warnings=prep.plan.warnings + list(prep.source.stats.warnings))
 
 
+WORKER_PRELOAD = ["vtdata.ingest.run", "vtdata.readers.mcap_reader", "vtdata.readers.rosbags_reader",
+                  "rosbags.typesys", "rosbags.serde", "zstandard"]
 FRAGMENT_ROWS = 4096  # rows made columnar at a time (Python rows of a long session cost ~1 KB each)
 
 
@@ -228,6 +230,7 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
     try:
         # forkserver: a forked copy of a parent that already runs threads (OpenCV, torch, EGL) can deadlock
         ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(WORKER_PRELOAD)  # imported once by the fork server, not by every worker
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
             futures = [pool.submit(_fragment, str(p), opts, known, str(scratch)) for p in sources]
             for fut in futures:  # in source order: the store's bytes do not depend on scheduling

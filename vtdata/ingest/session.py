@@ -108,12 +108,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
                                     f"(layout {layout.id}); such messages are dropped")
                 counts["tactile_wrong_length"] += 1
                 continue
-            if not np.all(np.isfinite(v)):
-                if counts["tactile_nonfinite"] == 0:
-                    warnings.append(f"{source.path}: topic {rec.topic}: NaN/inf tactile values; such messages are dropped")
-                counts["tactile_nonfinite"] += 1
-                continue
-            tac_stamp.append(_stamp(rec))
+            tac_stamp.append(_stamp(rec))  # NaN/inf rows are dropped below, all at once
             tac_log.append(rec.log_ns)
             tac_vals.append(v)
         elif rec.role == "joints":
@@ -121,7 +116,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
             if joint_names is None:
                 joint_names = list(rec.payload.names)
                 jnt_vals = _Rows(len(joint_names))
-            if pos.shape != (len(joint_names),) or not np.all(np.isfinite(pos)):
+            if pos.shape != (len(joint_names),):
                 counts["joints_bad"] += 1
                 continue
             jnt_stamp.append(_stamp(rec))
@@ -138,8 +133,20 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     cam_stamp_a, cam_log_a = np.asarray(cam_stamp, np.int64), np.asarray(cam_log, np.int64)
     tac_stamp_a, tac_log_a = np.asarray(tac_stamp, np.int64), np.asarray(tac_log, np.int64)
     tac_v = tac_vals.array()
+    finite = np.isfinite(tac_v).all(axis=1)
+    if not finite.all():
+        counts["tactile_nonfinite"] = int((~finite).sum())
+        warnings.append(f"{source.path}: topic {roles['tactile']}: NaN/inf tactile values in {counts['tactile_nonfinite']} "
+                        "messages; they are dropped")
+        tac_stamp_a, tac_log_a, tac_v = tac_stamp_a[finite], tac_log_a[finite], tac_v[finite]
+    jnt_stamp_a = np.asarray(jnt_stamp, np.int64)
+    jnt_v = jnt_vals.array() if jnt_vals is not None else None
+    if jnt_v is not None:
+        ok = np.isfinite(jnt_v).all(axis=1)
+        counts["joints_bad"] += int((~ok).sum())
+        jnt_stamp_a, jnt_v = jnt_stamp_a[ok], jnt_v[ok]
     sync = SyncStats()
-    sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(np.asarray(jnt_stamp, np.int64))
+    sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(jnt_stamp_a)
     if opts.clock_offset_ms is not None:
         sync.clock_offset_ns = int(opts.clock_offset_ms * 1e6)
     elif cam_has_header and len(tac_stamp_a):
@@ -154,15 +161,15 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     raw, valid = tactile_per_frame(frames, tac_t, tac_v, opts.tactile_align, tol)
     sync.frames_dropped_sync = int((~valid).sum())
     proprio = None
-    jnt_t = jnt_v = None
-    if jnt_vals is not None and len(jnt_vals):
-        jo = np.argsort(np.asarray(jnt_stamp, np.int64), kind="stable")
-        jnt_dev = np.asarray(jnt_stamp, np.int64)[jo]
-        jnt_t, jnt_v = jnt_dev - off, jnt_vals.array()[jo]
+    jnt_t = None
+    if jnt_v is not None and len(jnt_v):
+        jo = np.argsort(jnt_stamp_a, kind="stable")
+        jnt_dev = jnt_stamp_a[jo]
+        jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
         proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
         proprio = proprio[valid]
     streams = _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
-    counts.update(camera=len(cam_stamp), tactile=len(tac_vals), joints=len(jnt_vals) if jnt_vals is not None else 0,
+    counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
                   duplicate_frames=len(cam_stamp_a) - len(frames))
     return Plan(frames[valid], raw[valid], binarize(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats))

@@ -26,6 +26,7 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
 
+from vtdata.readers.fastcdr import fast_decoder, same_message
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
 from vtdata.readers.stamps import first_field_is_header, stamp_reader
 from vtdata.rosmsg import normalize_type
@@ -57,6 +58,30 @@ class McapInfo:
     start_ns: int | None = None
     end_ns: int | None = None
     from_summary: bool = False
+
+
+def _checked_once(fast: Callable[[Any], Any], slow: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """The hand decoder, once its first message decodes exactly as rosbags decodes it (else rosbags)."""
+    state: dict[str, Callable[[Any], Any]] = {}
+
+    def decode(data: Any) -> Any:
+        fn = state.get("fn")
+        if fn is fast:
+            try:
+                return fast(data)
+            except (ValueError, IndexError, struct.error, UnicodeDecodeError):
+                return slow(data)  # bytes the hand decoder does not take (rosbags raises if they are bad)
+        if fn is not None:
+            return fn(data)
+        ref = slow(data)
+        try:
+            ok = same_message(fast(data), ref)
+        except (ValueError, IndexError, struct.error, UnicodeDecodeError):
+            ok = False
+        state["fn"] = fast if ok else slow
+        return ref
+
+    return decode
 
 
 def _bytes_first(fn: Callable[[bytes], Any]) -> Callable[[Any], Any]:
@@ -174,7 +199,9 @@ class McapFile:
         store = _cdr_typestore(name, bytes(schema.data))
         if store is None:
             return None
-        return lambda data, store=store, name=name: store.deserialize_cdr(data, name)
+        slow = functools.partial(store.deserialize_cdr, typename=name)
+        fast = fast_decoder(name, schema.data.decode("utf-8", "replace"))
+        return slow if fast is None else _checked_once(fast, slow)
 
     def _decoder(self, ch: Channel) -> Callable[[bytes], Any] | None:
         if ch.id in self._decoders:

@@ -24,15 +24,15 @@ class PayloadError(ValueError):
 
 def get(obj: Any, *names: str, default: Any = _MISSING) -> Any:
     """The first of ``names`` present on ``obj`` (attribute or mapping key)."""
-    mapping = type(obj) is dict or (not hasattr(obj, "__dataclass_fields__") and isinstance(obj, Mapping))
-    for name in names:
-        if mapping:
-            if name in obj:
-                return obj[name]
-        else:
+    if type(obj) is not dict:  # attributes first: an isinstance(Mapping) check per field was a tenth of pass 1
+        for name in names:
             value = getattr(obj, name, _MISSING)
             if value is not _MISSING:
                 return value
+    if isinstance(obj, Mapping):
+        for name in names:
+            if name in obj:
+                return obj[name]
     if default is _MISSING:
         raise PayloadError(f"message of type {type(obj).__name__} has none of the fields {', '.join(names)}")
     return default

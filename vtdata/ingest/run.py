@@ -24,7 +24,6 @@ from vtdata.ingest.session import (
     session_id_for,
     split_for,
     task_of,
-    with_session_id,
 )
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
@@ -85,7 +84,7 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool]) -> Pr
             return SessionOutcome(str(path), "present", sid)
         layout = load_layout()
         binarize = Binarizer(layout, opts)
-        plan = plan_session(source, roles, layout, opts, binarize)
+        plan = plan_session(source, roles, layout, opts, binarize, sid)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
         return SessionOutcome(str(path), "failed", message=str(exc))
     if len(plan.frame_stamps) == 0:
@@ -220,7 +219,7 @@ def _write_prepared(path: Path, prep: Prepared | SessionOutcome, writer: Writer,
         yield from bar
         finish_session(prep)
 
-    n = writer.add_session(session, finished_frames(), with_session_id(prep.plan.streams, session["session_id"]))
+    n = writer.add_session(session, finished_frames(), prep.plan.streams)
     return outcome_of(prep, n)
 
 
@@ -247,7 +246,7 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
                     if writer.has_session(session["session_id"]):  # the same recording twice in one run
                         outcome = SessionOutcome(outcome.source, "present", session["session_id"])
                     else:
-                        streams = with_session_id(pq.read_table(frag / "streams.parquet"), session["session_id"])
+                        streams = pq.read_table(frag / "streams.parquet").cast(table_schema("streams"))
                         writer.add_session_fragment(session, frag / "samples.tar", pq.read_table(frag / "frames.parquet"), streams)
                     report.outcomes.append(outcome)
                     shutil.rmtree(frag, ignore_errors=True)

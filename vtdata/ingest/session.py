@@ -84,7 +84,8 @@ def _stamp(rec) -> int:
     return rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns
 
 
-def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer) -> Plan:
+def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer,
+                 session_id: str = "") -> Plan:
     """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted."""
     n = len(layout)
     # compact columns: a Python int or small array per message would cost ~10x the bytes on long sessions
@@ -153,8 +154,10 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, tac_log_a, tac_stamp_a)
     off = sync.clock_offset_ns
 
-    order = np.argsort(tac_stamp_a, kind="stable")
-    tac_t, tac_v, tac_dev = tac_stamp_a[order] - off, tac_v[order], tac_stamp_a[order]
+    if len(tac_stamp_a) > 1 and (np.diff(tac_stamp_a) < 0).any():  # sort only when needed: a copy of every row
+        order = np.argsort(tac_stamp_a, kind="stable")
+        tac_stamp_a, tac_v = tac_stamp_a[order], tac_v[order]
+    tac_t, tac_dev = tac_stamp_a - off, tac_stamp_a
     sync.tactile_gap_max_ns = max_gap(tac_t)
     frames = np.unique(cam_stamp_a)  # sorted; duplicates (re-sent frames) collapse
     tol = int(opts.tolerance_ms * 1e6)
@@ -168,7 +171,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
         proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
         proprio = proprio[valid]
-    streams = _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
+    streams = _streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
     counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
                   duplicate_frames=len(cam_stamp_a) - len(frames))
     return Plan(frames[valid], raw[valid], binarize(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
@@ -182,19 +185,16 @@ def _list_array(values: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values.reshape(-1)))
 
 
-def _streams_table(tac_t, tac_dev, tac_v, jnt_t, jnt_dev, jnt_v) -> pa.Table:
+def _streams_table(session_id: str, tac_t, tac_dev, tac_v, jnt_t, jnt_dev, jnt_v) -> pa.Table:
+    """The full-rate streams, built in the table's schema (a cast would copy every value once more)."""
     parts = [("tactile", tac_t, tac_dev, tac_v)]
     if jnt_t is not None:
         parts.append(("joints", jnt_t, jnt_dev, jnt_v))
-    tables = [pa.table({"session_id": pa.nulls(len(t), pa.string()), "stream": pa.array([name] * len(t)),
-                        "timestamp_ns": pa.array(t, pa.int64()), "stamp_ns": pa.array(d, pa.int64()),
-                        "values": _list_array(v)}) for name, t, d, v in parts]
+    schema = table_schema("streams")
+    tables = [pa.Table.from_arrays([pa.repeat(session_id, len(t)), pa.repeat(name, len(t)),
+                                    pa.array(t, pa.int64()), pa.array(d, pa.int64()), _list_array(v)], schema=schema)
+              for name, t, d, v in parts]
     return pa.concat_tables(tables)
-
-
-def with_session_id(streams: pa.Table, sid: str) -> pa.Table:
-    col = pa.array([sid] * streams.num_rows, pa.string())
-    return streams.set_column(0, "session_id", col).cast(table_schema("streams"))
 
 
 # -- pass 2: images ----------------------------------------------------------------------------------------

@@ -37,6 +37,7 @@ MANIFEST = "manifest.json"
 SCHEMA_VERSION = 1
 _BLOCK = 512
 _ROWS_PER_CHUNK = 4096
+STREAM_ROWS = 65_536
 
 
 @dataclass
@@ -359,13 +360,17 @@ class Writer:
         atomic_write_json(self.root / MANIFEST, self.manifest)
 
     def _write_table(self, kind: str, part: str, tables: list[pa.Table]) -> None:
-        """One Parquet file, one row group per session (each input table is one session)."""
+        """One Parquet file; sessions and frames: one row group per session (each input table is one).
+        Full-rate streams in row groups of STREAM_ROWS (each within one session, so the statistics still
+        pick a session's rows): the writer buffers a whole row group, and a 30-minute session's streams
+        in one were the peak of an ingest's memory."""
         schema = table_schema(kind)
         final = self.root / "tables" / kind / part
         tmp = final.with_name(f".{part}.tmp")
         with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True) as w:
             for t in tables:
-                w.write_table(t.cast(schema), row_group_size=max(t.num_rows, 1))
+                t = t if t.schema.equals(schema, check_metadata=True) else t.cast(schema)
+                w.write_table(t, row_group_size=STREAM_ROWS if kind == "streams" else max(t.num_rows, 1))
         os.replace(tmp, final)
         self.manifest["tables"].append({"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
                                         "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)})

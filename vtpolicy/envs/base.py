@@ -182,6 +182,7 @@ class DexTaskEnv(gym.Env):
         self.model.vis.quality.offsamples = 0
         self.data = mujoco.MjData(self.model)
         self._index_model()
+        self._bind_views()
         self._nominal = {k: getattr(self.model, k).copy() for k in
                          ("mat_rgba", "mat_texid", "light_dir", "light_pos", "light_diffuse", "cam_pos", "cam_quat")}
         n = self.model.nu
@@ -207,6 +208,18 @@ class DexTaskEnv(gym.Env):
         self._absolute = self.config.action_mode == "absolute"
         self._rel_scale = self.config.relative_step * 2.0 * self._ctrl_half
         self.last_substep_forces: np.ndarray | None = None
+
+    def _bind_views(self) -> None:
+        """Views of the MjData rows read every step (its buffers never move): an attribute lookup and
+        an index per read were a third of the step's own cost."""
+        d, p = self.data, self._part
+        self._site_xpos, self._part_xpos = d.site_xpos, d.xpos[p]
+        self._part_xquat, self._part_cvel = d.xquat[p], d.cvel[p]
+        self._touch_force = d.sensordata[self._touch]
+        self._qpos, self._qvel = d.qpos[self._hand_qadr], d.qvel[self._hand_dadr]  # views when the index is a slice
+        self._qpos_view = isinstance(self._hand_qadr, slice)
+        self._qvel_view = isinstance(self._hand_dadr, slice)
+        self._touch_view = isinstance(self._touch, slice)
 
     # -- model composition -------------------------------------------------------------------------
     def _build_object(self, spec: mujoco.MjSpec, variant: ObjectVariant) -> None:
@@ -338,7 +351,8 @@ class DexTaskEnv(gym.Env):
         prev, progress = self._progress_value, self._progress()
         self._progress_value = progress
         success, failed = self._is_success(progress), self._failed()
-        tips = d.site_xpos[self._tips] - d.xpos[self._part]
+        tips = self._site_xpos[self._tips]
+        tips -= self._part_xpos
         reach = float(np.sqrt((tips * tips).sum(axis=1)).sum()) / len(FINGERTIPS)
         reward = self.progress_weight * (progress - prev) - self.reach_weight * reach
         if success:
@@ -352,15 +366,16 @@ class DexTaskEnv(gym.Env):
 
     def _observation(self) -> dict[str, Any]:
         d = self.data
-        force = np.asarray(d.sensordata[self._touch], np.float32)
-        qpos, qvel = d.qpos[self._hand_qadr], d.qvel[self._hand_dadr]
+        force = (self._touch_force if self._touch_view else d.sensordata[self._touch]).astype(np.float32)
+        qpos = self._qpos if self._qpos_view else d.qpos[self._hand_qadr]
+        qvel = self._qvel if self._qvel_view else d.qvel[self._hand_dadr]
         if self._pos_noise:
             qpos = qpos + self._dr_rng.normal(0.0, self._pos_noise, qpos.shape)
         if self._vel_noise:
             qvel = qvel + self._dr_rng.normal(0.0, self._vel_noise, qvel.shape)
         proprio = np.concatenate([qpos, qvel], dtype=np.float32)
-        p, cvel = self._part, d.cvel[self._part]
-        state = np.concatenate([d.xpos[p], d.xquat[p], cvel[3:], cvel[:3], (self._progress_value,)],
+        cvel = self._part_cvel
+        state = np.concatenate([self._part_xpos, self._part_xquat, cvel[3:], cvel[:3], (self._progress_value,)],
                                dtype=np.float32)
         obs = {}
         if self.config.image_size:

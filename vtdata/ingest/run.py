@@ -167,6 +167,15 @@ def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) ->
     return None, str(frag)
 
 
+def _source_bytes(path: Path) -> int:
+    """Size of a recording (a file, or a rosbag2 folder's files): the scheduling weight of its session."""
+    path = Path(path)
+    try:
+        return path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    except OSError:
+        return 0
+
+
 def _worker_init() -> None:
     """One OpenCV thread per worker process: the processes are the parallelism."""
     import cv2
@@ -231,8 +240,11 @@ def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int,
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(WORKER_PRELOAD)  # imported once by the fork server, not by every worker
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-            futures = [pool.submit(_fragment, str(p), opts, known, str(scratch)) for p in sources]
-            for fut in futures:  # in source order: the store's bytes do not depend on scheduling
+            # largest first, so the workers finish together; written in source order all the same
+            futures: dict[int, object] = {}
+            for i in sorted(range(len(sources)), key=lambda i: -_source_bytes(sources[i])):
+                futures[i] = pool.submit(_fragment, str(sources[i]), opts, known, str(scratch))
+            for fut in (futures[i] for i in range(len(sources))):  # the store's bytes do not depend on scheduling
                 outcome, frag = fut.result()
                 if frag is None:
                     if outcome.status == "ingested" or not writer.has_session(outcome.session_id or ""):

@@ -270,3 +270,33 @@ def test_workers_end_when_the_main_process_is_killed(stores, tmp_path):
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(alive(p) for p in pids)
+
+
+def test_batch_ring_shrinks_to_the_shared_memory_there_is(tmp_path, monkeypatch):
+    from vtdata import loader as L
+
+    class Usage:
+        free = 0
+
+    monkeypatch.setattr(L.shutil, "disk_usage", lambda path: Usage)
+    Usage.free = 10 * 2 * 2 * 1000  # room for 10 slots of 1000 bytes for each of 2 workers, at half the free space
+    assert L.ring_slots(2, 1000) == min(L.RING_SLOTS, 10)
+    Usage.free = 3 * 2 * 2 * 1000
+    assert L.ring_slots(2, 1000) == 3
+    Usage.free = 1 * 2 * 2 * 1000
+    assert L.ring_slots(2, 1000) == 0  # no ring: batches travel the usual way
+
+
+def test_without_a_ring_batches_are_the_same(stores, monkeypatch):
+    from vtdata import loader as L
+
+    ds = vtdata.open(stores[0])
+
+    def first():
+        b = next(iter(ds.torch("train", fields=("image", "key"), batch_size=4, seed=1, num_workers=1)))
+        return b["key"], b["image"].clone()
+
+    with_ring = first()
+    monkeypatch.setattr(L, "ring_slots", lambda workers, slot: 0)
+    without = first()
+    assert with_ring[0] == without[0] and torch.equal(with_ring[1], without[1])

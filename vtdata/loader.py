@@ -20,6 +20,7 @@ import multiprocessing
 import os
 import random
 import select
+import shutil
 import tarfile
 import threading
 import time
@@ -186,6 +187,17 @@ class OpenShard:
 
 
 # -- batch buffers reused across steps -----------------------------------------------------------------------
+def ring_slots(workers: int, slot_bytes: int, shm: str = "/dev/shm") -> int:
+    """Slots per worker: RING_SLOTS, fewer when they would take more than half the free shared memory
+    (a container's /dev/shm is often 64 MB, and a page past it is a SIGBUS, not an error), none below 2."""
+    try:
+        free = shutil.disk_usage(shm).free
+    except OSError:
+        return RING_SLOTS
+    fit = int(free // 2 // max(1, workers * slot_bytes))
+    return min(RING_SLOTS, fit) if fit >= 2 else 0
+
+
 class BatchRing:
     """Image batch buffers in shared memory, made once by the main process and written by the workers.
 
@@ -434,7 +446,8 @@ class StoreLoader:
     """Iterate batches; call :meth:`set_epoch` before each epoch for a new, reproducible order.
 
     Images come as (B, 3, H, W) in channels-last memory (decoded HWC, not transposed: convolutions
-    take it as is; call ``.contiguous()`` for NCHW memory).
+    take it as is; call ``.contiguous()`` for NCHW memory). Shared memory held: up to RING_SLOTS image
+    batches per worker (fewer when /dev/shm is small).
     """
 
     def __init__(self, dataset: ShardSamples, num_workers: int, mp_context: str | None = "forkserver"):
@@ -448,7 +461,9 @@ class StoreLoader:
                                                   worker_init_fn=_init_worker, collate_fn=_as_is,
                                                   prefetch_factor=PREFETCH if num_workers > 0 else None)
         if "image" in dataset.cfg.fields:
-            dataset.cfg.ring = BatchRing(max(num_workers, 1), RING_SLOTS, dataset.image_batch_bytes())
+            workers, slot = max(num_workers, 1), dataset.image_batch_bytes()
+            slots = ring_slots(workers, slot)
+            dataset.cfg.ring = BatchRing(workers, slots, slot) if slots else None
 
     def set_epoch(self, epoch: int) -> None:
         self.dataset.set_epoch(epoch)

@@ -267,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=int, default=20_000, help="frames of the 224 px store (>= 20000 for the latency target)")
     p.add_argument("--sample", type=int, default=12000, help="samples timed for throughput, per round")
-    p.add_argument("--rounds", type=int, default=3, help="floor/loader rounds, alternated; the median ratio is reported")
+    p.add_argument("--rounds", type=int, default=5, help="floor/loader rounds, alternated; the median ratio is reported")
     p.add_argument("--png-sample", type=int, default=4000, help="frames of the PNG + pickle baseline folder")
     p.add_argument("--million", action="store_true", help="also iterate a 1M-frame store and report RSS")
     p.add_argument("--million-only", action="store_true", help="only the 1M-frame memory check")

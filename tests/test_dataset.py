@@ -300,3 +300,31 @@ def test_without_a_ring_batches_are_the_same(stores, monkeypatch):
     monkeypatch.setattr(L, "ring_slots", lambda workers, slot: 0)
     without = first()
     assert with_ring[0] == without[0] and torch.equal(with_ring[1], without[1])
+
+
+def test_frames_of_another_size_are_refused_by_name_not_mixed(tmp_path):
+    """Two sessions stored at different sizes cannot share a batch unless image_size brings them to one."""
+    import cv2
+
+    from vtdata.store.writer import npy_bytes
+
+    def session(sid, size):
+        jpg = cv2.imencode(".jpg", np.full((size, size, 3), 100, np.uint8))[1].tobytes()
+        doc = {"session_id": sid, "kind": "glove", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
+               "profile": "none", "layout": "glove20", "split": "train", "truncated": False, "repaired": False,
+               "start_ns": 0, "end_ns": 1, "duration_s": 0.1, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
+               "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
+               "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": size, "image_width": size, "options": "{}"}
+        frames = [vtdata.Frame({"timestamp_ns": i, "tactile": [0] * 20, "tactile_raw": [0.0] * 20},
+                               {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8))}) for i in range(4)]
+        return doc, frames
+
+    with vtdata.Writer(tmp_path / "mixed", shard_bytes=1) as w:  # a shard per session
+        for sid, size in (("aaaaaaaaaaaaaaaa", 32), ("bbbbbbbbbbbbbbbb", 16)):
+            w.add_session(*session(sid, size))
+    ds = vtdata.open(tmp_path / "mixed")
+    with pytest.raises(ValueError, match="pass image_size"):
+        for _ in ds.torch("train", fields=("image",), batch_size=8, shuffle_buffer=0):
+            pass
+    batch = next(iter(ds.torch("train", fields=("image",), batch_size=8, image_size=24)))
+    assert batch["image"].shape == (8, 3, 24, 24)

@@ -381,8 +381,16 @@ class ShardSamples(IterableDataset):
         final = np.uint8 if self.cfg.image_format == "uint8" else np.float32
         claimed = ring.claim(self._worker, self.epoch, shape, final) if ring is not None else None
         buf = claimed[0] if claimed is not None and final == np.uint8 else np.empty(shape, np.uint8)
+        direct = augment is None and not size  # the common case: straight into the batch, nothing else per image
         for i, (s, r) in enumerate(refs):
-            data, where = s.jpeg(r), f"{s.src.path} sample {s.keys[r]}"
+            data = np.frombuffer(s.mm, np.uint8, count=int(s.size[r]), offset=int(s.offset[r]))
+            if direct or (augment is None and jpeg_size(data) == (size, size)):
+                try:
+                    if simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=buf[i]).shape == buf.shape[1:]:
+                        continue
+                except ValueError:
+                    pass  # not decodable, or another size: decode_rgb below says so, naming the sample
+            where = f"{s.src.path} sample {s.keys[r]}"
             if augment is None and (not size or jpeg_size(data) == (size, size)):
                 decode_rgb(data, where, out=buf[i])
                 continue

@@ -46,7 +46,6 @@ multiprocessing.set_forkserver_preload(["torch", "cv2", "webdataset", "vtdata.lo
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 STRING_FIELDS = ("key", "session_id")
-INT_FIELDS = ("frame_index", "timestamp_ns", "task_id", "episode_step", "round")
 PREFETCH = 4  # batches in flight per worker: slack, so one slow batch does not stall the other worker (in-order delivery)
 RING_SLOTS = PREFETCH + 3  # batches of a worker alive at once: prefetched, held by the loop (2), in the making (1)
 
@@ -383,7 +382,7 @@ class ShardSamples(IterableDataset):
         buf = claimed[0] if claimed is not None and final == np.uint8 else np.empty(shape, np.uint8)
         direct = augment is None and not size  # the common case: straight into the batch, nothing else per image
         for i, (s, r) in enumerate(refs):
-            data = np.frombuffer(s.mm, np.uint8, count=int(s.size[r]), offset=int(s.offset[r]))
+            data = s.jpeg(r)
             if direct or (augment is None and jpeg_size(data) == (size, size)):
                 try:
                     if simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=buf[i]).shape == buf.shape[1:]:

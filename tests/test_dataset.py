@@ -328,3 +328,18 @@ def test_frames_of_another_size_are_refused_by_name_not_mixed(tmp_path):
             pass
     batch = next(iter(ds.torch("train", fields=("image",), batch_size=8, image_size=24)))
     assert batch["image"].shape == (8, 3, 24, 24)
+
+
+def test_workers_persist_across_epochs_and_follow_set_epoch(stores):
+    import multiprocessing
+
+    ds = vtdata.open(stores[0])
+    loader = ds.torch("train", fields=("key",), batch_size=4, seed=5, num_workers=1, shuffle_buffer=50)
+    fresh = ds.torch("train", fields=("key",), batch_size=4, seed=5, num_workers=1, shuffle_buffer=50)
+    first = _keys(loader)
+    pids = {p.pid for p in multiprocessing.active_children()}
+    loader.set_epoch(3)
+    fresh.set_epoch(3)
+    third = _keys(loader)
+    assert {p.pid for p in multiprocessing.active_children()} >= pids  # the same worker served epoch 3
+    assert third != first and third == _keys(fresh)  # and read the epoch a new loader would

@@ -263,6 +263,7 @@ class LoaderConfig:
     num_workers: int
     ring: BatchRing | None = field(default=None, repr=False)
     main_pid: int | None = None  # the process iterating the loader; its workers end when it does
+    epoch_box: torch.Tensor | None = field(default=None, repr=False)  # shared: persistent workers read the epoch here
 
 
 class ShardSamples(IterableDataset):
@@ -280,7 +281,7 @@ class ShardSamples(IterableDataset):
             raise ValueError(f"{samples} samples cannot fill one batch of {cfg.batch_size} per worker on "
                              f"{self.world} rank(s) x {self.num_workers} worker(s); lower batch_size or workers")
         self.columns, self.members = self._plan_fields(cfg.fields)
-        self.epoch = 0
+        self.epoch = self._epoch_now = 0
         self._worker = 0
 
     def image_batch_bytes(self) -> int:
@@ -315,6 +316,11 @@ class ShardSamples(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+        if self.cfg.epoch_box is not None:
+            self.cfg.epoch_box[0] = self.epoch
+
+    def _current_epoch(self) -> int:
+        return int(self.cfg.epoch_box[0]) if self.cfg.epoch_box is not None else self.epoch
 
     def __len__(self) -> int:
         return self.batches_per_worker * self.num_workers
@@ -323,9 +329,10 @@ class ShardSamples(IterableDataset):
         info = get_worker_info()
         worker = info.id if info else 0
         slot, n_slots = self.rank * self.num_workers + worker, self.world * self.num_workers
-        mine = [self.sources[i] for i in assign_shards(len(self.sources), self.cfg.seed, self.epoch, slot, n_slots)]
-        rng = random.Random(hash((self.cfg.seed, self.epoch, slot)))
-        np_rng = np.random.default_rng([self.cfg.seed, self.epoch, slot])
+        epoch = self._epoch_now = self._current_epoch()
+        mine = [self.sources[i] for i in assign_shards(len(self.sources), self.cfg.seed, epoch, slot, n_slots)]
+        rng = random.Random(hash((self.cfg.seed, epoch, slot)))
+        np_rng = np.random.default_rng([self.cfg.seed, epoch, slot])
         ring = self.cfg.ring
         self._worker = worker
         stages = [lambda: self._rows(mine, np_rng)]
@@ -378,7 +385,7 @@ class ShardSamples(IterableDataset):
         first = refs[0][0].jpeg(refs[0][1])
         shape = (len(refs), size, size, 3) if size else (len(refs), *jpeg_size(first), 3)
         final = np.uint8 if self.cfg.image_format == "uint8" else np.float32
-        claimed = ring.claim(self._worker, self.epoch, shape, final) if ring is not None else None
+        claimed = ring.claim(self._worker, self._epoch_now, shape, final) if ring is not None else None
         buf = claimed[0] if claimed is not None and final == np.uint8 else np.empty(shape, np.uint8)
         direct = augment is None and not size  # the common case: straight into the batch, nothing else per image
         for i, (s, r) in enumerate(refs):
@@ -463,8 +470,11 @@ class StoreLoader:
         # is running can deadlock in its first cv2 call
         ctx = mp_context if num_workers > 0 else None
         self.pin = torch.cuda.is_available()
+        if num_workers > 0:  # workers live across epochs (starting them cost ~0.3 s an epoch); the epoch reaches them here
+            dataset.cfg.epoch_box = torch.full((1,), dataset.epoch, dtype=torch.int64).share_memory_()
+            dataset.cfg.main_pid = os.getpid()
         self.loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=num_workers,
-                                                  persistent_workers=False, multiprocessing_context=ctx,
+                                                  persistent_workers=num_workers > 0, multiprocessing_context=ctx,
                                                   worker_init_fn=_init_worker, collate_fn=_as_is,
                                                   prefetch_factor=PREFETCH if num_workers > 0 else None)
         if "image" in dataset.cfg.fields:
@@ -480,7 +490,7 @@ class StoreLoader:
 
     def __iter__(self) -> Iterator[dict]:
         ring = self.dataset.cfg.ring
-        self.dataset.cfg.main_pid = os.getpid()
+        self.dataset.cfg.main_pid = os.getpid()  # read by the workers when they start (first epoch)
         for batch in self.loader:
             for k, v in batch.items():
                 if k == "image" and isinstance(v, tuple):

@@ -351,9 +351,8 @@ class DexTaskEnv(gym.Env):
         prev, progress = self._progress_value, self._progress()
         self._progress_value = progress
         success, failed = self._is_success(progress), self._failed()
-        tips = self._site_xpos[self._tips]
-        tips -= self._part_xpos
-        reach = float(np.sqrt((tips * tips).sum(axis=1)).sum()) / len(FINGERTIPS)
+        centre = self._part_xpos.tolist()  # five distances: plain floats beat six numpy calls here
+        reach = sum(math.dist(tip, centre) for tip in self._site_xpos[self._tips].tolist()) / len(FINGERTIPS)
         reward = self.progress_weight * (progress - prev) - self.reach_weight * reach
         if success:
             reward += self.success_bonus

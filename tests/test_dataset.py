@@ -343,3 +343,16 @@ def test_workers_persist_across_epochs_and_follow_set_epoch(stores):
     third = _keys(loader)
     assert {p.pid for p in multiprocessing.active_children()} >= pids  # the same worker served epoch 3
     assert third != first and third == _keys(fresh)  # and read the epoch a new loader would
+
+
+def test_a_truncated_shard_is_named_not_read_past(stores, tmp_path):
+    import shutil
+
+    root = tmp_path / "cut"
+    shutil.copytree(stores[0], root)
+    shard = next((root / "shards").glob("train-*.tar"))
+    with open(shard, "r+b") as fh:
+        fh.truncate(shard.stat().st_size // 2)
+    with pytest.raises(ValueError, match=r"past the shard's .* bytes"):
+        for _ in vtdata.open(root).torch("train", fields=("image",), batch_size=2, shuffle_buffer=0):
+            pass

@@ -144,6 +144,11 @@ class OpenShard:
         self.columns = {c: self._column(table, c) for c in columns}
         with open(src.path, "rb") as fh:
             self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        bad = (self.offset < 0) | (self.offset + self.size > len(self.mm))
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ValueError(f"{src.path}: the frames table puts sample {self.keys[k]} at bytes {self.offset[k]}+{self.size[k]}, "
+                             f"past the shard's {len(self.mm)} bytes (store damaged? `vtdata validate` lists the problems)")
         self.members = self._member_index(members, self.keys) if members else {}
 
     @staticmethod

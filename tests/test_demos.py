@@ -59,3 +59,19 @@ def test_cli_demos_then_ingest(tmp_path, capsys):
                       "--no-progress"])
     assert rc == 0
     assert (tmp_path / "store" / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("task", ["bottle_cap", "faucet", "lever"])
+def test_scripted_hand_succeeds_on_the_articulated_tasks(task):
+    """A stuck part (the faucet handle once overlapped its pipe and was locked by contact) shows up here."""
+    from vtpolicy.envs import make
+    from vtpolicy.scripted import ScriptedHand
+
+    env = make(task, image_size=0)
+    obs, info = env.reset(seed=0)
+    hand = ScriptedHand(env)
+    for _ in range(env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000):
+        obs, _, terminated, truncated, info = env.step(hand(obs))
+        if info["is_success"] or terminated or truncated:
+            break
+    assert info["is_success"], f"{task}: progress {info['progress']:.3f} of {env.success_threshold}"

@@ -26,6 +26,10 @@ def _with(base: dict[str, float], **extra: float) -> dict[str, float]:
 # (pose, steps to reach it) cycles per task; joint names without the robot0: prefix.
 # Palm down: WRJ0 > 0 pitches the fingertips down, WRJ1 sweeps them sideways (about the vertical).
 _UP, _DOWN, _LEFT, _RIGHT = -0.5, 0.45, 0.12, -0.45
+_PULL = {"FFJ2": 1.3, "MFJ2": 1.3, "RFJ2": 1.3, "FFJ1": 1.25, "MFJ1": 1.25, "RFJ1": 1.25,
+         "LFJ4": 0.65, "LFJ3": 0.15, "LFJ2": 1.5, "LFJ1": 0.95, "WRJ1": 0.0}
+_PUSH = {"FFJ2": 0.86, "MFJ2": 0.86, "RFJ2": 0.86, "LFJ2": 0.86, "FFJ1": 0.58, "MFJ1": 0.58, "RFJ1": 0.58,
+         "LFJ1": 0.58, "THJ4": -0.42, "THJ3": 0.81, "WRJ0": 0.43}
 _SWEEP = [
     (_with(_OPEN, WRJ1=_RIGHT, WRJ0=_UP), 15),
     (_with(_OPEN, WRJ1=_RIGHT, WRJ0=_DOWN, FFJ2=0.4, MFJ2=0.4, RFJ2=0.4, LFJ2=0.4), 10),
@@ -33,20 +37,33 @@ _SWEEP = [
     (_with(_OPEN, WRJ1=_LEFT, WRJ0=_UP), 10),
 ]
 CYCLES: dict[str, list[tuple[dict[str, float], int]]] = {
+    # Bottle cap: close the hand around the cap, twist the wrist right to left, open, twist back.
     "bottle_cap": [
         (_with(_OPEN, WRJ1=_RIGHT), 15),
         (_with(_CLOSE, WRJ1=_RIGHT), 12),
         (_with(_CLOSE, WRJ1=_LEFT), 25),
         (_with(_OPEN, WRJ1=_LEFT), 10),
     ],
+    # Faucet: fingertips pitched down onto the handle, swept right to left (+ about the hinge), lifted back.
     "faucet": _SWEEP,
+    # Lever: reach beyond the knob, curl the fingers to drag it towards the wrist; the little finger cups
+    # (LFJ4) and curls under the palm to push the knob the last centimetres past the knuckles.
     "lever": [
-        (_with(_OPEN, WRJ0=_UP), 12),
-        (_with(_OPEN, WRJ0=_DOWN), 12),
-        (_with(_CLOSE, WRJ0=_DOWN), 20),
-        (_with(_CLOSE, WRJ0=_UP), 10),
+        (_with(_OPEN, WRJ0=-0.6), 5),
+        (_with(_OPEN, WRJ0=0.37), 5),
+        (_with(_OPEN, **_PULL, WRJ0=0.2), 20),
+        (_with(_OPEN, **_PULL, WRJ0=0.1), 6),
+        (_with(_OPEN, **_PULL, WRJ0=-0.6), 4),
     ],
-    "tabletop_reorient": _SWEEP,
+    # Tabletop: fingers half curled, thumb tucked across, press on the object and sweep it sideways
+    # (right to left), lift, return; the object spins on the table (seed-dependent, about 2 of 5).
+    "tabletop_reorient": [
+        (_with(_OPEN, WRJ1=-0.39, WRJ0=-0.46), 15),
+        (_with(_OPEN, **_PUSH, WRJ1=-0.39), 6),
+        (_with(_OPEN, **_PUSH, WRJ1=0.08), 35),
+        (_with(_OPEN, WRJ1=0.08, WRJ0=-0.46), 6),
+    ],
+    # In-hand (palm up): alternate thumb/finger pushes on the cradled object (does not succeed yet).
     "inhand_reorient": [
         ({"THJ4": 1.0, "THJ3": 0.6, "FFJ2": 0.6, "MFJ2": 0.3, "RFJ2": 0.3, "LFJ2": 0.6, "FFJ3": 0.3}, 15),
         ({"THJ4": 0.2, "THJ3": 0.3, "FFJ2": 0.3, "MFJ2": 0.6, "RFJ2": 0.6, "LFJ2": 0.3, "FFJ3": -0.3}, 15),

@@ -11,4 +11,9 @@
       </body>
     </body>
   </worldbody>
+  <contact>
+    <!-- the stem sits in the pipe: a bearing, not a collision. "object" is welded to the world, so MuJoCo's
+         parent-child filter does not apply, and the 1 mm overlap locked the handle with ~1e15 N of contact -->
+    <exclude body1="object" body2="object/part"/>
+  </contact>
 </mujoco>

@@ -12,7 +12,6 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -28,7 +27,7 @@ from vtdata.ingest.session import (
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
-from vtdata.store.writer import SampleTar, Writer, write_sample
+from vtdata.store.writer import FrameRows, SampleTar, Writer, write_sample
 from vtdata.tables import table_schema
 
 
@@ -136,7 +135,6 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
 
 WORKER_PRELOAD = ["vtdata.ingest.run", "vtdata.readers.mcap_reader", "vtdata.readers.rosbags_reader",
                   "rosbags.typesys", "rosbags.serde", "zstandard"]
-FRAGMENT_ROWS = 4096  # rows made columnar at a time (Python rows of a long session cost ~1 KB each)
 
 
 # -- workers: pass 2 in another process, written to a fragment the writer copies in ------------------------
@@ -147,19 +145,14 @@ def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) ->
     if isinstance(prep, SessionOutcome):
         return prep, None
     frag = Path(tempfile.mkdtemp(prefix="frag-", dir=out_dir))
-    sid, schema = prep.session["session_id"], table_schema("frames")
-    rows, chunks, pos = [], [], 0
+    sid, rows, pos = prep.session["session_id"], FrameRows(), 0
     with open(frag / "samples.tar", "wb") as fh:
         tar = SampleTar(fh)  # not closed: the shard's end-of-archive blocks come when the shard closes
         for i, frame in enumerate(produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)):
             row = write_sample(tar, pos, sid, i, frame)
             pos += row.pop("_bytes")
             rows.append({**row, "split": "", "shard": ""})  # filled in by the writer
-            if len(rows) == FRAGMENT_ROWS:
-                chunks.append(pa.Table.from_pylist(rows, schema))
-                rows = []
-    chunks.append(pa.Table.from_pylist(rows, schema))
-    frames = pa.concat_tables(chunks)
+    frames = rows.table()
     session = finish_session(prep)
     (frag / "session.json").write_text(json.dumps({"session": session, "outcome": outcome_of(prep, frames.num_rows).__dict__}))
     pq.write_table(frames, frag / "frames.parquet")

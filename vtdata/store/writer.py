@@ -98,9 +98,7 @@ def ustar_header(name: str, size: int) -> bytes:
     """The 512-byte ustar header tarfile writes for a regular file (mode 0444, uid/gid 0, mtime 0)."""
     raw = name.encode("utf-8")
     if len(raw) > 100 or size >= 8**11:
-        info = tarfile.TarInfo(name)
-        info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
-        return info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
+        return _tarfile_header(name, size)
     head = bytearray(_USTAR_TEMPLATE)
     head[0 : len(raw)] = raw
     head[124:136] = b"%011o\0" % size
@@ -108,10 +106,14 @@ def ustar_header(name: str, size: int) -> bytes:
     return bytes(head)
 
 
+def _tarfile_header(name: str, size: int) -> bytes:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
+    return info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
+
+
 def _ustar_template() -> bytes:
-    info = tarfile.TarInfo("")
-    info.size, info.mtime, info.mode, info.uname, info.gname = 0, 0, 0o444, "", ""
-    head = bytearray(info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape"))
+    head = bytearray(_tarfile_header("", 0))
     head[124:136] = b"\0" * 12  # size: filled per member
     head[148:156] = b" " * 8  # checksum: computed per member
     return bytes(head)
@@ -122,6 +124,28 @@ _USTAR_TEMPLATE = _ustar_template()
 
 def _member_bytes(size: int) -> int:
     return _BLOCK + -(-size // _BLOCK) * _BLOCK
+
+
+class FrameRows:
+    """Frames rows made columnar as they come, ``_ROWS_PER_CHUNK`` at a time: Python rows of a long
+    session cost ~1 KB each."""
+
+    def __init__(self) -> None:
+        self._rows: list[dict] = []
+        self._chunks: list[pa.Table] = []
+
+    def append(self, row: dict) -> None:
+        self._rows.append(row)
+        if len(self._rows) == _ROWS_PER_CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._chunks.append(pa.Table.from_pylist(self._rows, table_schema("frames")))
+        self._rows = []
+
+    def table(self) -> pa.Table:
+        self._flush()
+        return pa.concat_tables(self._chunks)
 
 
 def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
@@ -216,19 +240,14 @@ class Writer:
             raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
         shard = self._shard(split)
         start_pos, start_samples = shard.pos, shard.samples
-        rows, chunks = [], []
-        schema = table_schema("frames")
+        rows = FrameRows()
         try:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
-                if len(rows) == _ROWS_PER_CHUNK:  # columnar as we go: Python rows of a long session cost ~1 KB each
-                    chunks.append(pa.Table.from_pylist(rows, schema))
-                    rows = []
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             raise
-        chunks.append(pa.Table.from_pylist(rows, schema))
-        return self._session_written(session, shard, split, pa.concat_tables(chunks), streams)
+        return self._session_written(session, shard, split, rows.table(), streams)
 
     def _session_written(self, session: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
         sid = session["session_id"]

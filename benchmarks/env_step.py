@@ -14,10 +14,10 @@ import argparse
 import os
 import time
 
-import mujoco
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: it picks its GL backend then
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 from vtpolicy.envs import TASKS, make  # noqa: E402
 

@@ -117,8 +117,14 @@ def test_action_mapping_absolute_and_relative():
     env.reset(seed=0)
     env.step(np.full(20, -1.0, np.float32))
     np.testing.assert_allclose(env.data.ctrl, env.model.actuator_ctrlrange[:, 0])
-    env.step(np.full(20, 2.0, np.float32))  # out of range actions are clipped to [-1, 1]
-    np.testing.assert_allclose(env.data.ctrl, env.model.actuator_ctrlrange[:, 1])
+    # Out-of-range actions act as +-1: MuJoCo clamps each target to its range (no clip in step()).
+    over, full = make("lever", image_size=0), make("lever", image_size=0)
+    over.reset(seed=0), full.reset(seed=0)
+    for _ in range(20):
+        over.step(np.full(20, 2.5, np.float32)), full.step(np.ones(20, np.float32))
+    np.testing.assert_allclose(over.data.qpos, full.data.qpos, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(over.data.actuator_force, full.data.actuator_force, rtol=0, atol=1e-6)
+    assert np.abs(full.data.qpos - env.data.qpos).max() > 0.1  # +1 drove the hand somewhere else than -1
     rel = make("lever", image_size=0, action_mode="relative", relative_step=0.1)
     rel.reset(seed=0)
     before = rel.data.ctrl.copy()

@@ -264,6 +264,8 @@ class DexTaskEnv(gym.Env):
         self.joint_names = [n[len(hand_prefix):] for n in self._hand_joints]
         act_joint = m.actuator_trnid[:, 0]
         self._act_qadr = m.jnt_qposadr[act_joint]
+        if not m.actuator_ctrllimited.all():
+            raise ValueError("every hand actuator must be ctrllimited: step() relies on MuJoCo's clamping")
         lo, hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
         self._ctrl_lo, self._ctrl_hi = lo, hi
         self._ctrl_mid, self._ctrl_half = (lo + hi) / 2, (hi - lo) / 2
@@ -330,14 +332,16 @@ class DexTaskEnv(gym.Env):
         return self._observation(), {"is_success": False, "progress": self._progress_value}
 
     def step(self, action):
-        a = np.minimum(np.maximum(action, -1.0), 1.0)  # float64 out; cheaper than np.clip on 20 values
         m, d = self.model, self.data
-        if self._absolute:  # in place: no temporaries in the hot path
-            np.multiply(a, self._ctrl_half, out=self._target)
+        if self._absolute:
+            # No clip here: every actuator is ctrllimited (checked in _index_model), so MuJoCo clamps the
+            # target to its range -- the same as clipping the action to [-1, 1]. numpy's AVX-512 min/max
+            # kernels slowed the physics that follows by ~8 us each (measured: 4 % of a lever step).
+            np.multiply(action, self._ctrl_half, out=self._target)
             self._target += self._ctrl_mid
         else:
-            self._target += a * self._rel_scale
-            np.minimum(np.maximum(self._target, self._ctrl_lo, out=self._target), self._ctrl_hi, out=self._target)
+            self._target += np.clip(action, -1.0, 1.0) * self._rel_scale
+            np.clip(self._target, self._ctrl_lo, self._ctrl_hi, out=self._target)
         d.ctrl[:] = self._target
         if self.config.record_substeps:
             forces = np.empty((self._substeps, len(self.layout)), np.float32)

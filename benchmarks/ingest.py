@@ -23,9 +23,9 @@ from pathlib import Path
 
 import cv2
 
+from vtdata.ingest.images import ImageFitter
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
-from vtdata.ingest.session import ImageFitter
 from vtdata.profiles import detect
 from vtdata.readers import find_sources, open_source
 

@@ -223,19 +223,51 @@ def test_truncated_and_corrupt_recordings_are_recovered(tmp_path):
     assert validate_store(tmp_path / "store") == []
 
 
-def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(tmp_path):
+def _descendants(pid: int) -> set[int]:
+    parent = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parent[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(tmp_path, workers):
+    """... and leaves no process behind: the image workers (children of a fork server, not of the main
+    process) end with the main process."""
     src = tmp_path / "src"
     for k in range(6):
         synth_session(src / f"s{k}", "mcap", seed=40 + k, cfg=SynthConfig(seconds=2, width=320, height=240))
     store = tmp_path / "store"
     args = [sys.executable, "-m", "vtdata.cli", "ingest", str(src), "--out", str(store), "--image-size", "96",
-            "--shard-mb", "0.05", "--no-progress"]
+            "--shard-mb", "0.05", "--no-progress", "--workers", str(workers)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (store / "manifest.json").exists():
         time.sleep(0.05)
+    helpers = _descendants(proc.pid)
+    assert workers == 1 or len(helpers) >= 3, helpers  # the fork server and its two workers at least
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in helpers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in helpers if _alive(p)]
     assert validate_store(store) == []
     first = len(json.loads((store / "manifest.json").read_text())["sessions"])
     assert 1 <= first < 6

@@ -1,15 +1,15 @@
 """vtdata: visual-tactile recordings in, sharded stores out, one dataset API to read them."""
 
-from vtdata.store import Frame, Writer
-
 __all__ = ["Dataset", "Frame", "Writer", "open"]
+
+_LAZY = {"open": "vtdata.dataset", "Dataset": "vtdata.dataset", "Frame": "vtdata.store", "Writer": "vtdata.store"}
 
 
 def __getattr__(name: str):
-    """``open`` and ``Dataset`` load pandas and the readers' stack on first use: ``vtdata ingest`` and its
-    workers never need them (0.3 s and ~60 MB per process)."""
-    if name in ("open", "Dataset"):
-        from vtdata import dataset
+    """Everything loads on first use: ``open`` and ``Dataset`` bring pandas and the readers' stack, the
+    store brings pyarrow and jsonschema; ingest's image workers need none of them (0.2 s per process)."""
+    if name in _LAZY:
+        import importlib
 
-        return getattr(dataset, name)
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'vtdata' has no attribute {name!r}")

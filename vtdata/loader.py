@@ -19,11 +19,8 @@ import mmap
 import multiprocessing
 import os
 import random
-import select
 import shutil
 import tarfile
-import threading
-import time
 import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +36,7 @@ import webdataset as wds
 from torch.utils.data import IterableDataset, get_worker_info
 
 from vtdata.layout import Layout
+from vtdata.procs import watch
 
 # workers fork from a server that has already imported the heavy modules, but started no threads
 multiprocessing.set_forkserver_preload(["torch", "cv2", "webdataset", "vtdata.loader"])
@@ -433,32 +431,7 @@ def _init_worker(_worker_id: int) -> None:
     info = get_worker_info()
     main_pid = info.dataset.cfg.main_pid if info is not None else None
     if main_pid:
-        threading.Thread(target=_exit_with, args=(main_pid,), name="vtdata-watch-main", daemon=True).start()
-
-
-def _exit_with(pid: int) -> None:
-    """End this worker when the main process is gone (killed, crashed, exited without shutting us down).
-
-    torch's own watchdog checks the worker's parent, which under forkserver is the fork server; and
-    the fork server outlives the main process because every worker holds its liveness pipe. Without
-    this, a SIGKILLed training run left its workers (and their memory) behind for good.
-    """
-    try:
-        fd = os.pidfd_open(pid)
-    except (AttributeError, OSError):
-        fd = None
-    if fd is not None:
-        select.select([fd], [], [])  # readable once the process has exited
-    else:
-        while True:
-            time.sleep(1.0)
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                break
-            except PermissionError:
-                continue
-    os._exit(0)
+        watch(main_pid)
 
 
 class StoreLoader:

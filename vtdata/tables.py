@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import re
 
+import numpy as np
 import pyarrow as pa
 
 from vtdata.contract import load_json
@@ -40,3 +41,26 @@ def table_schema(name: str) -> pa.Schema:
 
 def schema_version(name: str) -> int:
     return int(load_json("tables", f"{name}.json")["schema_version"])
+
+
+# pyarrow imports pandas on its first conversion of Python or numpy values (``pa.array``, ``pa.repeat``):
+# 0.16 s at the start of every ingest. Columns built from buffers never touch it.
+def numpy_column(values, type_: pa.DataType) -> pa.Array:
+    """A primitive Arrow array over a 1-D numpy array's buffer (converted to ``type_``'s dtype)."""
+    values = np.ascontiguousarray(values, dtype=type_.to_pandas_dtype())
+    return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(values)])
+
+
+def list_column(values) -> pa.Array:
+    """A list<float32> array with one list per row of a 2-D array."""
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    width = values.shape[1] if values.ndim == 2 else 0
+    offsets = np.arange(len(values) + 1, dtype=np.int32) * width
+    return pa.ListArray.from_arrays(numpy_column(offsets, pa.int32()), numpy_column(values.reshape(-1), pa.float32()))
+
+
+def repeated_string(value: str, n: int) -> pa.Array:
+    """``value`` n times, as a string array."""
+    raw = value.encode()
+    offsets = np.arange(n + 1, dtype=np.int32) * len(raw)
+    return pa.Array.from_buffers(pa.string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(raw * n)])

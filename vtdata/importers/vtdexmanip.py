@@ -38,12 +38,13 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from vtdata.ingest.command import print_report
+from vtdata.ingest.images import MAX_IMAGE_PIXELS, decode_image, fit
 from vtdata.ingest.run import IngestReport, SessionOutcome
-from vtdata.ingest.session import MAX_IMAGE_PIXELS, _list_array, decode_image, fit, split_for
+from vtdata.ingest.session import split_for
 from vtdata.layout import Layout, load_layout
 from vtdata.readers.records import Image
 from vtdata.store.writer import Frame, Writer, npy_bytes
-from vtdata.tables import table_schema
+from vtdata.tables import list_column, table_schema
 from vtdata.tasks import task_info, task_names
 
 SOURCE_FORMAT = "vtdexmanip"
@@ -369,7 +370,7 @@ def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout:
     t = np.arange(n_grids, dtype=np.int64) * period
     streams = pa.table({"session_id": pa.array([sid] * n_grids, pa.string()), "stream": pa.array(["tactile"] * n_grids),
                         "timestamp_ns": pa.array(t, pa.int64()), "stamp_ns": pa.array(t, pa.int64()),
-                        "values": _list_array(raw)}).cast(table_schema("streams"))
+                        "values": list_column(raw)}).cast(table_schema("streams"))
     try:
         n = writer.add_session(session, produce(), streams)
     except (ValueError, OSError) as exc:  # the writer has cut the session off its shard

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("sources", nargs="+", type=Path, help="recording files or folders")
     p.add_argument("--out", required=True, type=Path, help="store folder (created or appended to)")
     p.add_argument("--profile", help="recording profile name (glove-ros2, glove-ros1) or a JSON file; default: detect by message type")
-    p.add_argument("--workers", type=int, default=1, help="sessions processed in parallel processes (one writer)")
+    p.add_argument("--workers", type=int, default=1, help="processes for the image work (decode, resize, encode: most of an ingest's time); "
+                   "one process reads, aligns and writes, so the store's bytes do not depend on N")
     p.add_argument("--image-size", type=int, default=224, help="stored image size in pixels (square)")
     p.add_argument("--crop", choices=["center", "none"], default="center", help="center-crop to square before resizing, or squash")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of stored frames")

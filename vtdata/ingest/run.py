@@ -3,23 +3,22 @@
 from __future__ import annotations
 
 import json
-import multiprocessing
-import shutil
-import tempfile
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import chain, groupby
 from pathlib import Path
 
-import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.ingest.session import (
     Plan,
+    frames_of,
     plan_session,
-    produce_frames,
+    planned_camera,
     session_id_for,
     split_for,
     task_of,
@@ -27,8 +26,7 @@ from vtdata.ingest.session import (
 from vtdata.layout import load_layout
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
-from vtdata.store.writer import FrameRows, SampleTar, Writer, write_sample
-from vtdata.tables import table_schema
+from vtdata.store.writer import Writer
 
 
 @dataclass
@@ -133,49 +131,6 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
         s["duration_s"], s["repaired"], s["truncated"], warnings=prep.plan.warnings + list(prep.source.stats.warnings))
 
 
-WORKER_PRELOAD = ["vtdata.ingest.run", "vtdata.readers.mcap_reader", "vtdata.readers.rosbags_reader",
-                  "rosbags.typesys", "rosbags.serde", "zstandard"]
-
-
-# -- workers: pass 2 in another process, written to a fragment the writer copies in ------------------------
-def _fragment(path: str, opts: IngestOptions, known: frozenset, out_dir: str) -> tuple[SessionOutcome | None, str | None]:
-    """Pass 1 and 2 of one session in a worker process, into a fragment the writer appends byte for byte:
-    the samples as they will stand in the shard, and their frames rows (offsets relative to the fragment)."""
-    prep = prepare(Path(path), opts, known.__contains__)
-    if isinstance(prep, SessionOutcome):
-        return prep, None
-    frag = Path(tempfile.mkdtemp(prefix="frag-", dir=out_dir))
-    sid, rows, pos = prep.session["session_id"], FrameRows(), 0
-    with open(frag / "samples.tar", "wb") as fh:
-        tar = SampleTar(fh)  # not closed: the shard's end-of-archive blocks come when the shard closes
-        for i, frame in enumerate(produce_frames(prep.source, prep.roles, prep.plan, opts, prep.session, prep.task_id)):
-            row = write_sample(tar, pos, sid, i, frame)
-            pos += row.pop("_bytes")
-            rows.append({**row, "split": "", "shard": ""})  # filled in by the writer
-    frames = rows.table()
-    session = finish_session(prep)
-    (frag / "session.json").write_text(json.dumps({"session": session, "outcome": outcome_of(prep, frames.num_rows).__dict__}))
-    pq.write_table(frames, frag / "frames.parquet")
-    pq.write_table(prep.plan.streams, frag / "streams.parquet")
-    return None, str(frag)
-
-
-def _source_bytes(path: Path) -> int:
-    """Size of a recording (a file, or a rosbag2 folder's files): the scheduling weight of its session."""
-    path = Path(path)
-    try:
-        return path.stat().st_size if path.is_file() else sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-    except OSError:
-        return 0
-
-
-def _worker_init() -> None:
-    """One OpenCV thread per worker process: the processes are the parallelism."""
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
 # -- the run -----------------------------------------------------------------------------------------------
 def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, workers: int = 1,
            progress: bool | None = None) -> IngestReport:
@@ -184,37 +139,66 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
     report = IngestReport()
     sources = find_sources(paths)
     disable = None if progress is None else not progress
-    with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size)) as writer:
-        overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
-        if workers <= 1:
-            _ingest_sequential(sources, writer, opts, disable, report, overall)
-        else:
-            _ingest_parallel(sources, writer, opts, workers, report, overall)
-        overall.close()
+    images = ImagePool(workers) if workers > 1 and sources else LocalImages()
+    try:
+        with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size)) as writer:
+            overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
+            _ingest_sessions(sources, writer, opts, images, disable, report, overall)
+            overall.close()
+    finally:
+        images.close()
     report.seconds = time.perf_counter() - t0
     return report
 
 
-def _ingest_sequential(sources, writer: Writer, opts: IngestOptions, disable, report: IngestReport, overall) -> None:
-    """One process. The next session's first pass (pure Python: tactile and joint messages) runs in a
-    thread while this session's images are decoded and encoded (OpenCV releases the GIL)."""
+def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: LocalImages, disable, report: IngestReport,
+                     overall) -> None:
+    """Sessions in order through one writer, their frames through one image pipeline: the pictures of
+    the next session are already being encoded while this one is finished (a pipeline drained at every
+    session's end left the image workers idle for a tenth of a run)."""
+    spec = ImageSpec(opts.image_size, opts.crop, opts.jpeg_quality)
+    # The next session's first pass (pure Python: tactile and joint messages) runs in a thread while
+    # this session's images are encoded (OpenCV releases the GIL; with --workers, other processes do).
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vtdata-plan") as planner:
-        upcoming = planner.submit(prepare, sources[0], opts, writer.has_session) if sources else None
-        for i, path in enumerate(sources):
-            prep = upcoming.result()
-            if i + 1 < len(sources):
-                upcoming = planner.submit(prepare, sources[i + 1], opts, writer.has_session)
-            report.outcomes.append(_write_prepared(path, prep, writer, opts, disable))
+        encoded = images.map(spec, _pass2_inputs(sources, opts, writer, planner))
+        for k, group in groupby(encoded, key=lambda item: item[0][0]):
+            report.outcomes.append(_write_session(sources[k], group, writer, opts, disable))
             overall.update()
 
 
-def _write_prepared(path: Path, prep: Prepared | SessionOutcome, writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
+def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadPoolExecutor) -> Iterator[tuple]:
+    """``((k, prep, rank, record), image, mask)`` for every planned frame of every session, in order;
+    each session closed by ``((k, prep, None, None), None, None)``, also for one that has no frames."""
+    upcoming = planner.submit(prepare, sources[0], opts, writer.has_session) if sources else None
+    for k in range(len(sources)):
+        prep = upcoming.result()
+        if k + 1 < len(sources):
+            upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session)
+        if isinstance(prep, Prepared):
+            for (r, rec), image, mask in planned_camera(prep.source, prep.roles, prep.plan, prep.session):
+                yield (k, prep, r, rec), image, mask
+        yield (k, prep, None, None), None, None
+
+
+def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
+    """Write one session from its share of the image pipeline's output (ending with its end marker)."""
+    first = next(group)
+    prep = first[0][1]
     if isinstance(prep, SessionOutcome):
         return prep
     session = prep.session
     if writer.has_session(session["session_id"]):  # the same recording twice in one run
+        for _ in group:
+            pass
         return SessionOutcome(str(path), "present", session["session_id"])
-    frames = produce_frames(prep.source, prep.roles, prep.plan, opts, session, prep.task_id)
+
+    def encoded():
+        for (_, _, r, rec), jpg, png in chain([first], group):
+            if r is None:
+                return
+            yield (r, rec), jpg, png
+
+    frames = frames_of(encoded(), prep.plan, opts, session, prep.task_id)
     bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
     def finished_frames():
@@ -223,38 +207,3 @@ def _write_prepared(path: Path, prep: Prepared | SessionOutcome, writer: Writer,
 
     n = writer.add_session(session, finished_frames(), prep.plan.streams)
     return outcome_of(prep, n)
-
-
-def _ingest_parallel(sources, writer: Writer, opts: IngestOptions, workers: int, report: IngestReport, overall) -> None:
-    scratch = Path(tempfile.mkdtemp(prefix=".ingest-", dir=writer.root))
-    known = frozenset(writer.manifest["sessions"])
-    try:
-        # forkserver: a forked copy of a parent that already runs threads (OpenCV, torch, EGL) can deadlock
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(WORKER_PRELOAD)  # imported once by the fork server, not by every worker
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-            # largest first, so the workers finish together; written in source order all the same
-            futures: dict[int, object] = {}
-            for i in sorted(range(len(sources)), key=lambda i: -_source_bytes(sources[i])):
-                futures[i] = pool.submit(_fragment, str(sources[i]), opts, known, str(scratch))
-            for fut in (futures[i] for i in range(len(sources))):  # the store's bytes do not depend on scheduling
-                outcome, frag = fut.result()
-                if frag is None:
-                    if outcome.status == "ingested" or not writer.has_session(outcome.session_id or ""):
-                        report.outcomes.append(outcome)
-                    else:
-                        report.outcomes.append(SessionOutcome(outcome.source, "present", outcome.session_id))
-                else:
-                    frag = Path(frag)
-                    doc = json.loads((frag / "session.json").read_text())
-                    session, outcome = doc["session"], SessionOutcome(**doc["outcome"])
-                    if writer.has_session(session["session_id"]):  # the same recording twice in one run
-                        outcome = SessionOutcome(outcome.source, "present", session["session_id"])
-                    else:
-                        streams = pq.read_table(frag / "streams.parquet").cast(table_schema("streams"))
-                        writer.add_session_fragment(session, frag / "samples.tar", pq.read_table(frag / "frames.parquet"), streams)
-                    report.outcomes.append(outcome)
-                    shutil.rmtree(frag, ignore_errors=True)
-                overall.update()
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)

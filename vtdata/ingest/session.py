@@ -6,10 +6,9 @@ import copy
 import hashlib
 import json
 from array import array
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import pyarrow as pa
 
@@ -24,10 +23,8 @@ from vtdata.ingest.align import (
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.layout import Layout
 from vtdata.store.writer import Frame, npy_bytes
-from vtdata.tables import table_schema
+from vtdata.tables import list_column, numpy_column, repeated_string, table_schema
 from vtdata.tasks import task_info
-
-MAX_IMAGE_PIXELS = 64_000_000  # a hostile header must not make us allocate more than this
 
 
 @dataclass
@@ -178,91 +175,34 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
                 copy.deepcopy(source.stats))
 
 
-def _list_array(values: np.ndarray) -> pa.Array:
-    values = np.ascontiguousarray(values, dtype=np.float32)
-    width = values.shape[1] if values.ndim == 2 else 0
-    offsets = np.arange(len(values) + 1, dtype=np.int32) * width
-    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values.reshape(-1)))
-
-
 def _streams_table(session_id: str, tac_t, tac_dev, tac_v, jnt_t, jnt_dev, jnt_v) -> pa.Table:
     """The full-rate streams, built in the table's schema (a cast would copy every value once more)."""
     parts = [("tactile", tac_t, tac_dev, tac_v)]
     if jnt_t is not None:
         parts.append(("joints", jnt_t, jnt_dev, jnt_v))
     schema = table_schema("streams")
-    tables = [pa.Table.from_arrays([pa.repeat(session_id, len(t)), pa.repeat(name, len(t)),
-                                    pa.array(t, pa.int64()), pa.array(d, pa.int64()), _list_array(v)], schema=schema)
+    tables = [pa.Table.from_arrays([repeated_string(session_id, len(t)), repeated_string(name, len(t)),
+                                    numpy_column(t, pa.int64()), numpy_column(d, pa.int64()), list_column(v)], schema=schema)
               for name, t, d, v in parts]
     return pa.concat_tables(tables)
 
 
 # -- pass 2: images ----------------------------------------------------------------------------------------
-def decode_image(payload) -> np.ndarray | None:
-    """BGR (or gray) pixels of a camera payload, or None when it cannot be decoded."""
-    if payload.format == "raw":
-        h, w, enc = payload.height or 0, payload.width or 0, (payload.encoding or "").lower()
-        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
-        if channels is None or h * w == 0 or h * w > MAX_IMAGE_PIXELS or len(payload.data) < h * w * channels:
-            return None
-        img = np.frombuffer(payload.data, np.uint8)[: h * w * channels].reshape(h, w, channels)
-        conv = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(enc)
-        return cv2.cvtColor(img, conv) if conv is not None else (img[..., 0] if channels == 1 else img)
-    buf = np.frombuffer(payload.data, np.uint8)
-    if buf.size == 0:
-        return None
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    if img is None or img.size > MAX_IMAGE_PIXELS * 4:
-        return None
-    return img if img.ndim == 2 or img.shape[2] == 3 else cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+def frames_of(encoded: Iterable[tuple], plan: Plan, opts: IngestOptions, session: dict, task_id: int | None) -> Iterator[Frame]:
+    """One session's frames from its planned frames' encoded pictures, ``((rank, record), jpg, png)``
+    in time order (see :func:`planned_camera`); undecodable frames are counted and left out."""
+    session.setdefault("frames_dropped_decode", 0)
+    emitted = 0
+    for (r, rec), jpg, png in encoded:
+        if jpg is None:
+            session["frames_dropped_decode"] += 1
+            continue
+        yield _make_frame(rec, jpg, png, plan, r, emitted, opts, session, task_id)
+        emitted += 1
 
 
-def fit(img: np.ndarray, size: int, crop: str, interpolation: int) -> np.ndarray:
-    if crop == "center":
-        h, w = img.shape[:2]
-        s = min(h, w)
-        y0, x0 = (h - s) // 2, (w - s) // 2
-        img = img[y0 : y0 + s, x0 : x0 + s]
-    return cv2.resize(img, (size, size), interpolation=interpolation)
-
-
-_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-class ImageFitter:
-    """Decode a camera payload straight to the store resolution.
-
-    JPEGs are decoded at 1/2, 1/4 or 1/8 scale in the DCT domain whenever the reduced image still
-    covers the target size (learned from the first frame; the session's frames share one size):
-    that is most of the decode and resize work saved, at no visible cost to a downscaled frame.
-    """
-
-    def __init__(self, size: int, crop: str):
-        self.size, self.crop, self.factor = size, crop, None
-
-    def __call__(self, payload) -> np.ndarray | None:
-        img = None
-        if self.factor and self.factor > 1 and payload.format in ("jpeg", "jpg"):
-            img = cv2.imdecode(np.frombuffer(payload.data, np.uint8), _REDUCED[self.factor])
-            if img is not None and self._short(img) < self.size:
-                img = None
-        if img is None:
-            img = decode_image(payload)
-            if img is None:
-                return None
-            if img.ndim == 2:
-                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-            if self.factor is None:
-                self.factor = max([f for f in (1, 2, 4, 8) if self._short(img) // f >= self.size] or [1])
-        return fit(img, self.size, self.crop, cv2.INTER_AREA)
-
-    def _short(self, img: np.ndarray) -> int:
-        return min(img.shape[:2])
-
-
-def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOptions, session: dict,
-                   task_id: int | None) -> Iterator[Frame]:
-    """Pass 2: decode, fit and re-encode each planned frame, in time order; undecodable ones are counted.
+def planned_camera(source, roles: dict[str, str], plan: Plan, session: dict) -> Iterator[tuple]:
+    """Pass 2's input: ``((rank, record), image, mask)`` of each planned frame, by stamp.
 
     A small reorder buffer emits frames by stamp even when the camera delivered them out of order, and
     waits one camera message so that a frame's segmentation mask (same stamp) has arrived.
@@ -270,21 +210,15 @@ def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOption
     rank = {int(s): i for i, s in enumerate(plan.frame_stamps)}
     wanted = {r: roles[r] for r in ("camera", "segmentation") if r in roles}
     pending: dict[int, object] = {}
-    masks: dict[int, bytes] = {}
+    masks: dict[int, object] = {}
     next_rank, seen_max = 0, -1
-    session.setdefault("frames_dropped_decode", 0)
-    emitted = 0
-    fitter = ImageFitter(opts.image_size, opts.crop)
 
     def ready(final: bool):
-        nonlocal next_rank, emitted
+        nonlocal next_rank
         while next_rank in pending and (final or seen_max > next_rank):
             rec = pending.pop(next_rank)
-            frame = _make_frame(rec, masks.pop(_stamp(rec), None), plan, next_rank, emitted, opts, session, task_id, fitter)
+            yield (next_rank, rec), rec.payload, masks.pop(_stamp(rec), None)
             next_rank += 1
-            if frame is not None:
-                emitted += 1
-                yield frame
 
     for rec in source.read(wanted):
         s = _stamp(rec)
@@ -305,36 +239,21 @@ def produce_frames(source, roles: dict[str, str], plan: Plan, opts: IngestOption
     session["frames_missing_pass2"] = len(plan.frame_stamps) - next_rank
 
 
-def _make_frame(rec, mask_payload, plan: Plan, r: int, index: int, opts: IngestOptions, session: dict,
-                task_id: int | None, fitter: ImageFitter) -> Frame | None:
-    out = fitter(rec.payload)
-    if out is None:
-        session["frames_dropped_decode"] += 1
-        return None
-    ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
-    if not ok:
-        session["frames_dropped_decode"] += 1
-        return None
-    members = {"jpg": jpg.tobytes(), "tactile.npy": npy_bytes(plan.tactile[r]),
-               "tactile_raw.npy": npy_bytes(plan.tactile_raw[r])}
+def _make_frame(rec, jpg: bytes, png: bytes | None, plan: Plan, r: int, index: int, opts: IngestOptions,
+                session: dict, task_id: int | None) -> Frame:
+    members = {"jpg": jpg, "tactile.npy": npy_bytes(plan.tactile[r]), "tactile_raw.npy": npy_bytes(plan.tactile_raw[r])}
     stamp = int(plan.frame_stamps[r])
     meta = {"session_id": session["session_id"], "frame_index": index, "timestamp_ns": stamp, "task_id": task_id}
     if plan.proprio is not None:
         members["proprio.npy"] = npy_bytes(plan.proprio[r])
-    has_mask = False
-    if mask_payload is not None:
-        labels = decode_image(mask_payload)
-        if labels is not None:
-            labels = labels if labels.ndim == 2 else labels[..., 0]
-            ok, png = cv2.imencode(".png", fit(labels, opts.image_size, opts.crop, cv2.INTER_NEAREST))
-            if ok:
-                members["mask.png"], has_mask = png.tobytes(), True
+    if png is not None:
+        members["mask.png"] = png
     if opts.keep_original and rec.payload.format in ("jpeg", "jpg"):
         members["orig.jpg"] = bytes(rec.payload.data)
     members["json"] = json.dumps(meta, sort_keys=True).encode()
     row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": plan.tactile_raw[r].tolist(),
            "tactile": plan.tactile[r].tolist(), "proprio": None if plan.proprio is None else plan.proprio[r].tolist(),
-           "has_mask": has_mask}
+           "has_mask": png is not None}
     return Frame(row, members)
 
 

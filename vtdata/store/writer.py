@@ -18,7 +18,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import shutil
 import tarfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -26,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vtdata.manifest import validate_manifest
@@ -150,7 +148,7 @@ class FrameRows:
 
 def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
     """Write frame ``index`` of session ``sid`` at byte ``pos`` of ``tar``; its frames row (without split
-    and shard), with ``_bytes``: how far the tar advanced. One place for ingest workers and the Writer."""
+    and shard), with ``_bytes``: how far the tar advanced."""
     members = frame.members
     if "jpg" not in members:
         raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
@@ -287,32 +285,6 @@ class Writer:
         shard.pos += row.pop("_bytes")
         shard.samples += 1
         return {**row, "split": split, "shard": shard.name}
-
-    def add_session_fragment(self, session: dict, samples: Path, frames: pa.Table, streams: pa.Table | None = None) -> int:
-        """Append a session another process wrote with :func:`write_sample` into its own tar (``samples``,
-        without end-of-archive blocks) and ``frames`` rows (offsets relative to that tar): the bytes are
-        copied as they are, so the store is the same as if :meth:`add_session` had written it."""
-        sid, split = session["session_id"], session["split"]
-        if sid in self._known:
-            raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
-        shard = self._shard(split)
-        start_pos, start_samples = shard.pos, shard.samples
-        try:
-            with open(samples, "rb") as fh:
-                shutil.copyfileobj(fh, shard.fh, 1 << 20)
-            size = Path(samples).stat().st_size
-            n = frames.num_rows
-            cols = {"split": pa.array([split] * n, pa.string()), "shard": pa.array([shard.name] * n, pa.string()),
-                    "image_offset": pc.add(frames["image_offset"], pa.scalar(start_pos, pa.int64()))}
-            for name, col in cols.items():
-                i = frames.schema.get_field_index(name)
-                frames = frames.set_column(i, name, col) if i >= 0 else frames.append_column(name, col)
-            frames = frames.select(table_schema("frames").names).cast(table_schema("frames"))
-        except BaseException:
-            self._rewind(split, start_pos, start_samples)
-            raise
-        shard.pos, shard.samples = start_pos + size, start_samples + n
-        return self._session_written(session, shard, split, frames, streams)
 
     def _shard(self, split: str) -> _OpenShard:
         if split not in self._open:

@@ -66,6 +66,7 @@ def test_every_format_is_ingested_and_the_store_validates(store, recordings):
     _, truths = recordings
     assert report.count("ingested") == 4
     assert validate_store(root) == []
+    assert not list(root.rglob("*.tmp*"))  # staged streams and temporary parts are gone
     sessions = _table(root, "sessions").to_pylist()
     assert sorted(s["source_format"] for s in sessions) == ["mcap", "ros1", "ros2-mcap", "ros2-sqlite3"]
     by_format = {s["source_format"]: s for s in sessions}
@@ -275,6 +276,7 @@ def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(tmp_path, 
     assert res.returncode == 0, res.stderr
     assert f"{6 - first} ingested, {first} already present" in res.stdout
     assert validate_store(store) == []
+    assert not list(store.rglob("*.tmp*"))  # the killed run's temporaries (staged streams, open shards) are gone
 
 
 def test_validate_cli_exit_status(store, tmp_path):

@@ -9,12 +9,14 @@ import tarfile
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from vtdata.store import Frame, Writer
 from vtdata.store.validate import validate_store
-from vtdata.store.writer import npy_bytes, ustar_header
+from vtdata.store.writer import STREAM_ROWS, npy_bytes, ustar_header
+from vtdata.tables import table_schema
 
 
 def _frames(n: int, seed: int):
@@ -110,6 +112,54 @@ def test_rewind_keeps_the_shard_usable(tmp_path):
     assert validate_store(tmp_path) == []
     doc = json.loads((tmp_path / "manifest.json").read_text())
     assert doc["sessions"] == [ids[0], ids[2]] and doc["counts"]["frames"] == 17
+
+
+def _streams(sid: str, n: int) -> pa.Table:
+    rng = np.random.default_rng(n)
+    t = np.arange(n, dtype=np.int64) * 5_000_000
+    return pa.table({"session_id": [sid] * n, "stream": ["tactile"] * n, "timestamp_ns": t, "stamp_ns": t + 7,
+                     "values": list(rng.random((n, 20), dtype=np.float32))}, schema=table_schema("streams"))
+
+
+def _staged_files(root) -> list:
+    return list((root / "tables" / "streams").glob(".staged-*"))
+
+
+def test_staged_streams_publish_the_same_bytes_as_streams_in_memory(tmp_path):
+    ids = _ids(2)
+    n = STREAM_ROWS * 2 + 1234  # several row groups per session
+    for name, stage in (("memory", False), ("staged", True)):
+        with Writer(tmp_path / name, shard_bytes=10**9) as w:
+            for j, sid in enumerate(ids):
+                streams = _streams(sid, n + j)
+                w.add_session(_session(sid), _frames(5, j), w.stage_streams(streams) if stage else streams)
+                assert len(_staged_files(tmp_path / name)) == (j + 1 if stage else 0)  # held until published
+        assert _staged_files(tmp_path / name) == []
+    assert _digest(tmp_path / "memory") == _digest(tmp_path / "staged")
+    part = pq.ParquetFile(tmp_path / "staged" / "tables" / "streams" / "part-000000.parquet")
+    sizes = [part.metadata.row_group(i).num_rows for i in range(part.num_row_groups)]
+    assert sizes == [STREAM_ROWS, STREAM_ROWS, 1234, STREAM_ROWS, STREAM_ROWS, 1235]
+    got = part.read()
+    assert got.equals(pa.concat_tables([_streams(sid, n + j) for j, sid in enumerate(ids)]))
+
+
+def test_staged_streams_of_a_failed_or_unused_session_are_removed(tmp_path):
+    ids = _ids(2)
+
+    def broken():
+        yield from _frames(3, 9)
+        raise ValueError("bad frame")
+
+    with Writer(tmp_path, shard_bytes=10**9) as w:
+        with pytest.raises(ValueError):
+            w.add_session(_session(ids[0]), broken(), w.stage_streams(_streams(ids[0], 100)))
+        assert _staged_files(tmp_path) == []
+        w.add_session(_session(ids[1]), _frames(3, 1), w.stage_streams(_streams(ids[1], 100)))
+        w.stage_streams(_streams(ids[0], 50))  # planned, never added (the run stopped)
+    assert _staged_files(tmp_path) == []
+    assert validate_store(tmp_path) == []
+    streams = pq.read_table(tmp_path / "tables" / "streams" / "part-000000.parquet")
+    assert streams.num_rows == 100 and set(streams["session_id"].to_pylist()) == {ids[1]}
 
 
 def test_appending_and_refusing_duplicates(tmp_path):

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from itertools import chain, groupby
 from pathlib import Path
 
+import pyarrow as pa
 from tqdm import tqdm
 
 from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages
@@ -24,8 +25,10 @@ from vtdata.ingest.session import (
     task_of,
 )
 from vtdata.layout import load_layout
+from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
+from vtdata.store.staged import StagedTable
 from vtdata.store.writer import Writer
 
 
@@ -69,8 +72,12 @@ class Prepared:
     task_id: int | None
 
 
-def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool]) -> Prepared | SessionOutcome:
-    """Open, identify, skip if present, plan. Failures become outcomes, never exceptions."""
+def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
+            stage: Callable[[pa.Table], StagedTable] | None = None) -> Prepared | SessionOutcome:
+    """Open, identify, skip if present, plan. Failures become outcomes, never exceptions.
+
+    ``stage`` (the writer's :meth:`~vtdata.Writer.stage_streams`) moves the full-rate streams to disk
+    until the session is published, so pass 2 runs without them in memory."""
     try:
         source = open_source(path)
         profile = load_profile(opts.profile) if opts.profile else None
@@ -90,6 +97,12 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool]) -> Pr
             f"({plan.counts['tactile']} valid tactile messages)")
         return SessionOutcome(str(path), "failed", sid, message=f"{path}: nothing to store: {why}",
                               warnings=plan.warnings + list(source.stats.warnings))
+    if stage is not None and plan.streams.num_rows:
+        try:
+            plan.streams = stage(plan.streams)
+        except OSError as exc:
+            return SessionOutcome(str(path), "failed", sid, message=f"{path}: staging its streams failed: {exc}")
+    release_freed_memory()  # pass 1's temporaries: freed, but resident until trimmed (70 MB of 30 minutes)
     task, task_id = task_of(opts, plan)
     stamps = plan.frame_stamps
     session = {
@@ -169,11 +182,11 @@ def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: Local
 def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadPoolExecutor) -> Iterator[tuple]:
     """``((k, prep, rank, record), image, mask)`` for every planned frame of every session, in order;
     each session closed by ``((k, prep, None, None), None, None)``, also for one that has no frames."""
-    upcoming = planner.submit(prepare, sources[0], opts, writer.has_session) if sources else None
+    upcoming = planner.submit(prepare, sources[0], opts, writer.has_session, writer.stage_streams) if sources else None
     for k in range(len(sources)):
         prep = upcoming.result()
         if k + 1 < len(sources):
-            upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session)
+            upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
         if isinstance(prep, Prepared):
             for (r, rec), image, mask in planned_camera(prep.source, prep.roles, prep.plan, prep.session):
                 yield (k, prep, r, rec), image, mask
@@ -190,6 +203,8 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
     if writer.has_session(session["session_id"]):  # the same recording twice in one run
         for _ in group:
             pass
+        if isinstance(prep.plan.streams, StagedTable):
+            writer.discard_staged(prep.plan.streams)
         return SessionOutcome(str(path), "present", session["session_id"])
 
     def encoded():

@@ -22,6 +22,7 @@ from vtdata.ingest.align import (
 )
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.layout import Layout
+from vtdata.store.staged import StagedTable
 from vtdata.store.writer import Frame, npy_bytes
 from vtdata.tables import list_column, numpy_column, repeated_string, table_schema
 from vtdata.tasks import task_info
@@ -35,7 +36,7 @@ class Plan:
     tactile_raw: np.ndarray
     tactile: np.ndarray
     proprio: np.ndarray | None
-    streams: pa.Table
+    streams: pa.Table | StagedTable  # staged on disk by the ingest once planned
     sync: SyncStats
     counts: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)

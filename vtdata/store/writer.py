@@ -10,15 +10,18 @@ Shards are written under a temporary name and close only at session boundaries (
 make a shard larger than the target). When a shard closes, it is renamed into place, the sessions it
 holds get their Parquet parts, and the manifest is replaced last: a crash at any point leaves the
 previous manifest, which lists only complete sessions. Names derive from counters in the manifest,
-so the same inputs in the same order give byte-identical stores.
+so the same inputs in the same order give byte-identical stores. A session's streams may wait for
+their part staged on disk (``stage_streams``): the same bytes, less memory.
 """
 
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import tarfile
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +32,7 @@ import pyarrow.parquet as pq
 
 from vtdata.manifest import validate_manifest
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
+from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 
 MANIFEST = "manifest.json"
@@ -178,7 +182,7 @@ class _OpenShard:
 class _Pending:
     session: dict
     frames: pa.Table
-    streams: pa.Table | None
+    streams: pa.Table | StagedTable | None
 
 
 def load_manifest(root: Path) -> dict | None:
@@ -216,6 +220,9 @@ class Writer:
         self._known = set(self.manifest["sessions"])
         self._open: dict[str, _OpenShard] = {}
         self._pending: dict[str, list[_Pending]] = {}
+        self._staged: set[Path] = set()  # staged streams not yet published or discarded
+        self._staged_lock = threading.Lock()  # stage_streams runs in the ingest's planner thread
+        self._staged_names = itertools.count()
 
     def _remove_stale_temporaries(self) -> None:
         """Temporary files of a killed run: never visible (not in the manifest), safe to delete."""
@@ -227,11 +234,24 @@ class Writer:
     def has_session(self, session_id: str) -> bool:
         return session_id in self._known
 
-    def add_session(self, session: dict, frames: Iterable[Frame], streams: pa.Table | None = None) -> int:
+    def stage_streams(self, streams: pa.Table) -> StagedTable:
+        """Move a session's full-rate streams to a temporary file until they are published (pass the
+        result to :meth:`add_session`). Safe to call from another thread."""
+        with self._staged_lock:
+            path = self.root / "tables" / "streams" / f".staged-{next(self._staged_names):06d}.arrow.tmp"
+            self._staged.add(path)
+        return stage_table(streams, path, STREAM_ROWS)
+
+    def discard_staged(self, staged: StagedTable) -> None:
+        with self._staged_lock:
+            self._staged.discard(staged.path)
+        staged.discard()
+
+    def add_session(self, session: dict, frames: Iterable[Frame], streams: pa.Table | StagedTable | None = None) -> int:
         """Write one session; ``frames`` may be a generator (samples stream to the shard).
 
         ``session`` is read after ``frames`` is exhausted, so a producer can fill in its counts while
-        it yields. Returns the number of frames written.
+        it yields. Returns the number of frames written. Staged ``streams`` are discarded if it fails.
         """
         sid, split = session["session_id"], session["split"]
         if sid in self._known:
@@ -244,6 +264,8 @@ class Writer:
                 rows.append(self._write_sample(shard, sid, split, i, frame))
         except BaseException:
             self._rewind(split, start_pos, start_samples)
+            if isinstance(streams, StagedTable):
+                self.discard_staged(streams)
             raise
         return self._session_written(session, shard, split, rows.table(), streams)
 
@@ -261,6 +283,7 @@ class Writer:
         """Close open shards and publish everything written."""
         for split in sorted(self._open):
             self._close_shard(split)
+        self._discard_all_staged()  # staged for sessions that were never added
 
     def abort(self) -> None:
         """Drop the open shards' unpublished sessions (they are redone by the next run)."""
@@ -269,6 +292,13 @@ class Writer:
             shard.tmp.unlink(missing_ok=True)
         self._open.clear()
         self._pending.clear()
+        self._discard_all_staged()
+
+    def _discard_all_staged(self) -> None:
+        with self._staged_lock:
+            paths, self._staged = self._staged, set()
+        for path in paths:
+            path.unlink(missing_ok=True)
 
     def __enter__(self) -> Writer:
         return self
@@ -349,19 +379,26 @@ class Writer:
         counts["frames"] = counts.get("frames", 0) + sum(p.frames.num_rows for p in pending)
         validate_manifest(self.manifest, source=str(self.root / MANIFEST))
         atomic_write_json(self.root / MANIFEST, self.manifest)
+        for p in pending:
+            if isinstance(p.streams, StagedTable):
+                self.discard_staged(p.streams)
 
-    def _write_table(self, kind: str, part: str, tables: list[pa.Table]) -> None:
+    def _write_table(self, kind: str, part: str, tables: list[pa.Table | StagedTable]) -> None:
         """One Parquet file; sessions and frames: one row group per session (each input table is one).
-        Full-rate streams in row groups of STREAM_ROWS (each within one session, so the statistics still
-        pick a session's rows): the writer buffers a whole row group, and a 30-minute session's streams
-        in one were the peak of an ingest's memory."""
+        Full-rate streams in row groups of at most STREAM_ROWS (each within one session, so the
+        statistics still pick a session's rows): the writer buffers a whole row group, and a 30-minute
+        session's streams in one were the peak of an ingest's memory."""
         schema = table_schema(kind)
         final = self.root / "tables" / kind / part
         tmp = final.with_name(f".{part}.tmp")
-        with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True) as w:
+        # dictionaries only for strings: on numbers they cost memory, time and bytes (streams 38 -> 31 MB)
+        strings = [f.name for f in schema if pa.types.is_string(f.type)]
+        with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True, use_dictionary=strings) as w:
             for t in tables:
-                t = t if t.schema.equals(schema, check_metadata=True) else t.cast(schema)
-                w.write_table(t, row_group_size=STREAM_ROWS if kind == "streams" else max(t.num_rows, 1))
+                groups = (pa.Table.from_batches([b]) for b in record_batches(t, STREAM_ROWS)) if kind == "streams" else [t]
+                for g in groups:
+                    g = g if g.schema.equals(schema, check_metadata=True) else g.cast(schema)
+                    w.write_table(g, row_group_size=max(g.num_rows, 1))
         os.replace(tmp, final)
         self.manifest["tables"].append({"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
                                         "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)})

@@ -29,6 +29,12 @@ def _frames(n: int, seed: int):
                     {"jpg": cv2.imencode(".jpg", img)[1].tobytes(), "tactile.npy": npy_bytes(tac), "json": b"{}"})
 
 
+def _broken(error: Exception):
+    """Five good frames, then ``error`` (a decoder crashing mid-session)."""
+    yield from _frames(5, 9)
+    raise error
+
+
 def _session(sid: str, split: str = "train") -> dict:
     return {"session_id": sid, "kind": "sim", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
             "profile": "none", "layout": "glove20", "split": split, "truncated": False, "repaired": False,
@@ -83,14 +89,10 @@ def test_one_row_group_per_session_and_offsets_point_at_jpegs(tmp_path):
 def test_failing_session_leaves_earlier_sessions_intact(tmp_path):
     ids = _ids(3)
 
-    def broken():
-        yield from _frames(5, 9)
-        raise RuntimeError("decoder crashed")
-
     with pytest.raises(RuntimeError), Writer(tmp_path, shard_bytes=10**9) as w:
         w.add_session(_session(ids[0]), _frames(10, 0))
         w.close()  # publish the first session
-        w.add_session(_session(ids[1]), broken())
+        w.add_session(_session(ids[1]), _broken(RuntimeError("decoder crashed")))
     assert validate_store(tmp_path) == []
     doc = json.loads((tmp_path / "manifest.json").read_text())
     assert doc["sessions"] == [ids[0]] and doc["counts"]["frames"] == 10
@@ -100,14 +102,10 @@ def test_failing_session_leaves_earlier_sessions_intact(tmp_path):
 def test_rewind_keeps_the_shard_usable(tmp_path):
     ids = _ids(3)
 
-    def broken():
-        yield from _frames(5, 9)
-        raise ValueError("bad frame")
-
     with Writer(tmp_path, shard_bytes=10**9) as w:
         w.add_session(_session(ids[0]), _frames(10, 0))
         with pytest.raises(ValueError):
-            w.add_session(_session(ids[1]), broken())
+            w.add_session(_session(ids[1]), _broken(ValueError("bad frame")))
         w.add_session(_session(ids[2]), _frames(7, 2))
     assert validate_store(tmp_path) == []
     doc = json.loads((tmp_path / "manifest.json").read_text())
@@ -146,13 +144,9 @@ def test_staged_streams_publish_the_same_bytes_as_streams_in_memory(tmp_path):
 def test_staged_streams_of_a_failed_or_unused_session_are_removed(tmp_path):
     ids = _ids(2)
 
-    def broken():
-        yield from _frames(3, 9)
-        raise ValueError("bad frame")
-
     with Writer(tmp_path, shard_bytes=10**9) as w:
         with pytest.raises(ValueError):
-            w.add_session(_session(ids[0]), broken(), w.stage_streams(_streams(ids[0], 100)))
+            w.add_session(_session(ids[0]), _broken(ValueError("bad frame")), w.stage_streams(_streams(ids[0], 100)))
         assert _staged_files(tmp_path) == []
         w.add_session(_session(ids[1]), _frames(3, 1), w.stage_streams(_streams(ids[1], 100)))
         w.stage_streams(_streams(ids[0], 50))  # planned, never added (the run stopped)

@@ -190,6 +190,29 @@ def test_bad_inputs_fail_clearly_and_the_rest_goes_on(tmp_path):
     assert validate_store(tmp_path / "store") == []
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_session_with_no_decodable_frame_fails_and_the_others_are_stored(tmp_path, workers):
+    src = tmp_path / "src"
+    src.mkdir()
+    good = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
+    t0 = 1_700_000_000_000_000_000
+    for name, jpg in [("a", good), ("b", b"\xff\xd8 not a jpeg"), ("c", good)]:
+        with open_recording(src / name, "mcap") as rec:
+            for k in range(40):
+                rec.image(t0 + k * 33_333_333, jpg)
+            for j in range(300):
+                rec.tactile(t0 + j * 5_000_000, np.full(20, 0.1 + ord(name) / 1000, np.float32))
+    res = _cli("ingest", str(src), "--out", str(tmp_path / "store"), "--image-size", "32", "--no-progress",
+               "--workers", str(workers))
+    assert res.returncode == 1, res.stdout
+    assert "2 ingested" in res.stdout and "1 failed" in res.stdout
+    assert "b.mcap" in res.stderr and "none of the 40 planned frames" in res.stderr and "Traceback" not in res.stderr
+    store = tmp_path / "store"
+    assert validate_store(store) == []
+    assert sorted(Path(s["source_path"]).name for s in _table(store, "sessions").to_pylist()) == ["a.mcap", "c.mcap"]
+    assert not list(store.rglob("*.tmp*"))
+
+
 @pytest.mark.parametrize("damage", ["wrong-length", "nan"])
 def test_invalid_tactile_messages_are_dropped_and_counted(tmp_path, damage):
     truth = synth_session(tmp_path / "d", "mcap", seed=3, cfg=SynthConfig(seconds=2, width=96, height=72, damage=damage, damage_fraction=0.05))

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 import pytest
 
-from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages
+from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.readers.records import Image
 
 SPEC = ImageSpec(size=64, crop="center", jpeg_quality=90)
@@ -75,3 +77,31 @@ def test_pool_reads_ahead_a_bounded_number_of_frames():
         out.close()
     finally:
         pool.close()
+
+
+@pytest.mark.parametrize("images", ["local", "pool"])
+def test_a_flush_hands_out_everything_before_the_next_input(images):
+    """The ingest flushes before waiting for the next session's first pass: the frames already read
+    (fewer than a batch here) must come out without any further input."""
+    jpg = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
+    received_five = threading.Event()
+
+    def items():
+        yield from ((k, Image("jpeg", jpg), None) for k in range(5))
+        yield FLUSH
+        assert received_five.wait(20), "results read before the flush were held back"
+        yield 5, Image("jpeg", jpg), None
+
+    pool = LocalImages() if images == "local" else ImagePool(2)
+    try:
+        if images == "pool":
+            assert pool.wait_ready(60)
+        out = []
+        for carry, got, _ in pool.map(SPEC, items()):
+            assert got is not None
+            out.append(carry)
+            if len(out) == 5:
+                received_five.set()
+    finally:
+        pool.close()
+    assert out == list(range(6))

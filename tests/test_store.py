@@ -156,6 +156,42 @@ def test_staged_streams_of_a_failed_or_unused_session_are_removed(tmp_path):
     assert streams.num_rows == 100 and set(streams["session_id"].to_pylist()) == {ids[1]}
 
 
+def test_ctrl_c_while_a_session_is_recorded_leaves_no_samples_of_it(tmp_path, monkeypatch):
+    """A KeyboardInterrupt after a session's last sample but before the writer records it (building its
+    frames table) must not leave that session's samples in a shard that close() then publishes."""
+    import vtdata.store.writer as writer_module
+
+    ids = _ids(2)
+    with pytest.raises(KeyboardInterrupt), Writer(tmp_path, shard_bytes=10**9) as w:
+        w.add_session(_session(ids[0]), _frames(10, 0))
+
+        def interrupted(self):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(writer_module.FrameRows, "table", interrupted)
+        w.add_session(_session(ids[1]), _frames(10, 1))
+    assert validate_store(tmp_path) == []  # reports samples of sessions the manifest does not list
+    assert json.loads((tmp_path / "manifest.json").read_text())["sessions"] == [ids[0]]
+
+
+def test_a_failed_publish_leaves_the_previous_store_and_no_temporaries(tmp_path, monkeypatch):
+    ids = _ids(2)
+    with Writer(tmp_path, shard_bytes=10**9) as w:
+        w.add_session(_session(ids[0]), _frames(4, 0))
+    before = _digest(tmp_path)
+
+    def disk_full(self, kind, part, tables):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Writer, "_write_table", disk_full)
+    with pytest.raises(OSError, match="No space"), Writer(tmp_path, shard_bytes=10**9) as w:
+        w.add_session(_session(ids[1]), _frames(4, 1), w.stage_streams(_streams(ids[1], 10)))
+    assert validate_store(tmp_path) == []
+    assert not list(tmp_path.rglob(".*.tmp*"))
+    after = _digest(tmp_path)
+    assert {k: v for k, v in after.items() if k in before} == before  # what was published is untouched
+
+
 def test_appending_and_refusing_duplicates(tmp_path):
     ids = _ids(2)
     with Writer(tmp_path) as w:

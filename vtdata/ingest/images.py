@@ -11,6 +11,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import threading
+import warnings
 from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -131,12 +132,20 @@ def _portable(image: Image | None) -> Image | None:
     return Image(image.format, bytes(image.data), image.height, image.width, image.encoding)
 
 
+FLUSH = ("vtdata.ingest.images.FLUSH",)
+"""An input item meaning "the next item may be long in coming": hand out every result in flight now
+(the last frames of a session must not wait for the next session's first pass)."""
+
+
 class LocalImages:
     """The image work in this process."""
 
     def map(self, spec: ImageSpec, items: Iterable[tuple[Any, Image, Image | None]]) -> Iterator[tuple[Any, bytes | None, bytes | None]]:
-        """``(carry, image, mask)`` -> ``(carry, jpg, png)``, in order."""
-        for carry, image, mask in items:
+        """``(carry, image, mask)`` -> ``(carry, jpg, png)``, in order; :data:`FLUSH` items are not outputs."""
+        for item in items:
+            if item is FLUSH:
+                continue
+            carry, image, mask = item
             yield (carry, *encode_frame(spec, image, mask))
 
     def close(self) -> None:
@@ -172,6 +181,7 @@ class ImagePool(LocalImages):
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
                                          initargs=(os.getpid(),))
         self._ready = threading.Event()
+        self._up = False
         self._boot = threading.Thread(target=self._start, daemon=True, name="vtdata-image-pool")
         self._boot.start()
 
@@ -179,6 +189,10 @@ class ImagePool(LocalImages):
         try:  # submitting starts every worker process (and waits for the fork server to be up)
             for f in [self._pool.submit(_ping) for _ in range(self.workers)]:
                 f.result()
+            self._up = True
+        except Exception as exc:  # noqa: BLE001 (no processes here: the work stays in this process)
+            warnings.warn(f"ingest image workers did not start ({type(exc).__name__}: {exc}); encoding in the main "
+                          "process", RuntimeWarning, stacklevel=1)
         finally:
             self._ready.set()
 
@@ -190,6 +204,13 @@ class ImagePool(LocalImages):
         window: deque[tuple[list, Future | list]] = deque()
         batch: list = []
         for item in items:
+            if item is FLUSH:
+                if batch:
+                    window.append(self._submit(spec, batch))
+                    batch = []
+                while window:
+                    yield from _joined(*window.popleft())
+                continue
             batch.append(item)
             if len(batch) == self.BATCH:
                 window.append(self._submit(spec, batch))
@@ -203,7 +224,7 @@ class ImagePool(LocalImages):
 
     def _submit(self, spec: ImageSpec, batch: list) -> tuple[list, Future | list]:
         carries = [c for c, _, _ in batch]
-        if not self._ready.is_set():  # the pool is still booting: no reason to wait for it
+        if not self._up:  # the pool is still booting (or failed to): no reason to wait for it
             return carries, _encode_batch(spec, [(image, mask) for _, image, mask in batch])
         return carries, self._pool.submit(_encode_batch, spec, [(_portable(i), _portable(m)) for _, i, m in batch])
 

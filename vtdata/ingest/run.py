@@ -13,7 +13,7 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
-from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages
+from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.ingest.session import (
     Plan,
@@ -91,6 +91,8 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
         plan = plan_session(source, roles, layout, opts, binarize, sid)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
         return SessionOutcome(str(path), "failed", message=str(exc))
+    except Exception as exc:  # noqa: BLE001 (a hostile file can break a decoder in any way; the run goes on)
+        return SessionOutcome(str(path), "failed", message=f"{path}: unexpected {type(exc).__name__} while reading: {exc}")
     if len(plan.frame_stamps) == 0:
         why = "no camera frames" if plan.counts.get("camera", 0) == 0 else (
             f"none of {plan.counts['camera']} camera frames has a tactile sample within {opts.tolerance_ms} ms "
@@ -184,6 +186,8 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
     each session closed by ``((k, prep, None, None), None, None)``, also for one that has no frames."""
     upcoming = planner.submit(prepare, sources[0], opts, writer.has_session, writer.stage_streams) if sources else None
     for k in range(len(sources)):
+        if not upcoming.done():
+            yield FLUSH  # while the next session's first pass runs, this one's last frames are finished
         prep = upcoming.result()
         if k + 1 < len(sources):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
@@ -217,8 +221,23 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
     bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
     def finished_frames():
-        yield from bar
+        n = 0
+        for frame in bar:
+            n += 1
+            yield frame
         finish_session(prep)
+        if n == 0:  # every frame was undecodable: an empty session would be no data, reported as success
+            raise _NothingDecoded
 
-    n = writer.add_session(session, finished_frames(), prep.plan.streams)
+    try:
+        n = writer.add_session(session, finished_frames(), prep.plan.streams)
+    except _NothingDecoded:  # add_session wrote nothing (and discarded the staged streams)
+        return SessionOutcome(str(path), "failed", session["session_id"], dropped_frames=len(prep.plan.frame_stamps),
+                              message=f"{path}: nothing to store: none of the {len(prep.plan.frame_stamps)} planned frames "
+                                      f"on {prep.roles['camera']} decodes as an image",
+                              warnings=prep.plan.warnings + list(prep.source.stats.warnings))
     return outcome_of(prep, n)
+
+
+class _NothingDecoded(Exception):
+    """A session none of whose camera frames decodes."""

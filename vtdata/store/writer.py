@@ -262,12 +262,13 @@ class Writer:
         try:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
+            table = rows.table()  # inside: a Ctrl-C here must not leave the samples in a shard to publish
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             if isinstance(streams, StagedTable):
                 self.discard_staged(streams)
             raise
-        return self._session_written(session, shard, split, rows.table(), streams)
+        return self._session_written(session, shard, split, table, streams)
 
     def _session_written(self, session: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
         sid = session["session_id"]
@@ -280,10 +281,16 @@ class Writer:
         return frames.num_rows
 
     def close(self) -> None:
-        """Close open shards and publish everything written."""
-        for split in sorted(self._open):
-            self._close_shard(split)
-        self._discard_all_staged()  # staged for sessions that were never added
+        """Close open shards and publish everything written (if publishing fails, what is left is
+        dropped as in :meth:`abort`: the previous manifest stays valid)."""
+        try:
+            for split in sorted(self._open):
+                self._close_shard(split)
+        except BaseException:
+            self.abort()
+            raise
+        finally:
+            self._discard_all_staged()  # staged for sessions that were never added
 
     def abort(self) -> None:
         """Drop the open shards' unpublished sessions (they are redone by the next run)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -211,6 +212,31 @@ def test_a_session_with_no_decodable_frame_fails_and_the_others_are_stored(tmp_p
     assert validate_store(store) == []
     assert sorted(Path(s["source_path"]).name for s in _table(store, "sessions").to_pylist()) == ["a.mcap", "c.mcap"]
     assert not list(store.rglob("*.tmp*"))
+
+
+def test_an_unexpected_error_keeps_the_sessions_already_written(recordings, tmp_path, monkeypatch):
+    """A bug or an unforeseen exception in one session ends the run with that exception, but the complete
+    sessions before it are published (as after Ctrl-C), and the next run continues."""
+    import vtdata.ingest.run as run_module
+
+    src, _ = recordings
+    real, calls = run_module.planned_camera, []
+
+    def fails_on_the_second(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("a decoder bug")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(run_module, "planned_camera", fails_on_the_second)
+    store, opts = tmp_path / "store", dataclasses.replace(OPTS, shard_bytes=10**9)  # the first session's shard stays open
+    with pytest.raises(RuntimeError, match="decoder bug"):
+        ingest([src], store, opts, progress=False)
+    assert validate_store(store) == []
+    assert len(json.loads((store / "manifest.json").read_text())["sessions"]) == 1
+    monkeypatch.setattr(run_module, "planned_camera", real)
+    report = ingest([src], store, opts, progress=False)
+    assert report.count("present") == 1 and report.count("ingested") == 3 and validate_store(store) == []
 
 
 @pytest.mark.parametrize("damage", ["wrong-length", "nan"])

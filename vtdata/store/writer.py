@@ -311,10 +311,9 @@ class Writer:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
-            self.close()  # complete sessions are published, even on Ctrl-C
-        else:
-            self.abort()
+        # Complete sessions are published, also on Ctrl-C or an error in a later session: a failed
+        # add_session has already cut its samples off the shard (or given up the shard's sessions).
+        self.close()
 
     # -- samples --------------------------------------------------------------------------------------
     def _write_sample(self, shard: _OpenShard, sid: str, split: str, index: int, frame: Frame) -> dict:
@@ -336,12 +335,16 @@ class Writer:
     def _rewind(self, split: str, pos: int, samples: int) -> None:
         """Cut a failed session's samples off the open shard (or drop the shard if it is all there was)."""
         shard = self._open.pop(split)
-        self._finish_file(shard)
-        if pos == 0:
-            shard.tmp.unlink(missing_ok=True)
-            return
-        with open(shard.tmp, "r+b") as fh:
-            fh.truncate(pos)
+        try:
+            self._finish_file(shard)
+            if pos == 0:
+                shard.tmp.unlink(missing_ok=True)
+                return
+            with open(shard.tmp, "r+b") as fh:
+                fh.truncate(pos)
+        except BaseException:
+            self._pending.pop(split, None)  # their samples are in a shard that cannot be cut: never published
+            raise
         # reopen for appending further sessions
         fh = open(shard.tmp, "ab")  # noqa: SIM115
         tar = SampleTar(fh)

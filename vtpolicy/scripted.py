@@ -63,10 +63,22 @@ CYCLES: dict[str, list[tuple[dict[str, float], int]]] = {
         (_with(_OPEN, **_PUSH, WRJ1=0.08), 35),
         (_with(_OPEN, WRJ1=0.08, WRJ0=-0.46), 6),
     ],
-    # In-hand (palm up): alternate thumb/finger pushes on the cradled object (does not succeed yet).
+    # In-hand (palm up): found by random search and hill climbing; the wrist rocks (WRJ1, WRJ0) while the
+    # fingers curl in turn and the thumb sweeps across the palm, spinning the object about the palm normal
+    # (seeds 0-4 all succeed, in 100-430 steps; it is open loop and on other seeds drops the object now and then).
     "inhand_reorient": [
-        ({"THJ4": 1.0, "THJ3": 0.6, "FFJ2": 0.6, "MFJ2": 0.3, "RFJ2": 0.3, "LFJ2": 0.6, "FFJ3": 0.3}, 15),
-        ({"THJ4": 0.2, "THJ3": 0.3, "FFJ2": 0.3, "MFJ2": 0.6, "RFJ2": 0.6, "LFJ2": 0.3, "FFJ3": -0.3}, 15),
+        ({"WRJ1": 0.06, "WRJ0": -0.39, "FFJ3": 0.29, "FFJ2": 1.0, "FFJ1": 0.65, "MFJ3": -0.14, "MFJ2": 0.62,
+          "MFJ1": 0.38, "RFJ3": -0.31, "RFJ2": 1.01, "LFJ4": 0.32, "LFJ3": -0.35, "LFJ2": 0.12, "THJ4": 0.88,
+          "THJ3": 0.71, "THJ2": -0.13, "THJ1": -0.08, "THJ0": -0.5}, 26),
+        ({"WRJ1": 0.02, "WRJ0": -0.4, "FFJ3": 0.34, "FFJ2": 0.5, "FFJ1": 0.14, "MFJ3": 0.06, "MFJ2": 0.77,
+          "MFJ1": 0.12, "RFJ3": 0.3, "RFJ2": 0.05, "LFJ4": 0.16, "LFJ3": 0.3, "LFJ2": 0.41, "THJ4": 0.91,
+          "THJ3": 1.02, "THJ2": -0.14, "THJ1": -0.48, "THJ0": 0.0}, 34),
+        ({"WRJ1": -0.23, "WRJ0": -0.7, "FFJ3": 0.13, "FFJ2": 0.55, "FFJ1": 0.03, "MFJ3": 0.0, "MFJ2": 0.07,
+          "MFJ1": 0.3, "RFJ3": 0.31, "RFJ2": 0.03, "LFJ4": 0.24, "LFJ3": -0.17, "LFJ2": 0.12, "THJ4": 0.99,
+          "THJ3": 0.27, "THJ2": 0.21, "THJ1": 0.02, "THJ0": -0.02}, 5),
+        ({"WRJ1": 0.14, "WRJ0": -0.25, "FFJ3": -0.31, "FFJ2": 0.47, "FFJ1": 0.28, "MFJ3": -0.24, "MFJ2": 0.93,
+          "MFJ1": 0.9, "RFJ3": -0.27, "RFJ2": 0.04, "LFJ4": 0.0, "LFJ3": -0.09, "LFJ2": 0.55, "THJ4": 0.26,
+          "THJ3": 0.0, "THJ2": 0.0, "THJ1": 0.5, "THJ0": -0.44}, 13),
     ],
 }
 

@@ -61,8 +61,8 @@ def test_cli_demos_then_ingest(tmp_path, capsys):
     assert (tmp_path / "store" / "manifest.json").exists()
 
 
-@pytest.mark.parametrize("task", ["bottle_cap", "faucet", "lever", "inhand_reorient"])
-def test_scripted_hand_succeeds_on_the_articulated_and_in_hand_tasks(task):
+@pytest.mark.parametrize("task", ["bottle_cap", "faucet", "lever", "tabletop_reorient", "inhand_reorient"])
+def test_scripted_hand_succeeds_on_every_task(task):
     """A stuck part (the faucet handle once overlapped its pipe and was locked by contact) shows up here."""
     from vtpolicy.envs import make
     from vtpolicy.scripted import ScriptedHand

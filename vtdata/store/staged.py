@@ -19,7 +19,6 @@ import pyarrow.ipc as ipc
 @dataclass(frozen=True)
 class StagedTable:
     path: Path
-    schema: pa.Schema
     num_rows: int
 
     def batches(self) -> Iterator[pa.RecordBatch]:
@@ -29,15 +28,12 @@ class StagedTable:
             for i in range(reader.num_record_batches):
                 yield reader.get_batch(i)
 
-    def discard(self) -> None:
-        self.path.unlink(missing_ok=True)
-
 
 def stage_table(table: pa.Table, path: Path, batch_rows: int) -> StagedTable:
     """Write ``table`` to ``path`` in record batches of at most ``batch_rows`` rows."""
     with pa.OSFile(str(path), "wb") as sink, ipc.new_file(sink, table.schema) as writer:
         writer.write_table(table, max_chunksize=batch_rows)
-    return StagedTable(Path(path), table.schema, table.num_rows)
+    return StagedTable(Path(path), table.num_rows)
 
 
 def record_batches(table: pa.Table | StagedTable, batch_rows: int) -> Iterator[pa.RecordBatch]:

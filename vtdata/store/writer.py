@@ -245,7 +245,7 @@ class Writer:
     def discard_staged(self, staged: StagedTable) -> None:
         with self._staged_lock:
             self._staged.discard(staged.path)
-        staged.discard()
+        staged.path.unlink(missing_ok=True)
 
     def add_session(self, session: dict, frames: Iterable[Frame], streams: pa.Table | StagedTable | None = None) -> int:
         """Write one session; ``frames`` may be a generator (samples stream to the shard).

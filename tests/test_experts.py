@@ -1,0 +1,220 @@
+"""PPO experts: the policy-run format round trip without pickle, bad runs refused, resume after kill -9,
+batched encoding for h_IPL experts, TensorBoard really written."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+import vtpolicy  # noqa: E402
+from vtpolicy import policy as policy_io  # noqa: E402
+from vtpolicy.experts.train import ExpertConfig, RunExists, train_expert  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = {"episode_steps": 40}
+
+
+def _cfg(out: Path, **kw) -> ExpertConfig:
+    base = dict(task="lever", out=str(out), steps=512, envs=2, n_steps=128, batch_size=128, n_epochs=1,
+                hidden="32,32", checkpoint_every=256, env=dict(QUICK), progress=False)
+    base.update(kw)
+    return ExpertConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def expert(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("experts") / "lever"
+    train_expert(_cfg(out), command=["test"])
+    return out
+
+
+def _obs_batch(task: str, n: int, seed: int, image_size: int = 0) -> dict:
+    from vtpolicy.envs import make
+
+    env = make(task, image_size=image_size, **QUICK)
+    obs = [env.reset(seed=seed + i)[0] for i in range(n)]
+    for i in range(n):  # move away from the initial pose so that the observations differ
+        env.reset(seed=seed + i)
+        for _ in range(3):
+            obs[i] = env.step(np.random.default_rng(i).uniform(-1, 1, 20).astype(np.float32))[0]
+    return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+
+
+def test_run_layout_and_learning_curve(expert):
+    for name in ("expert_config.json", "metrics.csv", "learning_curve.png", "latest.json"):
+        assert (expert / name).is_file(), name
+    rows = (expert / "metrics.csv").read_text().splitlines()
+    assert rows[0].split(",")[:3] == ["step", "episodes", "success_rate"] and len(rows) == 1 + 512 // 256
+    final = policy_io.resolve(expert)
+    assert final.name == "step_000000512"
+    prov = json.loads((final / "provenance.json").read_text())
+    assert prov["packages"]["stable_baselines3"] and prov["command"] == ["test"] and "commit" in prov
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(expert / "tb"))
+    acc.Reload()
+    assert "expert/return_mean" in acc.Tags()["scalars"] and "train/value_loss" in acc.Tags()["scalars"]
+
+
+def test_loaded_policy_acts_as_ppo_deterministic_and_never_unpickles(expert, monkeypatch):
+    from stable_baselines3 import PPO
+
+    final = policy_io.resolve(expert)
+    ppo = PPO.load(final / "resume" / "ppo.zip", device="cpu")  # our own test file: allowed to unpickle here
+    stats = __import__("safetensors.torch", fromlist=["load_file"]).load_file(str(final / "resume" / "norm.safetensors"))
+
+    def refuse(*a, **k):
+        raise AssertionError("vtpolicy.load must not unpickle")
+
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+    (final / "resume" / "ppo.zip").rename(final / "resume" / "ppo.zip.away")  # not needed to load
+    try:
+        pol = vtpolicy.load(expert)
+        obs = _obs_batch("lever", 4, seed=10)
+        ours = pol.act(obs)
+    finally:
+        (final / "resume" / "ppo.zip.away").rename(final / "resume" / "ppo.zip")
+    monkeypatch.undo()
+    x = np.concatenate([obs["proprio"], obs["state"]], axis=1)
+    mean, var = stats["obs_rms.mean"].numpy(), stats["obs_rms.var"].numpy()
+    xn = np.clip((x - mean) / np.sqrt(var + 1e-8), -10, 10).astype(np.float32)
+    ref, _ = ppo.predict(xn, deterministic=True)
+    np.testing.assert_allclose(ours, np.clip(ref, -1, 1), atol=1e-5)
+    assert ours.shape == (4, 20) and pol.act({k: v[0] for k, v in obs.items()}).shape == (20,)
+    assert not np.allclose(ours[0], ours[1])  # it reads its input
+
+
+def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
+    import shutil
+
+    src = policy_io.resolve(expert)
+    bad = tmp_path / "bad"
+    shutil.copytree(src, bad)
+    cfg = json.loads((bad / "policy.json").read_text())
+    cfg["obs"]["type"] = "lidar"
+    (bad / "policy.json").write_text(json.dumps(cfg))
+    with pytest.raises(policy_io.PolicyError, match="obs/type"):
+        vtpolicy.load(bad)
+    cfg["obs"]["type"] = "state"
+    cfg["net"]["hidden"] = [64, 64]  # weights are 32-32
+    (bad / "policy.json").write_text(json.dumps(cfg))
+    with pytest.raises(policy_io.PolicyError, match="does not match the network"):
+        vtpolicy.load(bad)
+    (bad / "policy.json").write_text("{not json")
+    with pytest.raises(policy_io.PolicyError, match="not valid JSON"):
+        vtpolicy.load(bad)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "latest.json").write_text(json.dumps({"policy": "../../etc"}))
+    with pytest.raises(policy_io.PolicyError, match="not a policy directory inside the run"):
+        vtpolicy.load(run)
+    with pytest.raises(FileNotFoundError):
+        vtpolicy.load(tmp_path / "nowhere")
+
+
+def test_existing_run_is_refused_without_resume_or_overwrite(expert):
+    with pytest.raises(RunExists, match="--resume"):
+        train_expert(_cfg(expert))
+    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(expert)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "already holds a run" in r.stderr
+
+
+def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(out),
+           "--steps", "3072", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
+           "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "256", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            ck = sorted((out / "checkpoints").glob("step_*[0-9]")) if (out / "checkpoints").exists() else []
+            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 768:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    at_kill = policy_io.resolve(out)
+    step_kill = int(at_kill.name[5:])
+    assert 768 <= step_kill < 3072
+    vtpolicy.load(out)  # the killed run's last checkpoint is a usable policy
+    r = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    steps = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(set(steps)) and steps[-1] == 3072  # no row twice, in order, to the end
+    assert steps == list(range(256, 3073, 256))
+    assert policy_io.resolve(out).name == "step_000003072"
+    state = json.loads((policy_io.resolve(out) / "resume" / "state.json").read_text())
+    assert state["step"] == 3072
+
+
+def _tiny_encoder(tmp_path: Path, modalities: str = "VT") -> Path:
+    from vtmae.checkpoint import mark_latest, save_checkpoint
+    from vtmae.model import FusionMAE, make_config
+
+    cfg = make_config("tiny", image_size=32, patch_size=16, embed_dim=32, depth=1, num_heads=2,
+                      decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2, modalities=modalities)
+    torch.manual_seed(0)
+    run = tmp_path / f"mae_{modalities}"
+    path = save_checkpoint(run / "checkpoints" / "step_00000001", FusionMAE(cfg), cfg)
+    mark_latest(run, path)
+    return run
+
+
+def test_vt_expert_encodes_all_envs_in_one_batched_forward(tmp_path, monkeypatch):
+    from vtmae.model import FusionMAE
+
+    enc = _tiny_encoder(tmp_path)
+    calls = []
+    real = FusionMAE.encode
+
+    def counting(self, images=None, tactile=None):
+        calls.append((None if images is None else images.shape[0], torch.is_inference_mode_enabled()))
+        return real(self, images, tactile)
+
+    monkeypatch.setattr(FusionMAE, "encode", counting)
+    out = tmp_path / "vt"
+    train_expert(_cfg(out, obs="vt", encoder=str(enc), envs=3, steps=384, checkpoint_every=10_000, subprocess=False))
+    # one forward per vector step (batch = all 3 envs), plus the batched terminal observations
+    full = [c for c in calls if c[0] == 3]
+    assert len(full) >= 384 // 3 and all(inf for _, inf in calls)
+    assert max(c[0] for c in calls) == 3
+    monkeypatch.undo()
+    pol = vtpolicy.load(out)
+    assert pol.obs_type == "vt" and pol.image_size == 32
+    cfg = json.loads((policy_io.resolve(out) / "policy.json").read_text())
+    assert cfg["obs"]["features"] == ["h_ipl", "proprio"] and cfg["obs"]["dim"] == 32 + 48
+    assert pol.act(_obs_batch("lever", 2, 0, image_size=32)).shape == (2, 20)
+    # the policy refuses an encoder whose weights changed since training
+    weights = Path(cfg["obs"]["encoder"]["path"]) / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="sha256"):
+        vtpolicy.load(out)
+
+
+def test_obs_type_needs_a_matching_encoder(tmp_path):
+    enc = _tiny_encoder(tmp_path, "V")
+    with pytest.raises(ValueError, match="needs a VT encoder"):
+        train_expert(_cfg(tmp_path / "x", obs="vt", encoder=str(enc), subprocess=False))
+    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--obs", "vt",
+                        "--out", str(tmp_path / "y")], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 2 and "needs --encoder" in r.stderr

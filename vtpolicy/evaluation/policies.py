@@ -1,0 +1,50 @@
+"""What ``vtpolicy eval --policy`` accepts: policy runs (``vtpolicy.load``) or ``scripted``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ScriptedPolicy:
+    """The scripted keyframe hand behind the policy interface (stateful: one cycle clock per batch entry)."""
+
+    name = "scripted"
+    image_size = 0
+    obs_type = "state"
+
+    def __init__(self):
+        from vtpolicy.envs import TASKS
+
+        self.tasks = list(TASKS)
+        self._templates: dict[int, object] = {}
+        self._hands: dict[int, object] = {}
+
+    def _hand(self, i: int, task_id: int):
+        from vtpolicy.envs import TASKS, make
+        from vtpolicy.scripted import ScriptedHand
+
+        hand = self._hands.get(i)
+        if hand is None or hand.env.task_id != task_id:
+            if task_id not in self._templates:
+                self._templates[task_id] = make(TASKS[task_id], image_size=0)
+            hand = self._hands[i] = ScriptedHand(self._templates[task_id])
+        return hand
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        for i, hand in self._hands.items():
+            if mask is None or (i < len(mask) and mask[i]):
+                hand.reset()
+
+    def act(self, observation: dict) -> np.ndarray:
+        ids = np.asarray(observation["task_id"]).reshape(-1)
+        single = np.asarray(observation["task_id"]).ndim == 0
+        out = np.stack([self._hand(i, int(t))() for i, t in enumerate(ids)]).astype(np.float32)
+        return out[0] if single else out
+
+
+def open_policy(spec: str, device: str = "cpu"):
+    if spec == "scripted":
+        return ScriptedPolicy()
+    from vtpolicy.policy import load
+
+    return load(spec, device)

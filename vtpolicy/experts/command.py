@@ -1,0 +1,98 @@
+"""``vtpolicy train-expert``: argument parsing and the exit code; the work is in ``vtpolicy.experts.train``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = """\
+Train a per-task PPO expert (stable-baselines3) and write it in the policy-run format that `vtpolicy eval`,
+`vtpolicy distill` and `vtpolicy.load` read (safetensors + JSON; nothing pickled is ever loaded from it).
+
+observation types (--obs):
+  state   proprioception (48) + privileged object state (14): the paper's state-expert baseline
+  vt      [h_IPL of a frozen vtmae fusion encoder; proprioception]   (needs --encoder, a VT model)
+  v, t    the same with an image-only (V) or tactile-only (T) encoder (needs --encoder)
+  For vt|v|t the camera images and tactile of all --envs environments go through the encoder in one
+  batched forward per step.
+
+outputs in --out: metrics.csv, tb/ (TensorBoard), learning_curve.png, checkpoints/step_*/ (a loadable
+policy each, plus what --resume needs) and latest.json.
+
+resume: after a crash or kill -9, run the same command with --resume; training continues from the last
+checkpoint (--checkpoint-every steps). Not bit-exact: the subprocess environments' random state cannot be
+restored, so a resumed run differs from an uninterrupted one after the checkpoint. --steps may be raised
+on resume to train longer; the other options come from the run's expert_config.json.
+"""
+
+
+def register(sub) -> None:
+    from vtpolicy.envs import TASKS
+    from vtpolicy.features import OBS_TYPES
+    from vtpolicy.nets import ACTIVATIONS, PRESETS
+
+    p = sub.add_parser("train-expert", help="train a per-task PPO expert (state or h_IPL observations)",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, choices=TASKS)
+    p.add_argument("--obs", default="state", choices=OBS_TYPES, help="observation type (default: state)")
+    p.add_argument("--encoder", metavar="MAE_RUN", help="vtmae run or checkpoint (for --obs vt|v|t)")
+    p.add_argument("--steps", type=int, default=1_000_000, help="environment steps in total (default: 1e6)")
+    p.add_argument("--envs", type=int, default=4, help="parallel environments, one process each (default: 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="RUN", help="run directory")
+    p.add_argument("--hidden", default="small",
+                   help=f"MLP hidden sizes: a preset ({', '.join(f'{k}={list(v)}' for k, v in PRESETS.items())}) "
+                        "or comma-separated (default: small)")
+    p.add_argument("--activation", default="tanh", choices=list(ACTIVATIONS),
+                   help="hidden activation (the paper's preset uses elu; default: tanh)")
+    p.add_argument("--n-steps", type=int, default=256, help="rollout length per env per PPO update (default: 256)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--epochs", type=int, default=5, help="PPO epochs per update (default: 5)")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--ent-coef", type=float, default=0.0)
+    p.add_argument("--no-randomize", action="store_true", help="switch domain randomisation off")
+    p.add_argument("--episode-steps", type=int, default=None, help="episode length (default: the task's, 600)")
+    p.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    g.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from vtpolicy.experts.train import ExpertConfig, RunExists, train_expert
+    from vtpolicy.nets import parse_hidden
+    from vtpolicy.policy import PolicyError
+
+    if args.obs != "state" and not args.encoder:
+        print(f"vtpolicy train-expert: --obs {args.obs} needs --encoder MAE_RUN (a vtmae run or checkpoint)",
+              file=sys.stderr)
+        return 2
+    for name in ("steps", "envs", "n_steps", "batch_size", "epochs", "checkpoint_every"):
+        if getattr(args, name) <= 0:
+            print(f"vtpolicy train-expert: --{name.replace('_', '-')} must be positive", file=sys.stderr)
+            return 2
+    try:
+        parse_hidden(args.hidden)
+    except ValueError as e:
+        print(f"vtpolicy train-expert: --hidden: {e}", file=sys.stderr)
+        return 2
+    env = {"episode_steps": args.episode_steps} if args.episode_steps else {}
+    cfg = ExpertConfig(task=args.task, out=args.out, obs=args.obs, encoder=args.encoder, steps=args.steps,
+                       envs=args.envs, seed=args.seed, hidden=args.hidden, activation=args.activation,
+                       n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.epochs, lr=args.lr,
+                       ent_coef=args.ent_coef, randomize=not args.no_randomize, env=env,
+                       checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress)
+    try:
+        final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]])
+    except (RunExists, FileNotFoundError, PolicyError, ValueError) as e:
+        print(f"vtpolicy train-expert: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vtpolicy train-expert: interrupted; the last checkpoint in {args.out} can be resumed (--resume)",
+              file=sys.stderr)
+        return 130
+    print(f"{args.task}: policy written to {final}")
+    return 0

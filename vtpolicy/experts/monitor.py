@@ -1,0 +1,184 @@
+"""What a training run reports and keeps: metrics rows, TensorBoard scalars, checkpoints, the curve, progress.
+
+A stable-baselines3 callback. Checkpoints are written to a temporary directory, renamed into place, then
+``latest.json`` is replaced: a kill -9 at any moment leaves the previous checkpoint loadable and resumable.
+On resume, ``metrics.csv`` is cut back to the checkpoint's step so that no row is written twice.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from vtpolicy import policy as policy_io
+
+METRICS = "metrics.csv"
+COLUMNS = ("step", "episodes", "success_rate", "return_mean", "length_mean", "steps_per_s", "wall_s")
+WINDOW = 100
+"""Success rate and return are over the last WINDOW finished training episodes."""
+
+
+def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
+    """metrics.csv as columns of floats."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    return {c: np.array([float(r[c]) if r[c] not in ("", "nan") else np.nan for r in rows]) for c in COLUMNS}
+
+
+def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = read_metrics(metrics_csv)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
+    a.plot(m["step"], m["success_rate"], color="tab:green")
+    a.set(xlabel="environment steps", ylabel=f"success rate (last {WINDOW} episodes)", ylim=(-0.02, 1.02))
+    b.plot(m["step"], m["return_mean"], color="tab:blue")
+    b.set(xlabel="environment steps", ylabel="episode return")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = Path(out_png).with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out_png)
+
+
+class ExpertMonitor(BaseCallback):
+    def __init__(self, run: Path, cfg, export: Callable[[Path], None], start_dir: Path | None = None):
+        super().__init__()
+        self.run, self.cfg, self.export = Path(run), cfg, export
+        self.returns: deque[float] = deque(maxlen=WINDOW)
+        self.lengths: deque[float] = deque(maxlen=WINDOW)
+        self.successes: deque[float] = deque(maxlen=WINDOW)
+        self.episodes = 0
+        self.wall0 = 0.0
+        self.last_ckpt = 0
+        self._bar = None
+        self._last_line = 0.0
+        self._t_rollout = time.perf_counter()
+        self._steps_rollout = 0
+        if start_dir is not None:
+            state = json.loads((start_dir / "resume" / "state.json").read_text(encoding="utf-8"))
+            self.episodes, self.wall0 = state["episodes"], state["wall_s"]
+            self.returns.extend(state["returns"])
+            self.lengths.extend(state["lengths"])
+            self.successes.extend(state["successes"])
+            self._cut_metrics(state["step"])
+        self._t0 = time.perf_counter()
+
+    # -- bookkeeping ---------------------------------------------------------------------------------
+    def _cut_metrics(self, step: int) -> None:
+        path = self.run / METRICS
+        if not path.is_file():
+            return
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = [r for r in csv.DictReader(fh) if int(float(r["step"])) <= step]
+        self._write_rows(rows, "w")
+
+    def _write_rows(self, rows: list[dict], mode: str = "a") -> None:
+        path = self.run / METRICS
+        new = mode == "w" or not path.is_file()
+        with open(path, mode if not new else "w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=COLUMNS)
+            if new:
+                w.writeheader()
+            w.writerows(rows)
+
+    def wall(self) -> float:
+        return self.wall0 + time.perf_counter() - self._t0
+
+    def _on_training_start(self) -> None:
+        self.last_ckpt = self.num_timesteps
+        self._steps_rollout = self.num_timesteps
+        if self.cfg.progress and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.cfg.steps, initial=self.num_timesteps, unit="step", desc=self.cfg.task,
+                             dynamic_ncols=True)
+
+    def _on_step(self) -> bool:
+        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+            if done and "episode" in info:
+                self.episodes += 1
+                self.returns.append(float(info["episode"]["r"]))
+                self.lengths.append(float(info["episode"]["l"]))
+                self.successes.append(float(bool(info.get("is_success", False))))
+        if self._bar is not None:
+            self._bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        now = time.perf_counter()
+        rate = (self.num_timesteps - self._steps_rollout) / max(now - self._t_rollout, 1e-9)
+        self._t_rollout, self._steps_rollout = now, self.num_timesteps
+        row = {"step": self.num_timesteps, "episodes": self.episodes,
+               "success_rate": _mean(self.successes), "return_mean": _mean(self.returns),
+               "length_mean": _mean(self.lengths), "steps_per_s": round(rate, 1), "wall_s": round(self.wall(), 1)}
+        self._write_rows([row])
+        for k in ("success_rate", "return_mean", "length_mean"):
+            if not np.isnan(row[k]):
+                self.logger.record(f"expert/{k}", row[k])
+        if self._bar is not None:
+            self._bar.set_postfix(success=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.1f}")
+        elif self.cfg.progress and now - self._last_line > 30:
+            self._last_line = now
+            print(f"{self.cfg.task}: step {self.num_timesteps}/{self.cfg.steps}  success {row['success_rate']:.2f}  "
+                  f"return {row['return_mean']:.1f}  {rate:.0f} steps/s", flush=True)
+        if self.num_timesteps - self.last_ckpt >= self.cfg.checkpoint_every:
+            self.checkpoint()
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def checkpoint(self, final: bool = False) -> Path:
+        step = self.model.num_timesteps
+        path = self.run / "checkpoints" / f"step_{step:09d}"
+        if final and path.is_dir() and policy_io.resolve(self.run) == path.resolve():
+            return path  # the last rollout's checkpoint is already the final one
+        tmp = path.with_name(path.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.export(tmp)  # writes tmp/ (policy.json, policy.safetensors, provenance.json) atomically
+        (tmp / "resume").mkdir()
+        self.model.save(tmp / "resume" / "ppo.zip")
+        from vtpolicy.experts.vecenv import save_norm
+
+        save_norm(self.model.get_env(), tmp / "resume" / "norm.safetensors")
+        state = {"step": step, "episodes": self.episodes, "wall_s": self.wall(), "returns": list(self.returns),
+                 "lengths": list(self.lengths), "successes": list(self.successes)}
+        (tmp / "resume" / "state.json").write_text(json.dumps(state), encoding="utf-8")
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+        policy_io.mark_latest(self.run, path)
+        self.last_ckpt = step
+        self._prune(path)
+        if (self.run / METRICS).is_file():
+            plot_curve(self.run / METRICS, self.run / "learning_curve.png",
+                       f"{self.cfg.task} · {self.cfg.obs} expert · seed {self.cfg.seed}")
+        return path
+
+    def _prune(self, keep_path: Path) -> None:
+        ckpts = sorted(p for p in (self.run / "checkpoints").glob("step_*") if not p.name.endswith(".tmp"))
+        for p in ckpts[:-max(self.cfg.keep, 1)]:
+            if p != keep_path:
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def _mean(values) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")

@@ -1,0 +1,189 @@
+"""``vtpolicy train-expert``: a per-task PPO expert (stable-baselines3) on state or h_IPL features.
+
+Set-up lives here (config, environments, the PPO object, resume); the per-step bookkeeping (metrics,
+checkpoints, the learning curve, progress) lives in :mod:`vtpolicy.experts.monitor`. A run directory::
+
+    expert_config.json        the ExpertConfig of the run
+    metrics.csv               one row per rollout: steps, episodes, success rate and return (last 100 episodes)
+    tb/                       TensorBoard events (PPO's losses and the rows above)
+    learning_curve.png        success rate and return against environment steps
+    checkpoints/step_*/       policy.json + policy.safetensors + provenance.json (what load/eval read) and
+                              resume/ (PPO's own zip -- cloudpickle, only ever read to resume this run --
+                              normalisation statistics as safetensors, progress as JSON)
+    latest.json               names the newest complete checkpoint
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from vtpolicy import policy as policy_io
+from vtpolicy.features import Features, encoder_ref
+from vtpolicy.nets import ACTIVATIONS, MLP, parse_hidden
+
+CONFIG = "expert_config.json"
+
+
+@dataclass
+class ExpertConfig:
+    task: str
+    out: str
+    obs: str = "state"
+    encoder: str | None = None
+    steps: int = 1_000_000
+    envs: int = 4
+    seed: int = 0
+    hidden: str = "small"
+    activation: str = "tanh"
+    n_steps: int = 256
+    """Rollout length per env between PPO updates."""
+    batch_size: int = 256
+    n_epochs: int = 5
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    log_std_init: float = -1.0
+    """Initial log standard deviation of the Gaussian actions (actions live in [-1, 1])."""
+    randomize: bool = True
+    """Domain randomisation on during training (colours, textures, lights, camera, joint noise, threshold)."""
+    env: dict[str, Any] = field(default_factory=dict)
+    """Further EnvConfig options (e.g. episode_steps for quick tests)."""
+    checkpoint_every: int = 50_000
+    keep: int = 2
+    device: str = "cpu"
+    progress: bool = True
+    subprocess: bool = True
+
+    def env_kwargs(self, image_size: int) -> dict[str, Any]:
+        kw = {"image_size": image_size, "randomization": {"enabled": bool(self.randomize)}}
+        kw.update(self.env)
+        return kw
+
+
+class RunExists(FileExistsError):
+    pass
+
+
+def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool) -> ExpertConfig:
+    """Check the run directory: a run there is refused unless resumed or overwritten."""
+    out = Path(cfg.out)
+    if resume:
+        if not (out / CONFIG).is_file():
+            raise FileNotFoundError(f"{out}: nothing to resume ({CONFIG} missing)")
+        saved = ExpertConfig(**json.loads((out / CONFIG).read_text(encoding="utf-8")))
+        saved.steps, saved.progress = cfg.steps, cfg.progress  # a resumed run may be extended
+        return saved
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise RunExists(f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CONFIG).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
+    return cfg
+
+
+def actor(ppo, cfg: ExpertConfig, in_dim: int, out_dim: int) -> MLP:
+    """PPO's deterministic actor (policy MLP + action head) as our own :class:`MLP`."""
+    mlp = MLP(in_dim, parse_hidden(cfg.hidden), out_dim, cfg.activation)
+    src = [m for m in ppo.policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)]
+    dst = [m for m in mlp.net if isinstance(m, nn.Linear)]
+    for d, s in zip(dst, src, strict=True):
+        d.load_state_dict(s.state_dict())
+    mlp.head.load_state_dict(ppo.policy.action_net.state_dict())
+    return mlp
+
+
+def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, out_dim: int) -> dict:
+    return {
+        "format": "vtpolicy-policy", "schema_version": 1, "kind": "expert",
+        "obs": {"type": cfg.obs, "image_size": features.image_size, "features": features.blocks,
+                "dim": features.dim, "encoder": features.encoder.as_dict() if features.encoder else None},
+        "net": {"in_dim": features.dim, "hidden": list(parse_hidden(cfg.hidden)), "out_dim": out_dim,
+                "activation": cfg.activation},
+        "normalization": {"obs": True, "clip": 10.0, "epsilon": 1e-8},
+        "action": {"mode": env_kwargs.get("action_mode", "absolute"), "low": -1.0, "high": 1.0},
+        "tasks": [cfg.task], "task_input": "none", "env": env_kwargs,
+        "training": {"algorithm": "PPO (stable-baselines3)", "steps": cfg.steps, "seed": cfg.seed,
+                     "envs": cfg.envs, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
+                     "n_epochs": cfg.n_epochs, "lr": cfg.lr, "gamma": cfg.gamma, "gae_lambda": cfg.gae_lambda,
+                     "clip_range": cfg.clip_range, "ent_coef": cfg.ent_coef, "log_std_init": cfg.log_std_init},
+    }
+
+
+def encoder_stores(ref) -> list[dict]:
+    """The stores an encoder was pretrained on, with their manifests' sha256 (when still reachable)."""
+    if ref is None:
+        return []
+    from vtpolicy.features import sha256_of
+
+    run = Path(ref.path).parent.parent  # checkpoints/step_X -> the run
+    try:
+        data = json.loads((run / "train_config.json").read_text(encoding="utf-8")).get("data", [])
+    except (OSError, ValueError):
+        return []
+    out = []
+    for store in data:
+        manifest = Path(store) / "manifest.json"
+        out.append({"store": str(store), "manifest_sha256": sha256_of(manifest) if manifest.is_file() else None})
+    return out
+
+
+def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = False,
+                 command: list[str] | None = None) -> Path:
+    """Train (or resume) an expert; returns the directory of its final policy."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+
+    from vtpolicy.envs import TASKS
+    from vtpolicy.experts import monitor, vecenv
+
+    if cfg.task not in TASKS:
+        raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)}")
+    cfg = prepare_run(cfg, resume, overwrite)
+    out = Path(cfg.out)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    features = Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
+    env_kwargs = cfg.env_kwargs(features.image_size)
+    venv = vecenv.build(cfg.task, features, cfg.envs, env_kwargs, cfg.seed, cfg.subprocess, cfg.gamma)
+    start = None
+    try:
+        if resume and (out / policy_io.LATEST).is_file():
+            start = policy_io.resolve(out)
+            vecenv.load_norm(venv, start / "resume" / "norm.safetensors")
+            ppo = PPO.load(start / "resume" / "ppo.zip", env=venv, device=cfg.device)  # our own run's file
+        else:
+            policy_kwargs = {"net_arch": {"pi": list(parse_hidden(cfg.hidden)), "vf": list(parse_hidden(cfg.hidden))},
+                             "activation_fn": ACTIVATIONS[cfg.activation], "log_std_init": cfg.log_std_init}
+            ppo = PPO("MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
+                      learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
+                      ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed, device=cfg.device,
+                      verbose=0)
+        ppo.set_logger(configure(str(out / "tb"), ["tensorboard"]))
+        prov = policy_io.provenance(command, encoder_stores(features.encoder))
+        out_dim = int(venv.action_space.shape[0])
+        pconfig = policy_config(cfg, features, env_kwargs, out_dim)
+
+        def export(path: Path) -> None:
+            net = actor(ppo, cfg, features.dim, out_dim)
+            policy_io.save_policy(path, pconfig, net, venv.obs_rms.mean, venv.obs_rms.var, prov)
+
+        cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start)
+        remaining = cfg.steps - ppo.num_timesteps
+        if remaining > 0:
+            ppo.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
+        cb.checkpoint(final=True)
+        return policy_io.resolve(out)
+    finally:
+        venv.close()

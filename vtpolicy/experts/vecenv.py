@@ -1,0 +1,118 @@
+"""Vector environments for PPO: subprocess task envs -> features ``s`` -> normalisation.
+
+Workers (stable-baselines3's ``SubprocVecEnv``, started with ``forkserver``: no EGL context or OpenMP pool
+is ever inherited through fork) send only the observation keys the features need; the main process
+turns the batch of all K envs into features in one call (one batched encoder forward for ``vt|v|t``),
+then ``VecNormalize`` normalises observations and rewards. Time-outs reach PPO as truncations
+(``TimeLimit.truncated``), so it bootstraps them instead of treating them as terminal states.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from safetensors.torch import load_file, save_file
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper, VecNormalize
+
+from vtpolicy.features import Features
+
+NEEDS: dict[str, tuple[str, ...]] = {
+    "state": ("proprio", "state"),
+    "vt": ("image", "tactile", "proprio"),
+    "v": ("image", "proprio"),
+    "t": ("tactile", "proprio"),
+}
+"""Observation keys each feature type reads (and the only ones workers send)."""
+
+
+class KeepKeys(gym.ObservationWrapper):
+    """Drop the observation keys the features do not read (less to send between processes)."""
+
+    def __init__(self, env: gym.Env, keys: tuple[str, ...]):
+        super().__init__(env)
+        self.keys = keys
+        self.observation_space = spaces.Dict({k: env.observation_space[k] for k in keys})
+
+    def observation(self, observation: dict) -> dict:
+        return {k: observation[k] for k in self.keys}
+
+
+def make_env(task: str, obs_type: str, env_kwargs: dict[str, Any]) -> gym.Env:
+    """One monitored task env (runs in a worker process)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    torch.set_num_threads(1)
+    from vtpolicy.envs import make
+
+    env = make(task, **env_kwargs)
+    return Monitor(KeepKeys(env, NEEDS[obs_type]), info_keywords=("is_success",))
+
+
+def env_fns(task: str, obs_type: str, n: int, env_kwargs: dict[str, Any]) -> list:
+    """``n`` env constructors cycling through the split's objects (unless one object is named)."""
+    from vtpolicy.envs import objects
+
+    kwargs = dict(env_kwargs)
+    names = [kwargs.pop("object")] if kwargs.get("object") else objects(task, kwargs.get("split", "train"))
+    return [functools.partial(make_env, task, obs_type, {**kwargs, "object": names[i % len(names)]})
+            for i in range(n)]
+
+
+class FeatureVecEnv(VecEnvWrapper):
+    """Dict observations of every env -> one float32 feature matrix (terminal observations too)."""
+
+    def __init__(self, venv: VecEnv, features: Features):
+        self.features = features
+        box = spaces.Box(-np.inf, np.inf, (features.dim,), np.float32)
+        super().__init__(venv, observation_space=box)
+
+    def reset(self) -> np.ndarray:
+        return self.features(self.venv.reset())
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        done = [i for i, d in enumerate(dones) if d and "terminal_observation" in infos[i]]
+        if done:  # the final observations of finished episodes: one batched call as well
+            keys = infos[done[0]]["terminal_observation"].keys()
+            batch = {k: np.stack([infos[i]["terminal_observation"][k] for i in done]) for k in keys}
+            for i, f in zip(done, self.features(batch)):
+                infos[i]["terminal_observation"] = f
+        return self.features(obs), rewards, dones, infos
+
+
+def build(task: str, features: Features, n: int, env_kwargs: dict[str, Any], seed: int,
+          subprocess: bool = True, gamma: float = 0.99, clip_obs: float = 10.0) -> VecNormalize:
+    fns = env_fns(task, features.obs_type, n, env_kwargs)
+    base = SubprocVecEnv(fns, start_method="forkserver") if subprocess else DummyVecEnv(fns)
+    base.seed(seed)
+    return VecNormalize(FeatureVecEnv(base, features), norm_obs=True, norm_reward=True, clip_obs=clip_obs,
+                        gamma=gamma)
+
+
+# ---- normalisation statistics <-> safetensors (VecNormalize.save would pickle)
+def norm_tensors(vn: VecNormalize) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, rms in (("obs_rms", vn.obs_rms), ("ret_rms", vn.ret_rms)):
+        out[f"{name}.mean"] = torch.as_tensor(np.asarray(rms.mean, np.float64))
+        out[f"{name}.var"] = torch.as_tensor(np.asarray(rms.var, np.float64))
+        out[f"{name}.count"] = torch.tensor([float(rms.count)], dtype=torch.float64)
+    return out
+
+
+def save_norm(vn: VecNormalize, path) -> None:
+    save_file(norm_tensors(vn), str(path))
+
+
+def load_norm(vn: VecNormalize, path) -> None:
+    t = load_file(str(path))
+    for name, rms in (("obs_rms", vn.obs_rms), ("ret_rms", vn.ret_rms)):
+        mean = t[f"{name}.mean"].numpy()
+        if np.shape(mean) != np.shape(rms.mean):
+            raise ValueError(f"{path}: {name} has shape {mean.shape}, expected {np.shape(rms.mean)}")
+        rms.mean, rms.var, rms.count = mean.copy(), t[f"{name}.var"].numpy().copy(), float(t[f"{name}.count"][0])

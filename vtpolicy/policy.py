@@ -1,0 +1,200 @@
+"""The policy-run format (``schemas/policy_run.schema.json``) and ``vtpolicy.load``.
+
+Every policy -- a PPO expert, the unified student, a user's own -- is a directory of ``policy.json``
+(validated against the schema), ``policy.safetensors`` (MLP weights and observation normalisation) and
+``provenance.json``. Loading never unpickles: stable-baselines3's zip files (cloudpickle) only serve to
+resume one's own training run and are never read here. ``load(RUN).act(observation)`` is what ``vtpolicy
+eval``, ``vtpolicy distill`` and users' scripts call.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from vtdata.contract import load_json
+from vtdata.tasks import task_names
+from vtpolicy.features import Features
+from vtpolicy.nets import MLP
+
+POLICY_JSON, WEIGHTS, PROVENANCE, LATEST = "policy.json", "policy.safetensors", "provenance.json", "latest.json"
+_PACKAGES = ("vtdex", "torch", "numpy", "mujoco", "gymnasium", "stable_baselines3", "timm", "safetensors")
+
+
+class PolicyError(ValueError):
+    pass
+
+
+@functools.cache
+def _validator():
+    import jsonschema
+
+    schema = load_json("policy_run.schema.json")
+    return jsonschema.Draft202012Validator(schema)
+
+
+def validate_config(config: dict, where: str = "policy.json") -> None:
+    errors = sorted(_validator().iter_errors(config), key=lambda e: list(e.path))
+    if errors:
+        e = errors[0]
+        field = "/".join(str(p) for p in e.path) or "(top level)"
+        raise PolicyError(f"{where}: field {field}: {e.message}")
+
+
+def provenance(command: list[str] | None = None, stores: list[dict] | None = None) -> dict[str, Any]:
+    """Where a policy came from: project commit, package versions, the command, the stores' checksums."""
+    root = Path(__file__).resolve().parent.parent
+    commit = dirty = None
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    versions = {}
+    for p in _PACKAGES:
+        try:
+            versions[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            versions[p] = None
+    return {"commit": commit, "dirty": dirty, "packages": versions, "python": platform.python_version(),
+            "command": list(command if command is not None else sys.argv), "stores": stores or [],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def save_policy(path: str | Path, config: dict, net: MLP, obs_mean: np.ndarray, obs_var: np.ndarray,
+                prov: dict) -> Path:
+    """Write a policy directory atomically (a temporary directory renamed into place)."""
+    validate_config(config)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = {k: v.detach().cpu().float().contiguous().clone() for k, v in net.state_dict().items()}
+    tensors["obs_norm.mean"] = torch.as_tensor(np.asarray(obs_mean, np.float32))
+    tensors["obs_norm.var"] = torch.as_tensor(np.asarray(obs_var, np.float32))
+    save_file(tensors, str(tmp / WEIGHTS))
+    (tmp / POLICY_JSON).write_text(json.dumps(config, indent=1, sort_keys=True), encoding="utf-8")
+    (tmp / PROVENANCE).write_text(json.dumps(prov, indent=1, sort_keys=True), encoding="utf-8")
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+    return path
+
+
+def resolve(path: str | Path) -> Path:
+    """A policy directory, or a run directory (the policy its ``latest.json`` names)."""
+    path = Path(path)
+    if (path / POLICY_JSON).is_file():
+        return path
+    if (path / LATEST).is_file():
+        try:
+            name = json.loads((path / LATEST).read_text(encoding="utf-8"))["policy"]
+        except (ValueError, KeyError, TypeError):
+            raise PolicyError(f"{path}/{LATEST}: expected a JSON object with a 'policy' entry") from None
+        target = (path / name).resolve()
+        if path.resolve() not in target.parents or not (target / POLICY_JSON).is_file():
+            raise PolicyError(f"{path}/{LATEST} names {name!r}, which is not a policy directory inside the run")
+        return target
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such policy run")
+    raise PolicyError(f"{path}: neither a policy directory ({POLICY_JSON}) nor a run with {LATEST}")
+
+
+def mark_latest(run: str | Path, policy_dir: Path) -> None:
+    run = Path(run)
+    tmp = run / (LATEST + ".tmp")
+    tmp.write_text(json.dumps({"policy": str(Path(policy_dir).relative_to(run))}), encoding="utf-8")
+    os.replace(tmp, run / LATEST)
+
+
+class Policy:
+    """A loaded policy: ``act(observation) -> action`` on one observation or a batch (dict of arrays)."""
+
+    def __init__(self, config: dict, net: MLP, obs_mean: np.ndarray, obs_var: np.ndarray,
+                 features: Features, path: Path | None = None, name: str | None = None):
+        self.config, self.net, self.features, self.path = config, net.eval(), features, path
+        self.name = name or (path.name if path else "policy")
+        norm = config["normalization"]
+        self._norm = norm["obs"]
+        self._mean = obs_mean.astype(np.float32)
+        self._std = np.sqrt(obs_var.astype(np.float64) + norm["epsilon"]).astype(np.float32)
+        self._clip = float(norm["clip"])
+        self._one_hot = config["task_input"] == "one_hot"
+        self._low, self._high = config["action"]["low"], config["action"]["high"]
+
+    @property
+    def obs_type(self) -> str:
+        return self.config["obs"]["type"]
+
+    @property
+    def image_size(self) -> int:
+        """The camera side the policy needs (0: it needs no camera)."""
+        return int(self.config["obs"]["image_size"])
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.config["tasks"])
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Episode starts (``mask``: which batch entries); MLP policies keep no state."""
+
+    def inputs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The normalised network input (B, in_dim) of a batch of observations."""
+        x = self.features(obs)
+        if self._one_hot:
+            ids = np.asarray(obs["task_id"], np.int64).reshape(-1)
+            x = np.concatenate([x, np.eye(len(task_names()), dtype=np.float32)[ids]], axis=1)
+        if self._norm:
+            x = np.clip((x - self._mean) / self._std, -self._clip, self._clip)
+        return x.astype(np.float32)
+
+    def act(self, observation: dict[str, Any]) -> np.ndarray:
+        single = np.asarray(observation["proprio"]).ndim == 1
+        obs = {k: np.asarray(v)[None] for k, v in observation.items()} if single else observation
+        with torch.inference_mode():
+            out = self.net(torch.from_numpy(self.inputs(obs))).numpy()
+        out = np.clip(out, self._low, self._high).astype(np.float32)
+        return out[0] if single else out
+
+
+def load(path: str | Path, device: str = "cpu") -> Policy:
+    """Load a policy directory or run (its latest policy) without unpickling anything."""
+    d = resolve(path)
+    try:
+        config = json.loads((d / POLICY_JSON).read_text(encoding="utf-8"))
+    except ValueError as e:
+        raise PolicyError(f"{d / POLICY_JSON}: not valid JSON ({e})") from None
+    validate_config(config, str(d / POLICY_JSON))
+    if not (d / WEIGHTS).is_file():
+        raise PolicyError(f"{d}: {WEIGHTS} is missing")
+    tensors = load_file(str(d / WEIGHTS))
+    n = config["net"]
+    net = MLP(n["in_dim"], n["hidden"], n["out_dim"], n["activation"])
+    try:
+        mean, var = tensors.pop("obs_norm.mean").numpy(), tensors.pop("obs_norm.var").numpy()
+        net.load_state_dict(tensors, strict=True)
+    except (KeyError, RuntimeError) as e:
+        raise PolicyError(f"{d / WEIGHTS}: does not match the network in {POLICY_JSON}: "
+                          f"{str(e).splitlines()[0]}") from None
+    if mean.shape != (n["in_dim"],) or var.shape != (n["in_dim"],):
+        raise PolicyError(f"{d / WEIGHTS}: obs_norm has shape {mean.shape}, expected ({n['in_dim']},)")
+    features = Features(config["obs"]["type"], config["obs"]["encoder"], device)
+    extra = len(task_names()) if config["task_input"] == "one_hot" else 0
+    if features.dim + extra != n["in_dim"]:
+        raise PolicyError(f"{d / POLICY_JSON}: net.in_dim {n['in_dim']} != feature size {features.dim + extra}")
+    return Policy(config, net, mean, var, features, d, name=str(path).rstrip("/") or str(path))

@@ -75,3 +75,65 @@ def test_scripted_hand_succeeds_on_every_task(task):
         if info["is_success"] or terminated or truncated:
             break
     assert info["is_success"], f"{task}: progress {info['progress']:.3f} of {env.success_threshold}"
+
+
+def test_ingest_binarises_a_demo_at_the_envs_threshold(tmp_path):
+    """The store's binary tactile of a sim demo is the env's ``force > env.tactile_threshold``, frame by frame.
+
+    The demo writes force as glove volts and its threshold in the session info; ingest (``hold``
+    alignment: each frame takes the latest 200 Hz sample) binarises at that force, not at the glove's
+    default normalised-volts threshold (about 0.26 N). Recomputed here from a second run of the env."""
+    import vtdata
+    from vtdata.cli import build_parser
+    from vtdata.cli import main as vtdata_main
+    from vtdata.ingest.options import Binarizer, IngestOptions
+    from vtpolicy.demos import TACTILE_HZ
+    from vtpolicy.envs import make
+    from vtpolicy.scripted import ScriptedHand
+
+    commands = {c for a in build_parser()._subparsers._group_actions for c in a.choices}
+    if "ingest" not in commands:
+        pytest.skip("vtdata ingest is not wired into the vtdata CLI yet")
+    steps, thr = 40, 0.03  # in-hand: the object rests on the palm, many light contacts (below 0.26 N)
+    record_episode("inhand_reorient", tmp_path / "rec" / "ep", seed=0, size=32, episode_steps=steps, tactile_threshold=thr)
+    assert vtdata_main(["ingest", str(tmp_path / "rec"), "--out", str(tmp_path / "store"), "--image-size", "32",
+                        "--tactile-align", "hold", "--no-progress"]) == 0
+    frames = vtdata.open(tmp_path / "store").frames(columns=["timestamp_ns", "tactile_raw", "tactile"], pandas=True)
+    stored = np.stack(frames.tactile.to_numpy())
+    raw = np.stack(frames.tactile_raw.to_numpy()).astype(np.float32)
+
+    env = make("inhand_reorient", image_size=0, record_substeps=True, tactile_threshold=thr, episode_steps=steps)
+    obs, _ = env.reset(seed=0)
+    hand, forces = ScriptedHand(env), []
+    for _ in range(steps):
+        obs, *_ = env.step(hand(obs))
+        forces.append(env.last_substep_forces.copy())
+    forces = np.stack(forces)  # (step, substep, 20) newtons
+    step_ns = int(round(env.control_dt * 1e9))
+    ticks = np.arange(0, steps * step_ns, 10**9 // TACTILE_HZ)  # the demo's 200 Hz sample times
+    t = frames.timestamp_ns.to_numpy() - frames.timestamp_ns.to_numpy()[0]
+    tick = ticks[np.searchsorted(ticks, t, side="right") - 1]  # hold: the latest sample at or before the frame
+    step, within = tick // step_ns, tick % step_ns  # sample and hold of the substep at or before the tick
+    sub = np.minimum((within // (step_ns / env.substeps)).astype(int), env.substeps - 1)
+    force = forces[step, sub]
+    np.testing.assert_array_equal(raw, env.layout.calibration.volts(force).astype(np.float32))
+    np.testing.assert_array_equal(stored, (force > env.tactile_threshold).astype(np.uint8))
+    assert env.tactile_threshold == thr and stored.any()  # contact happened: the comparison is not vacuous
+    default = Binarizer(env.layout, IngestOptions())(raw)  # what ingest did before: about 0.26 N
+    assert not np.array_equal(default, stored)
+
+
+def test_binarizer_follows_a_sessions_threshold_unless_told_otherwise():
+    from vtdata.ingest.options import Binarizer, IngestOptions
+
+    layout = load_layout()
+    force = np.array([0.0, 0.005, 0.0101, 0.2, 1.0] + [0.0] * 15, np.float32)
+    volts = layout.calibration.volts(force).astype(np.float32)
+    b = Binarizer(layout, IngestOptions())
+    for thr in (0.0, 0.01, 0.1):
+        np.testing.assert_array_equal(b.for_session({"tactile_threshold_n": thr})(volts), force > thr)
+    assert b.for_session({"kind": "glove"}) is b  # glove sessions keep the normalised default
+    told = Binarizer(layout, IngestOptions(threshold=(0.2,)))
+    assert told.for_session({"tactile_threshold_n": 0.01}) is told  # --threshold wins
+    with pytest.raises(ValueError, match="tactile_threshold_n"):
+        b.for_session({"tactile_threshold_n": -1})

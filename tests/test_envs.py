@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from vtdata.layout import load_layout  # noqa: E402
 from vtpolicy.envs import GYM_IDS, SEG_HAND, SEG_OBJECT, TASKS, make, make_vec, objects  # noqa: E402
 from vtpolicy.envs.objects import ObjectVariant  # noqa: E402
-from vtpolicy.envs.tasks import ArticulatedTask, TabletopReorient  # noqa: E402
+from vtpolicy.envs.tasks import ArticulatedTask, FreeObjectTask, InHandReorient, TabletopReorient  # noqa: E402
 
 SIZE = 32
 
@@ -134,11 +134,11 @@ def test_action_mapping_absolute_and_relative():
     assert rel.substeps * rel.model.opt.timestep == pytest.approx(1 / 60)
 
 
-VISUAL = ("mat_rgba", "mat_texid", "light_dir", "light_diffuse", "cam_pos", "cam_quat")
+VISUAL = ("mat_rgba", "mat_texid", "light_dir", "light_diffuse", "cam_pos", "cam_quat", "headlight")
 EXPECT = {
     "object_color": {"mat_rgba"},
     "object_texture": {"mat_texid"},
-    "light": {"light_dir", "light_diffuse"},
+    "light": {"light_dir", "light_diffuse", "headlight"},
     "camera": {"cam_pos", "cam_quat"},
     "joint_noise": set(),
     "tactile_threshold": set(),
@@ -156,9 +156,16 @@ def _only(item: str) -> dict:
     return cfg
 
 
+def _visuals(model) -> dict[str, np.ndarray]:
+    out = {k: getattr(model, k).copy() for k in VISUAL if k != "headlight"}
+    h = model.vis.headlight
+    out["headlight"] = np.concatenate([h.ambient, h.diffuse, h.specular])
+    return out
+
+
 def _rollout(env, seed=5, steps=4):
     obs, _ = env.reset(seed=seed)
-    snapshot = {k: getattr(env.model, k).copy() for k in VISUAL}
+    snapshot = _visuals(env.model)
     acts = np.random.default_rng(0).uniform(-1, 1, (steps, 20)).astype(np.float32)
     for a in acts:
         obs, *_ = env.step(a)
@@ -181,10 +188,196 @@ def test_randomisation_changes_what_it_should_and_nothing_else(item):
     again, model2, _ = _rollout(make("bottle_cap", image_size=SIZE, randomization=_only(item)))
     np.testing.assert_array_equal(again["image"], obs["image"])  # seeded
     assert all(np.array_equal(model[k], model2[k]) for k in VISUAL)
+    env.reset(seed=5)  # the same seed again on the same env: nominal values were restored before the draw
+    assert all(np.array_equal(v, model[k]) for k, v in _visuals(env.model).items())
     if item == "tactile_threshold":
         first = env.tactile_threshold
         env.reset(seed=6)
         assert 0.02 <= env.tactile_threshold <= 0.05 and env.tactile_threshold != first  # drawn per episode
+
+
+def test_lighting_override_changes_the_lights_only():
+    plain = make("bottle_cap", image_size=SIZE)
+    plain_obs, plain_model, plain_qpos = _rollout(plain)
+    env = make("bottle_cap", image_size=SIZE, lighting={"azimuth": 30.0, "elevation": 20.0, "intensity": 0.5})
+    obs, model, qpos = _rollout(env)
+    changed = {k for k in VISUAL if not np.array_equal(model[k], plain_model[k])}
+    assert changed == {"light_dir", "light_diffuse", "headlight"}
+    np.testing.assert_array_equal(qpos, plain_qpos)  # physics untouched
+    for key in ("state", "tactile", "tactile_force", "proprio"):
+        np.testing.assert_array_equal(obs[key], plain_obs[key])
+    assert not np.array_equal(obs["image"], plain_obs["image"])
+    # from azimuth 30 deg, 20 deg up: the light points the other way, downwards
+    el, az = np.radians(20.0), np.radians(30.0)
+    np.testing.assert_allclose(model["light_dir"][0], -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
+                                                                  np.sin(el)]), atol=1e-6)
+    np.testing.assert_allclose(model["light_diffuse"], plain_model["light_diffuse"] * 0.5, rtol=1e-6)
+    np.testing.assert_allclose(model["headlight"], plain_model["headlight"] * 0.5, rtol=1e-6)
+    # deterministic, also on top of randomisation (which still draws the rest: the object colour here)
+    rnd = make("bottle_cap", image_size=SIZE, lighting={"azimuth": 30.0, "elevation": 20.0, "intensity": 0.5},
+               randomization={"enabled": True})
+    _, rnd_model, _ = _rollout(rnd)
+    for key in ("light_dir", "light_diffuse", "headlight"):
+        np.testing.assert_allclose(rnd_model[key], model[key], rtol=1e-6)
+    assert not np.array_equal(rnd_model["mat_rgba"], model["mat_rgba"])
+    only = make("bottle_cap", image_size=0, lighting={"intensity": 2.0})  # a key left out keeps the nominal value
+    only.reset(seed=0)
+    np.testing.assert_allclose(only.model.light_dir, plain_model["light_dir"], atol=1e-6)
+    with pytest.raises(ValueError, match="unknown lighting keys: azimut"):
+        make("bottle_cap", image_size=0, lighting={"azimut": 10.0})
+    with pytest.raises(ValueError, match="elevation"):
+        make("bottle_cap", image_size=0, lighting={"elevation": 120.0})
+
+
+def test_tactile_threshold_zero_is_zero():
+    env = make("inhand_reorient", image_size=0, tactile_threshold=0.0)
+    obs, _ = env.reset(seed=0)
+    assert env.tactile_threshold == 0.0
+    np.testing.assert_array_equal(obs["tactile"], (obs["tactile_force"] > 0.0).astype(np.int8))
+    assert obs["tactile"].any()  # the object rests on the palm
+    assert make("inhand_reorient", image_size=0).tactile_threshold == load_layout("glove20").sim_force_threshold_n
+
+
+@pytest.mark.parametrize("task, kick, limit", [("bottle_cap", 50.0, 0.5), ("faucet", 50.0, 0.5), ("lever", 2.0, 0.05)])
+def test_a_flicked_part_stops_well_short_of_success(task, kick, limit):
+    """Give the part one impulse (a flick's joint velocity), hands off: damping and friction loss stop it,
+    and the coasting earns no progress reward (progress pays only while the hand touches the part)."""
+    env = make(task, image_size=0)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    hand = env._geom_label == SEG_HAND
+    m.geom_contype[hand] = m.geom_conaffinity[hand] = 0  # hands off: the hand cannot touch anything
+    dof = m.jnt_dofadr[m.joint("object/joint").id]
+    start = env._progress()
+    d.qvel[dof] = kick
+    for i in range(60):
+        prev = env._progress_value
+        _, reward, terminated, _, info = env.step(hold(env))
+        assert info["touching"] is False and not terminated
+        if i == 0:
+            assert info["progress"] - prev > 0.01 and reward < 0  # it moved, and no reward for it
+    travel = info["progress"] - start
+    assert 0 < travel < limit < env.success_threshold, travel
+    assert abs(d.qvel[dof]) < 1e-3  # at rest
+
+
+def test_progress_pays_while_touching():
+    from vtpolicy.scripted import ScriptedHand
+
+    env = make("bottle_cap", image_size=0)
+    obs, info = env.reset(seed=0)
+    assert info["touching"] is False  # the hand starts above the cap
+    hand, paid, touched = ScriptedHand(env), 0, False
+    for _ in range(300):
+        prev = env._progress_value
+        obs, reward, terminated, truncated, info = env.step(hand(obs))
+        tips = env.data.site_xpos[env._tips]
+        reach = np.linalg.norm(tips - env.data.xpos[env._part], axis=1).mean()
+        gain = info["progress"] - prev
+        counts = info["touching"] or touched or gain < 0  # touching at the start or the end of the step
+        touched = info["touching"]
+        expect = -env.reach_weight * reach + (env.progress_weight * gain if counts else 0.0)
+        expect += env.success_bonus if info["is_success"] else 0.0
+        assert reward == pytest.approx(expect, abs=1e-9)
+        paid += info["touching"] and gain > 0
+        if terminated or truncated:
+            break
+    assert paid > 10
+
+
+def _quat(axis, angle: float) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(q, np.asarray(axis, float) / np.linalg.norm(axis), angle)
+    return q
+
+
+def _then(*rotations) -> np.ndarray:
+    """The rotation that applies ``rotations`` in order (world frame)."""
+    out = np.array([1.0, 0, 0, 0])
+    for r in rotations:
+        q = np.zeros(4)
+        mujoco.mju_mulQuat(q, r, out)
+        out = q
+    return out
+
+
+def _pose(env: FreeObjectTask, q_rel) -> float:
+    """Put the free object at rotation ``q_rel`` (world frame) from its start pose; its progress (no physics)."""
+    a = env._joint_qadr
+    env.data.qpos[a + 3:a + 7] = _then(np.array(env._q0), q_rel)
+    mujoco.mj_forward(env.model, env.data)
+    return env._progress()
+
+
+X, Z = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+
+
+def test_a_tumble_is_not_a_turn():
+    """Rotation is the twist about world z since the start; a tumble (tilt) is never taken for a turn."""
+    table = make("tabletop_reorient", image_size=0)
+    table.reset(seed=0)
+    assert _pose(table, _quat((0, 1, 0), np.pi)) < 0.01 and table.tilt > 3.0  # upside down: Euler yaw reads pi
+    assert not table._is_success(table._progress())
+    assert table._is_success(_pose(table, _quat(Z, np.pi - 0.05))) and table.tilt < 1e-6
+    # the yaw is there, but tilted by 0.6 rad: not the goal pose
+    assert not table._is_success(_pose(table, _then(_quat(X, 0.6), _quat(Z, np.pi - 0.05))))
+    # nor tossed through it in the air, nor spun through it on the table
+    a, d = table._joint_qadr, table.data
+    d.qpos[a + 2] += 0.05
+    assert not table._is_success(_pose(table, _quat(Z, np.pi - 0.05))) and not table.on_table()
+    d.qpos[a + 2] -= 0.05
+    d.qvel[table.model.jnt_dofadr[table.model.joint("object/joint").id] + 5] = 5.0  # spinning about z
+    assert not table._is_success(_pose(table, _quat(Z, np.pi - 0.05))) and table.on_table()
+
+    hand = make("inhand_reorient", image_size=0)
+    assert isinstance(hand, InHandReorient)
+    hand.reset(seed=0)
+    # rocking: turn 0.3 rad upright, tip by 0.8 rad and turn back while tipped, ten times -- no net turn
+    for _ in range(10):
+        for yaw in np.linspace(0, 0.3, 4):
+            _pose(hand, _quat(Z, yaw))
+        for tilt in np.linspace(0, 0.8, 4):
+            _pose(hand, _then(_quat(Z, 0.3), _quat(X, tilt)))
+        for yaw in np.linspace(0.3, 0, 4):
+            _pose(hand, _then(_quat(Z, yaw), _quat(X, 0.8)))
+        for tilt in np.linspace(0.8, 0, 4):
+            progress = _pose(hand, _quat(X, tilt))
+    assert progress < 1e-6 and hand.upright
+    # a pure tumble (over a horizontal axis and back) is no turn
+    for tilt in np.linspace(0, 1.2, 8):
+        progress = _pose(hand, _quat((1.0, 1.0, 0.0), tilt))
+    assert progress < 1e-6
+    # tumbled past pi/2, back upright, then turned: nothing counts after a tumble
+    for tilt in np.linspace(0, 1.8, 8).tolist() + np.linspace(1.8, 0, 8).tolist():
+        _pose(hand, _quat(X, tilt))
+    for yaw in np.linspace(0, 3.5, 15):
+        progress = _pose(hand, _quat(Z, yaw))
+    assert progress < 1e-6 and hand.upright
+    hand._touching = True
+    assert not hand._is_success(progress)
+    # the same yaw turned in steps counts (also while tilted, if it ends upright); success needs contact
+    hand.reset(seed=0)
+    for yaw in np.linspace(0, 3.5, 15):
+        progress = _pose(hand, _then(_quat(X, 0.3 * np.sin(yaw)), _quat(Z, yaw)))
+    assert progress == pytest.approx(3.5, abs=0.05) and hand.upright
+    hand._touching = True
+    assert hand._is_success(progress)
+    hand._touching = False
+    assert not hand._is_success(progress)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_random_policy_never_succeeds(task):
+    env = make(task, image_size=0)
+    rng = np.random.default_rng(0)
+    for seed in (0, 1, 2):
+        env.reset(seed=seed)
+        for _ in range(600):
+            _, _, terminated, truncated, info = env.step(rng.uniform(-1, 1, 20).astype(np.float32))
+            assert not info["is_success"], (task, seed, info)
+            if terminated or truncated:
+                break
+        assert truncated or terminated
 
 
 def test_segmentation_labels_hand_and_object():
@@ -207,3 +400,16 @@ def test_vector_env_async():
         assert not np.array_equal(obs["state"][0], obs["state"][1])  # different objects per worker
     finally:
         envs.close()
+
+
+def test_rendering_then_a_torch_optimizer_does_not_crash():
+    """EGL (Mesa llvmpipe) then triton's LLVM (torch's first optimizer imports it) segfaulted the process."""
+    import subprocess
+    import sys
+
+    code = ("from vtpolicy.envs import make\n"
+            "e = make('lever', image_size=16); e.reset(seed=0); e.render_camera()\n"
+            "import torch\ntorch.optim.Adam([torch.zeros(2, requires_grad=True)])\nprint('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "MUJOCO_GL": "egl"})
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-500:]

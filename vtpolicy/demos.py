@@ -4,6 +4,11 @@ Each episode becomes one recording, written through ``vtdata.recording`` exactly
 egocentric JPEG frames at 30 Hz, tactile at 200 Hz as glove volts (the contact force in newtons
 through the layout's calibration law, so that ``vtdata ingest`` with its default profile treats them
 like glove data), hand joints at 60 Hz, and per-frame hand/object segmentation masks.
+
+The session info names the environment's contact threshold (``tactile_threshold_n``, newtons);
+``vtdata ingest`` binarises such a session at that force (raw volts above the law at the threshold,
+unless ``--threshold`` is given), so the store's binary tactile is the environment's ``force >
+env.tactile_threshold`` -- not the glove's default normalised-volts threshold (about 0.26 N).
 """
 
 from __future__ import annotations
@@ -46,10 +51,14 @@ class EpisodeSummary:
 
 def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap", object: str | None = None,
                    split: Split = "train", size: int = 224, episode_steps: int | None = None,
-                   policy: Callable[[dict], np.ndarray] | None = None, jpeg_quality: int = 90) -> EpisodeSummary:
-    """Run one episode (scripted hand unless ``policy`` is given) and write it to ``out`` (a file path)."""
+                   policy: Callable[[dict], np.ndarray] | None = None, jpeg_quality: int = 90,
+                   tactile_threshold: float | None = None) -> EpisodeSummary:
+    """Run one episode (scripted hand unless ``policy`` is given) and write it to ``out`` (a file path).
+
+    ``tactile_threshold`` (N) is the environment's contact threshold (None: the layout's 0.01 N); it is
+    written to the session info, and ingest binarises at it."""
     env = make(task, image_size=0, render_size=size, record_substeps=True, object=object, split=split,
-               episode_steps=episode_steps)
+               episode_steps=episode_steps, tactile_threshold=tactile_threshold)
     layout = env.layout
     act = policy or ScriptedHand(env)
     obs, _ = env.reset(seed=seed)

@@ -1,7 +1,8 @@
 """Scripted hands: open-loop keyframe cycles that perform each task for demonstrations.
 
 They stand in for a trained policy when recording simulated "human demonstrations". They are simple
-on purpose (a cycle of hand poses, linearly interpolated), and they do not succeed at every task; the
+on purpose (a cycle of hand poses, linearly interpolated, open loop): they succeed on seeds 0-4 of each
+task's default object (see docs/tasks/README.md for other seeds and objects), not everywhere; the
 recorder stores whatever happened, with the success flag.
 """
 
@@ -11,82 +12,102 @@ import numpy as np
 
 from vtpolicy.envs.base import DexTaskEnv
 
-_CLOSE = {"FFJ2": 1.2, "MFJ2": 1.2, "RFJ2": 1.2, "LFJ2": 1.2, "FFJ1": 1.0, "MFJ1": 1.0, "RFJ1": 1.0, "LFJ1": 1.0,
-          "THJ4": 1.0, "THJ3": 1.1, "THJ1": 0.3, "THJ0": -0.5}
-_OPEN = {"FFJ2": 0.1, "MFJ2": 0.1, "RFJ2": 0.1, "LFJ2": 0.1, "FFJ1": 0.1, "MFJ1": 0.1, "RFJ1": 0.1, "LFJ1": 0.1,
-         "THJ4": 0.3, "THJ3": 0.2}
-
-
-def _with(base: dict[str, float], **extra: float) -> dict[str, float]:
-    out = dict(base)
-    out.update(extra)
-    return out
-
-
-# (pose, steps to reach it) cycles per task; joint names without the robot0: prefix.
+# (pose, steps to reach it) cycles per task; joint names without the robot0: prefix (actuator targets, rad).
 # Palm down: WRJ0 > 0 pitches the fingertips down, WRJ1 sweeps them sideways (about the vertical).
-_UP, _DOWN, _LEFT, _RIGHT = -0.5, 0.45, 0.12, -0.45
-_PULL = {"FFJ2": 1.3, "MFJ2": 1.3, "RFJ2": 1.3, "FFJ1": 1.25, "MFJ1": 1.25, "RFJ1": 1.25,
-         "LFJ4": 0.65, "LFJ3": 0.15, "LFJ2": 1.5, "LFJ1": 0.95, "WRJ1": 0.0}
-_SWEEP = [
-    (_with(_OPEN, WRJ1=_RIGHT, WRJ0=_UP), 15),
-    (_with(_OPEN, WRJ1=_RIGHT, WRJ0=_DOWN, FFJ2=0.4, MFJ2=0.4, RFJ2=0.4, LFJ2=0.4), 10),
-    (_with(_OPEN, WRJ1=_LEFT, WRJ0=_DOWN, FFJ2=0.4, MFJ2=0.4, RFJ2=0.4, LFJ2=0.4), 25),
-    (_with(_OPEN, WRJ1=_LEFT, WRJ0=_UP), 10),
-]
+# Every cycle below was found by search (random search / an evolution strategy, then hill climbing on seeds
+# 0-4 of the task's default object, with the targets rounded as written here) against the resisting parts
+# and the tumble-proof success tests of vtpolicy.envs.tasks; they are open loop and tuned to that object.
 CYCLES: dict[str, list[tuple[dict[str, float], int]]] = {
-    # Bottle cap: close the hand around the cap, twist the wrist right to left, open, twist back.
+    # Bottle cap (the hinge resists: friction loss 0.06 N m): curl the fingers and thumb round the cap, twist
+    # the wrist right to left, then open the hand fast so that the pads swipe across the cap's side; about
+    # 1 rad a 21-step cycle. Found by hill climbing from the earlier grasp-and-twist cycle.
     "bottle_cap": [
-        (_with(_OPEN, WRJ1=_RIGHT), 15),
-        (_with(_CLOSE, WRJ1=_RIGHT), 12),
-        (_with(_CLOSE, WRJ1=_LEFT), 25),
-        (_with(_OPEN, WRJ1=_LEFT), 10),
+        ({"WRJ1": -0.48, "WRJ0": -0.11, "FFJ3": 0.04, "FFJ2": 0.91, "FFJ1": 0.18, "MFJ3": 0.01, "MFJ2": 0.09,
+         "MFJ1": 0.17, "RFJ3": -0.03, "RFJ2": 0.99, "RFJ1": 0.2, "LFJ4": 0.05, "LFJ3": -0.06, "LFJ2": 0.11,
+         "LFJ1": 0.08, "THJ4": 0.53, "THJ3": 0.21, "THJ2": -0.05, "THJ1": -0.2, "THJ0": 0.0}, 4),
+        ({"WRJ1": -0.46, "WRJ0": -0.07, "FFJ3": -0.01, "FFJ2": 1.24, "FFJ1": 1.53, "MFJ3": 0.01, "MFJ2": 1.19,
+         "MFJ1": 1.09, "RFJ3": 0.0, "RFJ2": 1.19, "RFJ1": 1.42, "LFJ4": 0.0, "LFJ3": -0.02, "LFJ2": 1.21,
+         "LFJ1": 1.0, "THJ4": 1.04, "THJ3": 0.67, "THJ2": 0.01, "THJ1": 0.32, "THJ0": -0.52}, 8),
+        ({"WRJ1": 0.09, "WRJ0": -0.07, "FFJ3": -0.26, "FFJ2": 1.47, "FFJ1": 0.98, "MFJ3": 0.01, "MFJ2": 0.73,
+         "MFJ1": 1.42, "RFJ3": 0.23, "RFJ2": 1.51, "RFJ1": 1.02, "LFJ4": 0.0, "LFJ3": -0.1, "LFJ2": 1.57,
+         "LFJ1": 1.26, "THJ4": 0.61, "THJ3": 1.06, "THJ2": -0.1, "THJ1": 0.18, "THJ0": -0.71}, 5),
+        ({"WRJ1": 0.14, "WRJ0": -0.28, "FFJ3": -0.09, "FFJ2": 0.0, "FFJ1": 0.04, "MFJ3": -0.16, "MFJ2": 0.02,
+         "MFJ1": 0.19, "RFJ3": -0.01, "RFJ2": 0.0, "RFJ1": 0.48, "LFJ4": 0.29, "LFJ3": -0.08, "LFJ2": 0.0,
+         "LFJ1": 0.76, "THJ4": 1.03, "THJ3": 0.43, "THJ2": 0.06, "THJ1": -0.13, "THJ0": -0.36}, 4),
     ],
-    # Faucet: fingertips pitched down onto the handle, swept right to left (+ about the hinge), lifted back.
-    "faucet": _SWEEP,
-    # Lever: reach beyond the knob, curl the fingers to drag it towards the wrist; the little finger cups
-    # (LFJ4) and curls under the palm to push the knob the last centimetres past the knuckles.
+    # Faucet (friction loss 0.05 N m): fingertips pitched down onto the handle, a fast sweep right to left
+    # pushes a spoke round (about 1.5 rad a 35-step cycle), lifted back. Hill-climbed from the earlier sweep.
+    "faucet": [
+        ({"WRJ1": -0.42, "WRJ0": -0.46, "FFJ3": -0.11, "FFJ2": 0.0, "FFJ1": 0.0, "MFJ3": 0.1, "MFJ2": 0.13,
+         "MFJ1": 0.07, "RFJ3": -0.07, "RFJ2": 1.09, "RFJ1": 0.31, "LFJ4": 0.33, "LFJ3": 0.19, "LFJ2": 0.01,
+         "LFJ1": 0.0, "THJ4": 0.33, "THJ3": 0.65, "THJ2": -0.04, "THJ1": -0.05, "THJ0": 0.0}, 9),
+        ({"WRJ1": -0.47, "WRJ0": 0.21, "FFJ3": -0.05, "FFJ2": 0.28, "FFJ1": 0.05, "MFJ3": -0.09, "MFJ2": 0.04,
+         "MFJ1": 0.27, "RFJ3": -0.29, "RFJ2": 0.84, "RFJ1": 0.0, "LFJ4": 0.1, "LFJ3": 0.13, "LFJ2": 0.51,
+         "LFJ1": 0.25, "THJ4": 0.98, "THJ3": 0.92, "THJ2": -0.04, "THJ1": -0.3, "THJ0": -0.01}, 3),
+        ({"WRJ1": 0.14, "WRJ0": 0.44, "FFJ3": 0.11, "FFJ2": 0.42, "FFJ1": 0.09, "MFJ3": -0.14, "MFJ2": 0.54,
+         "MFJ1": 0.28, "RFJ3": 0.19, "RFJ2": 0.85, "RFJ1": 0.33, "LFJ4": 0.02, "LFJ3": -0.01, "LFJ2": 0.52,
+         "LFJ1": 0.29, "THJ4": -0.05, "THJ3": 0.26, "THJ2": 0.17, "THJ1": -0.02, "THJ0": 0.0}, 7),
+        ({"WRJ1": 0.14, "WRJ0": -0.7, "FFJ3": -0.05, "FFJ2": 0.04, "FFJ1": 0.0, "MFJ3": 0.04, "MFJ2": 0.04,
+         "MFJ1": 0.41, "RFJ3": 0.34, "RFJ2": 0.16, "RFJ1": 0.28, "LFJ4": 0.08, "LFJ3": -0.05, "LFJ2": 0.38,
+         "LFJ1": 0.38, "THJ4": 0.75, "THJ3": 0.52, "THJ2": 0.12, "THJ1": 0.3, "THJ0": -0.26}, 16),
+    ],
+    # Lever (friction loss 0.5 N): reach beyond the knob, curl the fingers to drag it towards the wrist, the
+    # little finger cups (LFJ4) and pushes it on; two pulls. Hill-climbed from the earlier pull.
     "lever": [
-        (_with(_OPEN, WRJ0=-0.6), 5),
-        (_with(_OPEN, WRJ0=0.37), 5),
-        (_with(_OPEN, **_PULL, WRJ0=0.2), 20),
-        (_with(_OPEN, **_PULL, WRJ0=0.1), 6),
-        (_with(_OPEN, **_PULL, WRJ0=-0.6), 4),
+        ({"WRJ1": 0.03, "WRJ0": -0.63, "FFJ3": -0.05, "FFJ2": 0.29, "FFJ1": 0.0, "MFJ3": 0.11, "MFJ2": 0.17,
+         "MFJ1": 0.29, "RFJ3": -0.03, "RFJ2": 0.0, "RFJ1": 0.23, "LFJ4": 0.07, "LFJ3": -0.03, "LFJ2": 0.01,
+         "LFJ1": 0.0, "THJ4": 0.54, "THJ3": 0.2, "THJ2": -0.02, "THJ1": -0.05, "THJ0": -0.31}, 2),
+        ({"WRJ1": -0.03, "WRJ0": 0.22, "FFJ3": -0.27, "FFJ2": 0.16, "FFJ1": 0.28, "MFJ3": -0.08, "MFJ2": 0.0,
+         "MFJ1": 0.28, "RFJ3": -0.15, "RFJ2": 0.0, "RFJ1": 0.3, "LFJ4": 0.1, "LFJ3": -0.1, "LFJ2": 0.22,
+         "LFJ1": 0.04, "THJ4": 0.46, "THJ3": 0.0, "THJ2": -0.15, "THJ1": 0.17, "THJ0": 0.0}, 3),
+        ({"WRJ1": -0.03, "WRJ0": 0.23, "FFJ3": 0.03, "FFJ2": 1.22, "FFJ1": 1.15, "MFJ3": -0.05, "MFJ2": 1.19,
+         "MFJ1": 1.26, "RFJ3": -0.24, "RFJ2": 1.38, "RFJ1": 1.27, "LFJ4": 0.68, "LFJ3": 0.1, "LFJ2": 1.53,
+         "LFJ1": 0.94, "THJ4": 0.31, "THJ3": 0.17, "THJ2": 0.01, "THJ1": 0.06, "THJ0": 0.0}, 13),
+        ({"WRJ1": 0.12, "WRJ0": 0.24, "FFJ3": -0.09, "FFJ2": 1.53, "FFJ1": 0.61, "MFJ3": 0.24, "MFJ2": 1.25,
+         "MFJ1": 1.54, "RFJ3": -0.34, "RFJ2": 1.55, "RFJ1": 1.54, "LFJ4": 0.69, "LFJ3": 0.1, "LFJ2": 1.4,
+         "LFJ1": 1.04, "THJ4": 0.37, "THJ3": 0.49, "THJ2": 0.1, "THJ1": -0.13, "THJ0": -0.17}, 17),
+        ({"WRJ1": 0.0, "WRJ0": -0.49, "FFJ3": -0.07, "FFJ2": 1.49, "FFJ1": 1.25, "MFJ3": -0.35, "MFJ2": 1.37,
+         "MFJ1": 0.98, "RFJ3": 0.22, "RFJ2": 1.05, "RFJ1": 1.55, "LFJ4": 0.59, "LFJ3": 0.19, "LFJ2": 1.52,
+         "LFJ1": 0.95, "THJ4": 0.27, "THJ3": 0.35, "THJ2": -0.06, "THJ1": -0.42, "THJ0": -0.19}, 2),
     ],
-    # Tabletop: lift, press the half-curled fingers and tucked thumb onto the object, sweep it right to left
-    # so it spins on the table, lift, return; found by hill climbing from a hand-made sweep (seeds 0-4 all
-    # succeed, in about 75 steps; 10 of seeds 5-29).
+    # Tabletop (success: yaw pi +- 0.1, upright, on the table, turning slower than 1 rad/s): found by an
+    # evolution strategy from random cycles, then hill climbing; the fingertips strike the object's end so
+    # that it spins half a turn on the table and stops there (the earlier cycle "succeeded" by tumbling it).
     "tabletop_reorient": [
-        ({"WRJ1": -0.41, "WRJ0": -0.48, "FFJ2": 0.35, "FFJ1": 0.23, "MFJ2": 0.1, "MFJ1": 0.13, "RFJ2": 0.03,
-          "RFJ1": 0.13, "LFJ2": 0.29, "LFJ1": 0.16, "THJ4": 0.17, "THJ3": 0.21, "THJ2": 0.0, "THJ1": -0.23,
-          "THJ0": -0.04}, 12),
-        ({"WRJ1": -0.33, "WRJ0": 0.49, "FFJ2": 0.77, "FFJ1": 0.6, "MFJ2": 0.97, "MFJ1": 0.67, "RFJ2": 0.66,
-          "RFJ1": 0.52, "LFJ2": 0.9, "LFJ1": 0.5, "THJ4": -0.22, "THJ3": 0.9, "THJ2": -0.03, "THJ1": -0.23,
-          "THJ0": 0.0}, 9),
-        ({"WRJ1": 0.14, "WRJ0": 0.34, "FFJ2": 0.93, "FFJ1": 0.58, "MFJ2": 0.91, "MFJ1": 0.45, "RFJ2": 0.72,
-          "RFJ1": 0.59, "LFJ2": 0.71, "LFJ1": 0.49, "THJ4": -0.31, "THJ3": 0.81, "THJ2": -0.03, "THJ1": -0.02,
-          "THJ0": -0.25}, 34),
-        ({"WRJ1": 0.05, "WRJ0": -0.48, "FFJ2": 0.22, "FFJ1": 0.33, "MFJ2": 0.04, "MFJ1": 0.17, "RFJ2": 0.04,
-          "RFJ1": 0.07, "LFJ2": 0.0, "LFJ1": 0.0, "THJ4": 0.46, "THJ3": 0.32, "THJ2": -0.08, "THJ1": 0.14,
-          "THJ0": -0.37}, 4),
+        ({"WRJ1": 0.14, "WRJ0": 0.49, "FFJ3": -0.35, "FFJ2": 0.72, "FFJ1": 0.0, "MFJ3": -0.35, "MFJ2": 1.57,
+         "MFJ1": 1.03, "RFJ3": 0.1, "RFJ2": 0.0, "RFJ1": 1.2, "LFJ4": 0.0, "LFJ3": -0.19, "LFJ2": 0.7, "LFJ1": 0.0,
+         "THJ4": -1.05, "THJ3": 0.02, "THJ2": 0.21, "THJ1": -0.52, "THJ0": -0.77}, 21),
+        ({"WRJ1": 0.14, "WRJ0": 0.03, "FFJ3": 0.35, "FFJ2": 1.08, "FFJ1": 0.79, "MFJ3": -0.32, "MFJ2": 0.0,
+         "MFJ1": 0.0, "RFJ3": -0.35, "RFJ2": 0.81, "RFJ1": 0.63, "LFJ4": 0.0, "LFJ3": -0.35, "LFJ2": 1.08,
+         "LFJ1": 1.52, "THJ4": -1.05, "THJ3": 0.0, "THJ2": -0.15, "THJ1": -0.3, "THJ0": -0.7}, 18),
+        ({"WRJ1": 0.1, "WRJ0": -0.34, "FFJ3": 0.22, "FFJ2": 0.0, "FFJ1": 0.25, "MFJ3": 0.3, "MFJ2": 0.43,
+         "MFJ1": 0.01, "RFJ3": -0.32, "RFJ2": 1.34, "RFJ1": 1.57, "LFJ4": 0.02, "LFJ3": 0.27, "LFJ2": 0.9,
+         "LFJ1": 0.08, "THJ4": 1.05, "THJ3": 0.32, "THJ2": 0.18, "THJ1": 0.52, "THJ0": -1.04}, 13),
+        ({"WRJ1": -0.49, "WRJ0": -0.7, "FFJ3": 0.35, "FFJ2": 1.03, "FFJ1": 0.56, "MFJ3": -0.35, "MFJ2": 0.0,
+         "MFJ1": 1.57, "RFJ3": 0.35, "RFJ2": 0.34, "RFJ1": 0.0, "LFJ4": 0.0, "LFJ3": 0.35, "LFJ2": 1.57,
+         "LFJ1": 0.41, "THJ4": -1.05, "THJ3": 0.0, "THJ2": 0.05, "THJ1": -0.33, "THJ0": 0.0}, 19),
+        ({"WRJ1": 0.14, "WRJ0": -0.7, "FFJ3": 0.35, "FFJ2": 1.57, "FFJ1": 1.57, "MFJ3": -0.35, "MFJ2": 0.48,
+         "MFJ1": 0.74, "RFJ3": 0.35, "RFJ2": 1.57, "RFJ1": 1.57, "LFJ4": 0.78, "LFJ3": 0.28, "LFJ2": 0.21,
+         "LFJ1": 0.0, "THJ4": 1.05, "THJ3": 1.22, "THJ2": -0.21, "THJ1": -0.52, "THJ0": 0.0}, 37),
     ],
-    # In-hand (palm up): found by random search and hill climbing; the wrist rocks (WRJ1, WRJ0) while the
-    # fingers curl in turn and the thumb sweeps across the palm, spinning the object about the palm normal
-    # (seeds 0-4 all succeed, in 100-430 steps; it is open loop and on other seeds drops the object now and then).
+    # In-hand (palm up; success: net twist about the vertical > 3 rad, upright, on the hand): an evolution
+    # strategy from the earlier cycle, then hill climbing; the wrist rocks and the fingers and thumb flick
+    # the object round in the cupped hand, tilting it by up to about 1 rad between upright moments (the
+    # earlier cycle tumbled it, and an upright-only count was a ratchet that rocking exploited).
     "inhand_reorient": [
-        ({"WRJ1": 0.06, "WRJ0": -0.39, "FFJ3": 0.29, "FFJ2": 1.0, "FFJ1": 0.65, "MFJ3": -0.14, "MFJ2": 0.62,
-          "MFJ1": 0.38, "RFJ3": -0.31, "RFJ2": 1.01, "LFJ4": 0.32, "LFJ3": -0.35, "LFJ2": 0.12, "THJ4": 0.88,
-          "THJ3": 0.71, "THJ2": -0.13, "THJ1": -0.08, "THJ0": -0.5}, 26),
-        ({"WRJ1": 0.02, "WRJ0": -0.4, "FFJ3": 0.34, "FFJ2": 0.5, "FFJ1": 0.14, "MFJ3": 0.06, "MFJ2": 0.77,
-          "MFJ1": 0.12, "RFJ3": 0.3, "RFJ2": 0.05, "LFJ4": 0.16, "LFJ3": 0.3, "LFJ2": 0.41, "THJ4": 0.91,
-          "THJ3": 1.02, "THJ2": -0.14, "THJ1": -0.48, "THJ0": 0.0}, 34),
-        ({"WRJ1": -0.23, "WRJ0": -0.7, "FFJ3": 0.13, "FFJ2": 0.55, "FFJ1": 0.03, "MFJ3": 0.0, "MFJ2": 0.07,
-          "MFJ1": 0.3, "RFJ3": 0.31, "RFJ2": 0.03, "LFJ4": 0.24, "LFJ3": -0.17, "LFJ2": 0.12, "THJ4": 0.99,
-          "THJ3": 0.27, "THJ2": 0.21, "THJ1": 0.02, "THJ0": -0.02}, 5),
-        ({"WRJ1": 0.14, "WRJ0": -0.25, "FFJ3": -0.31, "FFJ2": 0.47, "FFJ1": 0.28, "MFJ3": -0.24, "MFJ2": 0.93,
-          "MFJ1": 0.9, "RFJ3": -0.27, "RFJ2": 0.04, "LFJ4": 0.0, "LFJ3": -0.09, "LFJ2": 0.55, "THJ4": 0.26,
-          "THJ3": 0.0, "THJ2": 0.0, "THJ1": 0.5, "THJ0": -0.44}, 13),
-    ],
+        ({"WRJ1": 0.04, "WRJ0": -0.46, "FFJ3": 0.35, "FFJ2": 1.37, "FFJ1": 0.12, "MFJ3": -0.24, "MFJ2": 0.0,
+         "MFJ1": 0.18, "RFJ3": -0.21, "RFJ2": 1.38, "RFJ1": 0.0, "LFJ4": 0.26, "LFJ3": -0.2, "LFJ2": 0.08,
+         "LFJ1": 0.55, "THJ4": 1.04, "THJ3": 0.85, "THJ2": -0.18, "THJ1": -0.47, "THJ0": -1.08}, 2),
+        ({"WRJ1": -0.45, "WRJ0": -0.49, "FFJ3": 0.13, "FFJ2": 0.55, "FFJ1": 0.0, "MFJ3": 0.35, "MFJ2": 0.53,
+         "MFJ1": 0.05, "RFJ3": 0.28, "RFJ2": 0.0, "RFJ1": 0.43, "LFJ4": 0.66, "LFJ3": 0.33, "LFJ2": 1.3,
+         "LFJ1": 0.0, "THJ4": 1.05, "THJ3": 0.38, "THJ2": -0.2, "THJ1": -0.33, "THJ0": -0.02}, 8),
+        ({"WRJ1": -0.4, "WRJ0": -0.67, "FFJ3": 0.05, "FFJ2": 0.91, "FFJ1": 0.55, "MFJ3": -0.28, "MFJ2": 0.49,
+         "MFJ1": 0.15, "RFJ3": 0.35, "RFJ2": 0.96, "RFJ1": 1.57, "LFJ4": 0.35, "LFJ3": 0.14, "LFJ2": 0.19,
+         "LFJ1": 0.92, "THJ4": 0.84, "THJ3": 0.54, "THJ2": 0.04, "THJ1": -0.01, "THJ0": 0.0}, 5),
+        ({"WRJ1": 0.14, "WRJ0": -0.11, "FFJ3": 0.3, "FFJ2": 1.49, "FFJ1": 0.02, "MFJ3": -0.03, "MFJ2": 1.56,
+         "MFJ1": 0.57, "RFJ3": -0.34, "RFJ2": 0.0, "RFJ1": 0.61, "LFJ4": 0.22, "LFJ3": -0.35, "LFJ2": 0.55,
+         "LFJ1": 0.0, "THJ4": -0.03, "THJ3": 0.03, "THJ2": -0.09, "THJ1": -0.14, "THJ0": -1.57}, 7),
+    ]
 }
 
 

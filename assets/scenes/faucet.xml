@@ -6,7 +6,9 @@
       <geom name="pipe" type="cylinder" size="0.015 0.045" pos="0 0 0.045" material="fixture"/>
       <geom name="spout" type="capsule" fromto="0 0 0.07 0 -0.07 0.07" size="0.01" material="fixture"/>
       <body name="object/part" pos="0 0 0.095">
-        <joint name="object/joint" type="hinge" axis="0 0 1" damping="0.003" frictionloss="0.004" armature="0.0005"/>
+        <!-- A real valve resists: friction loss 0.05 N m (about 1.1 N at the end of a 45 mm spoke), stiff
+             friction constraint (5 ms) and damping; armature near the handle's own inertia. -->
+        <joint name="object/joint" type="hinge" axis="0 0 1" damping="0.005" frictionloss="0.05" solreffriction="0.005 1" armature="0.00002"/>
         <geom name="stem" type="cylinder" size="0.008 0.006" material="fixture"/>
       </body>
     </body>

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,6 +59,9 @@ class Binarizer:
     Without a calibration: raw volts normalised by the layout's full scale, above the threshold
     (default 0.2, VTDexManip). With one: volts converted to newtons by the inverse law, above the
     threshold in newtons (default 0.5 N, the bottom of the law's fit range).
+    A recording whose session info names its own contact threshold in newtons (``tactile_threshold_n``:
+    simulated demonstrations, which write force through the layout's law as volts) is binarised at that
+    force instead, unless ``--threshold`` is given: see :meth:`for_session`.
     """
 
     def __init__(self, layout: Layout, opts: IngestOptions):
@@ -69,8 +73,36 @@ class Binarizer:
             raise ValueError(f"--threshold: expected one value or {n} (one per sensor), got {thr.size}")
         self.threshold = np.broadcast_to(thr, (n,)).astype(np.float32)
         self.full_scale = layout.full_scale_v
+        self.explicit = bool(opts.threshold)
+        self.layout_calibration = layout.calibration
+        self.volts_threshold: np.ndarray | None = None
+        """Set by :meth:`for_session`: raw volts above this are contact (the session's force threshold)."""
+
+    def for_session(self, info: dict) -> Binarizer:
+        """The binariser for a session with session info ``info``: this one, or -- when ``info`` has
+        ``tactile_threshold_n`` and no ``--threshold`` was given -- one with contact = force above that
+        many newtons, i.e. raw volts above the calibration law at that force (the ``--calibration`` law
+        if given, else the layout's). The law is monotonic, so this equals ``newtons(raw) > threshold``
+        and reproduces a simulated recording's ``force > threshold`` exactly (no round trip)."""
+        value = info.get("tactile_threshold_n") if isinstance(info, dict) else None
+        if value is None or self.explicit:
+            return self
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+            raise ValueError(f"session info: tactile_threshold_n must be a finite number of newtons >= 0, got {value!r}")
+        if self.calibration:
+            c = self.calibration
+            cal = Calibration(np.asarray(c["a"]), np.asarray(c["b"]), np.asarray(c["c"]), (0.5, 7.5))
+        else:
+            cal = self.layout_calibration
+        out = copy.copy(self)
+        out.threshold = np.broadcast_to(np.float32(value), self.threshold.shape).astype(np.float32)
+        out.volts_threshold = np.broadcast_to(np.asarray(cal.volts(float(value)), np.float64),
+                                              self.threshold.shape).astype(np.float32)
+        return out
 
     def __call__(self, raw: np.ndarray) -> np.ndarray:
+        if self.volts_threshold is not None:
+            return (raw > self.volts_threshold).astype(np.uint8)
         if self.calibration:
             c = self.calibration
             cal = Calibration(np.asarray(c["a"]), np.asarray(c["b"]), np.asarray(c["c"]), (0.5, 7.5))

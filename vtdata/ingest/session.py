@@ -172,7 +172,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     streams = _streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
     counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
                   duplicate_frames=len(cam_stamp_a) - len(frames))
-    return Plan(frames[valid], raw[valid], binarize(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
+    return Plan(frames[valid], raw[valid], binarize.for_session(info)(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats))
 
 

@@ -36,6 +36,8 @@ OBJECT_ROOT = "object"
 OBJECT_PART = "object/part"
 """The moving part whose pose is the task state (the object itself for free-object tasks)."""
 CAMERA = "ego"
+HEADLIGHT = ("ambient", "diffuse", "specular")
+"""The headlight's colours (``model.vis.headlight``): restored at every reset, scaled by light randomisation."""
 FINGERTIPS = ("ff", "mf", "rf", "lf", "th")
 _Q_PALM_UP = (0.0, 0.0, -0.70710678, 0.70710678)  # the package's mount orientation: euler (pi/2, 0, pi)
 
@@ -53,12 +55,13 @@ class EnvConfig:
     moves the current target by up to ``relative_step`` of the range per step."""
     relative_step: float = 0.05
     tactile_threshold: float | None = None
-    """Binary contact = force above this (N); None takes the layout's simulation default (0.01 N)."""
+    """Binary contact = force above this (N); None takes the layout's simulation default (0.01 N). 0.0 is
+    0.0 (any force at all)."""
     object: str | None = None
     """Object variant by name; None takes the first object of ``split``."""
     split: Split = "train"
     episode_steps: int | None = None
-    """Episode length in control steps (None: the task's length from the design table)."""
+    """Episode length in control steps (None: the task's length in ``schemas/tasks.json``, 600 for every task)."""
     terminate_on_success: bool = True
     reset_noise: float = 0.02
     """Uniform noise (rad) on the initial hand joint positions."""
@@ -68,6 +71,12 @@ class EnvConfig:
     record_substeps: bool = False
     """Keep the touch forces of every physics substep (``last_substep_forces``), for 200 Hz recordings."""
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    lighting: dict | None = None
+    """Deterministic lighting (for lighting sweeps in evaluation), applied after any randomisation:
+    ``azimuth`` and ``elevation`` (degrees) give the direction *from which* every directional scene light
+    shines (azimuth from world +x towards +y, elevation above the horizontal; a key left out keeps each
+    light's nominal value), ``intensity`` multiplies the nominal diffuse colour of every scene light and
+    the nominal headlight (ambient, diffuse, specular). None: nominal (or randomised) lights."""
 
     @classmethod
     def build(cls, config: EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
@@ -79,12 +88,39 @@ class EnvConfig:
         if unknown:
             raise TypeError(f"unknown environment options: {', '.join(sorted(unknown))}")
         base["randomization"] = RandomizationConfig.from_any(base.get("randomization"))
+        base["lighting"] = _check_lighting(base.get("lighting"))
         cfg = cls(**base)
         if cfg.action_mode not in ("absolute", "relative"):
             raise ValueError(f"action_mode must be 'absolute' or 'relative', got {cfg.action_mode!r}")
         if cfg.image_size < 0:
             raise ValueError("image_size must be >= 0")
         return cfg
+
+
+LIGHTING_KEYS = ("azimuth", "elevation", "intensity")
+"""Keys of :attr:`EnvConfig.lighting`."""
+
+
+def _check_lighting(value: dict | None) -> dict | None:
+    """A validated copy of a lighting override (unknown keys and bad values raise, naming them)."""
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise TypeError(f"lighting must be a dict with keys {', '.join(LIGHTING_KEYS)} (or None), got {value!r}")
+    unknown = set(value) - set(LIGHTING_KEYS)
+    if unknown:
+        raise ValueError(f"unknown lighting keys: {', '.join(sorted(map(str, unknown)))}; "
+                         f"known: {', '.join(LIGHTING_KEYS)} (degrees, degrees, multiplier)")
+    out = {}
+    for key, v in value.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"lighting[{key!r}] must be a finite number, got {v!r}")
+        out[key] = float(v)
+    if not -90.0 <= out.get("elevation", 0.0) <= 90.0:
+        raise ValueError(f"lighting['elevation'] must be within [-90, 90] degrees, got {out['elevation']}")
+    if out.get("intensity", 1.0) < 0.0:
+        raise ValueError(f"lighting['intensity'] must be >= 0, got {out['intensity']}")
+    return out
 
 
 def _quat_mul(a, b) -> np.ndarray:
@@ -141,10 +177,15 @@ class DexTaskEnv(gym.Env):
     positions then 24 velocities, with optional noise), ``task_id`` and the privileged ``state``
     (part position 3, quaternion 4, linear and angular velocity 6, task progress 1) for state experts.
 
-    Reward (shaped, per step): ``progress_weight × Δprogress − reach_weight × mean fingertip distance
-    to the part + success_bonus on success − fail_penalty on failure``; each task defines progress.
-    Success terminates (``terminate_on_success``); failure (a dropped object) terminates; running out
-    of steps truncates -- it is a time-out, never a terminal state.
+    Reward (shaped, per step): ``progress_weight × Δprogress`` (a gain counts only when a hand geom
+    touches the part at the start or the end of the step -- a flicked part earns nothing while it
+    coasts; a loss counts always, so the progress reward of an episode never exceeds its net progress
+    and letting go and pushing back cannot farm it) ``− reach_weight × mean fingertip distance to the
+    part + success_bonus on success − fail_penalty on failure``; each task defines progress and
+    success (a physical test of the object, never of the reward). Success terminates
+    (``terminate_on_success``); failure (a dropped object) terminates; running out of steps truncates
+    -- it is a time-out, never a terminal state. ``info``: ``is_success``, ``progress`` and
+    ``touching`` (a hand geom in contact with the part this step).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 60}
@@ -185,6 +226,8 @@ class DexTaskEnv(gym.Env):
         self._bind_views()
         self._nominal = {k: getattr(self.model, k).copy() for k in
                          ("mat_rgba", "mat_texid", "light_dir", "light_pos", "light_diffuse", "cam_pos", "cam_quat")}
+        head = self.model.vis.headlight
+        self._nominal_headlight = {k: getattr(head, k).copy() for k in HEADLIGHT}
         n = self.model.nu
         self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
         obs = {}
@@ -198,12 +241,13 @@ class DexTaskEnv(gym.Env):
         obs["state"] = spaces.Box(-np.inf, np.inf, (14,), np.float32)
         self.observation_space = spaces.Dict(obs)
         self._renderer: mujoco.Renderer | None = None
-        self._threshold = self.config.tactile_threshold or self.layout.sim_force_threshold_n
+        self._threshold = self._configured_threshold()
         self._episode_steps = self.config.episode_steps or task_info(self.name).episode_steps
         self._dr_rng = np.random.default_rng(0)
         self._pos_noise = self._vel_noise = 0.0
         self._elapsed = 0
         self._progress_value = 0.0
+        self._touching = False
         self._target = self._ctrl_mid.copy()
         self._absolute = self.config.action_mode == "absolute"
         self._rel_scale = self.config.relative_step * 2.0 * self._ctrl_half
@@ -274,10 +318,17 @@ class DexTaskEnv(gym.Env):
         self._touch = _as_index(np.array([m.sensor_adr[s.id] for s in touch]))
         self._tips = np.array([m.site(f"{hand_prefix}S_{f}tip").id for f in FINGERTIPS])
         self._part = m.body(self.part_body).id
+        part_bodies = np.zeros(m.nbody, bool)  # the part body and its descendants (bodies come after parents)
+        part_bodies[self._part] = True
+        for b in range(self._part + 1, m.nbody):
+            part_bodies[b] = part_bodies[m.body_parentid[b]]
         root, mount = m.body(OBJECT_ROOT).id, m.body(HAND_PREFIX + MOUNT).id
         roots = m.body_rootid[m.geom_bodyid]
         self._geom_label = np.where(roots == mount, SEG_HAND, np.where(roots == root, SEG_OBJECT, SEG_BACKGROUND))
         self._geom_label = self._geom_label.astype(np.uint8)
+        hand_geom, part_geom = self._geom_label == SEG_HAND, part_bodies[m.geom_bodyid]
+        self._touch_pair = (hand_geom[:, None] & part_geom[None, :]) | (part_geom[:, None] & hand_geom[None, :])
+        """``[g1, g2]``: geoms g1 and g2 are a hand geom and a part geom (either order), for :meth:`touching`."""
         self._object_mat = m.material("object").id
         self._object_textures = np.array([i for i in range(m.ntex) if m.texture(i).name.startswith("obj_tex")])
         self._scene_lights = np.arange(m.nlight)
@@ -305,7 +356,16 @@ class DexTaskEnv(gym.Env):
         return False
 
     def _is_success(self, progress: float) -> bool:
+        """Called after :meth:`_progress`; ``self._touching`` holds this step's hand-part contact."""
         return progress > self.success_threshold
+
+    def touching(self) -> bool:
+        """Whether any hand geom is in contact with a geom of the part (its body or descendants) now.
+
+        One lookup of the active contacts' geom pairs in a precomputed boolean pair mask (no loop, no
+        numpy min/max: see DEVELOPERS.md)."""
+        c = self.data.contact
+        return bool(np.count_nonzero(self._touch_pair[c.geom1, c.geom2]))
 
     # -- gymnasium API -----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -327,9 +387,10 @@ class DexTaskEnv(gym.Env):
         mujoco.mj_forward(m, d)
         self._elapsed = 0
         self._start_episode()
+        self._touching = self.touching()
         self._progress_value = self._progress()
         self.last_substep_forces = None
-        return self._observation(), {"is_success": False, "progress": self._progress_value}
+        return self._observation(), {"is_success": False, "progress": self._progress_value, "touching": self._touching}
 
     def step(self, action):
         m, d = self.model, self.data
@@ -352,19 +413,24 @@ class DexTaskEnv(gym.Env):
         else:
             mujoco.mj_step(m, d, nstep=self._substeps)
         self._elapsed += 1
+        touched = self._touching  # at the start of this step
+        self._touching = touching = self.touching()
         prev, progress = self._progress_value, self._progress()
         self._progress_value = progress
         success, failed = self._is_success(progress), self._failed()
         centre = self._part_xpos.tolist()  # five distances: plain floats beat six numpy calls here
         reach = sum(math.dist(tip, centre) for tip in self._site_xpos[self._tips].tolist()) / len(FINGERTIPS)
-        reward = self.progress_weight * (progress - prev) - self.reach_weight * reach
+        reward = -self.reach_weight * reach
+        gain = progress - prev
+        if touching or touched or gain < 0.0:  # progress pays only under the hand; a loss costs always
+            reward += self.progress_weight * gain
         if success:
             reward += self.success_bonus
         if failed:
             reward -= self.fail_penalty
         terminated = (success and self.config.terminate_on_success) or failed
         truncated = not terminated and self._elapsed >= self._episode_steps
-        info = {"is_success": success, "progress": progress}
+        info = {"is_success": success, "progress": progress, "touching": touching}
         return self._observation(), reward, terminated, truncated, info
 
     def _observation(self) -> dict[str, Any]:
@@ -393,6 +459,7 @@ class DexTaskEnv(gym.Env):
     # -- rendering ---------------------------------------------------------------------------------
     def _get_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
+            _triton_before_egl()
             size = self.config.image_size or self.config.render_size
             self._renderer = mujoco.Renderer(self.model, size, size)
         return self._renderer
@@ -427,15 +494,42 @@ class DexTaskEnv(gym.Env):
             self._renderer = None
 
     # -- randomisation -----------------------------------------------------------------------------
+    def _configured_threshold(self) -> float:
+        t = self.config.tactile_threshold
+        return float(self.layout.sim_force_threshold_n if t is None else t)
+
     def _randomize(self) -> None:
-        """Restore the nominal visuals, then draw this episode's randomisation (see RandomizationConfig)."""
+        """Restore the nominal visuals (the model keeps values across resets), then draw this episode's
+        randomisation (see RandomizationConfig), then apply the deterministic lighting override."""
         m, cfg, rng = self.model, self.config.randomization, self._dr_rng
         for key, value in self._nominal.items():
             getattr(m, key)[:] = value
-        self._threshold = self.config.tactile_threshold or self.layout.sim_force_threshold_n
+        head = m.vis.headlight
+        for key, value in self._nominal_headlight.items():
+            getattr(head, key)[:] = value
+        self._threshold = self._configured_threshold()
         self._pos_noise = self._vel_noise = 0.0
-        if not cfg.enabled:
-            return
+        if cfg.enabled:
+            self._draw_randomization(cfg, rng)
+        if self.config.lighting is not None:
+            self._apply_lighting(self.config.lighting)
+
+    def _apply_lighting(self, lighting: dict) -> None:
+        m, head = self.model, self.model.vis.headlight
+        scale = lighting.get("intensity", 1.0)
+        for i in self._scene_lights:
+            if m.light_type[i] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL:
+                d = self._nominal["light_dir"][i]
+                d = d / np.linalg.norm(d)  # pointing away from the light: its direction *from* is -d
+                az = math.radians(lighting["azimuth"]) if "azimuth" in lighting else math.atan2(-d[1], -d[0])
+                el = math.radians(lighting["elevation"]) if "elevation" in lighting else math.asin(-d[2])
+                m.light_dir[i] = (-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), -math.sin(el))
+            m.light_diffuse[i] = self._nominal["light_diffuse"][i] * scale
+        for key, value in self._nominal_headlight.items():
+            getattr(head, key)[:] = value * scale
+
+    def _draw_randomization(self, cfg: RandomizationConfig, rng: np.random.Generator) -> None:
+        m = self.model
         if cfg.object_color:
             m.mat_rgba[self._object_mat, :3] = rng.uniform(0.1, 1.0, 3)
         if cfg.object_texture and len(self._object_textures):
@@ -448,7 +542,12 @@ class DexTaskEnv(gym.Env):
                 out = np.zeros(3)
                 mujoco.mju_rotVecQuat(out, self._nominal["light_dir"][i], q)
                 m.light_dir[i] = out
-            m.light_diffuse[self._scene_lights] *= rng.uniform(*cfg.light_intensity)
+                m.light_diffuse[i] *= rng.uniform(*cfg.light_intensity)
+        if cfg.light:  # the headlight lights the scene too (with no scene light, it is all the light there is)
+            head = m.vis.headlight
+            scale = rng.uniform(*cfg.light_intensity)
+            for key, value in self._nominal_headlight.items():
+                getattr(head, key)[:] = value * scale
         if cfg.camera_pos_jitter or cfg.camera_rot_jitter:
             c = self._camera
             m.cam_pos[c] = self._nominal["cam_pos"][c] + rng.uniform(-1, 1, 3) * cfg.camera_pos_jitter
@@ -478,6 +577,23 @@ class DexTaskEnv(gym.Env):
     @property
     def control_dt(self) -> float:
         return self._substeps * self.model.opt.timestep
+
+
+@functools.cache
+def _triton_before_egl() -> None:
+    """Import triton (if installed) before the first EGL context of this process.
+
+    Mesa's llvmpipe and triton both bring LLVM: a process that has rendered with EGL segfaults on a later
+    ``import triton``, which torch performs at its first optimizer (``torch._dynamo``). Loaded in this
+    order both work (0.1-0.2 s once per rendering process). Seen with torch 2.14.1 + Mesa on Debian 12.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # a broken triton must not stop rendering
+            pass
 
 
 def _as_index(idx: np.ndarray) -> slice | np.ndarray:

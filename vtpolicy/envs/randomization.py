@@ -21,7 +21,10 @@ class RandomizationConfig:
     object_texture: bool = True
     """Object material texture, one of the scene's ``obj_tex*`` textures."""
     light: bool = True
-    """Direction (tilt up to ``light_tilt`` rad) and intensity (× ``light_intensity``) of the scene lights."""
+    """Every scene light: direction (tilted about a random axis by up to ``light_tilt`` rad) and diffuse
+    intensity (× a factor drawn per light from ``light_intensity``); the headlight (``model.vis.headlight``
+    ambient, diffuse and specular) × one more factor from ``light_intensity``. A deterministic override
+    for sweeps is ``EnvConfig.lighting``, applied after these draws."""
     light_tilt: float = 0.35
     light_intensity: tuple[float, float] = (0.6, 1.4)
     camera_pos_jitter: float = 0.01

@@ -62,6 +62,8 @@ class ExpertConfig:
     checkpoint_every: int = 50_000
     keep: int = 2
     device: str = "cpu"
+    threads: int = 1
+    """torch threads of the main process (the MLP is small; more threads contend with the env workers)."""
     progress: bool = True
     subprocess: bool = True
 
@@ -153,6 +155,8 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
     cfg = prepare_run(cfg, resume, overwrite)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     np.random.seed(cfg.seed)
     features = Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
     env_kwargs = cfg.env_kwargs(features.image_size)

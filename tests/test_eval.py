@@ -1,0 +1,107 @@
+"""vtpolicy eval: metrics on policies of known outcome, the tables and charts, bad inputs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+
+from vtpolicy.evaluation import report, rollout  # noqa: E402
+from vtpolicy.evaluation.command import evaluate  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Hold:
+    """A constructed policy: every joint target at the middle of its range (never succeeds; return computable)."""
+
+    name, image_size, obs_type, tasks = "hold", 0, "state", ["lever", "faucet"]
+
+    def reset(self, mask=None):
+        pass
+
+    def act(self, obs):
+        return np.zeros((len(obs["proprio"]), 20), np.float32)
+
+
+def test_report_metrics_on_known_episodes():
+    rows = []
+    # run a: seed 0 -> 2/2 succeed (steps 100, 200), seed 1 -> 0/2; run b: 1/2 on both seeds
+    for seed, succ, steps in ((0, [1, 1], [100, 200]), (1, [0, 0], [600, 600])):
+        rows += [{"policy": "a", "task": "lever", "split": "train", "seed": seed, "success": s, "steps": t,
+                  "return": 1.0} for s, t in zip(succ, steps)]
+    for seed in (0, 1):
+        rows += [{"policy": "b", "task": "lever", "split": "train", "seed": seed, "success": s, "steps": t,
+                  "return": 3.0} for s, t in ((1, 300), (0, 600))]
+    runs = report.per_run(pd.DataFrame(rows), episode_steps=600)
+    a, b = runs.iloc[0], runs.iloc[1]
+    assert a.success == pytest.approx(0.5) and a.success_se == pytest.approx(0.5)  # std(1, 0) / sqrt 2
+    assert a.completion_steps == pytest.approx(150) and a.completion_s == pytest.approx(2.5)
+    assert b.success == pytest.approx(0.5) and b.success_se == pytest.approx(0.0) and b.completion_steps == 300
+    agg = report.across_runs(runs).iloc[0]
+    assert agg.runs == 2 and agg.success == pytest.approx(0.5) and agg.success_std_runs == pytest.approx(0.0)
+    assert agg.mean_return == pytest.approx(2.0)
+    none = report.per_run(pd.DataFrame([{**rows[2], "policy": "c"}]), episode_steps=600).iloc[0]
+    assert none.success == 0 and none.completion_steps == 600  # no success: the episode length
+
+
+def test_jobs_are_seeded_independently_of_the_number_of_envs():
+    jobs = rollout.plan(["lever"], ["train", "heldout"], [0, 1], 3)
+    assert len(jobs) == 12 and len({j.reset_seed for j in jobs}) == 12
+    assert [j.object for j in jobs[:3]] == ["knob_12", "stick_10", "paddle"]
+    again = rollout.plan(["lever"], ["train", "heldout"], [0, 1], 3)
+    assert [j.reset_seed for j in jobs] == [j.reset_seed for j in again]
+
+
+def test_eval_of_a_constructed_policy_matches_a_direct_rollout(tmp_path):
+    from vtpolicy.envs import make
+
+    pol = Hold()
+    summary = evaluate([pol], ["lever"], ["train"], [0, 1], 3, tmp_path, envs=2, episode_steps=25,
+                       progress=False)
+    eps = pd.read_csv(tmp_path / "episodes.csv")
+    assert len(eps) == 6 and (eps["success"] == 0).all() and (eps["steps"] == 25).all()
+    row = summary["results"][0]
+    assert row["success"] == 0 and row["completion_s"] == pytest.approx(25 / 60)
+    for r in eps.to_dict("records"):  # each episode's return, recomputed in this process from its reset seed
+        env = make("lever", image_size=0, object=r["object"], episode_steps=25)
+        obs, _ = env.reset(seed=int(r["reset_seed"]))
+        total = 0.0
+        for _ in range(25):
+            obs, rew, *_ = env.step(pol.act({k: np.asarray(v)[None] for k, v in obs.items()})[0])
+            total += rew
+        assert r["return"] == pytest.approx(total, abs=1e-3)
+    assert (tmp_path / "success.png").stat().st_size > 1000
+    md = (tmp_path / "results.md").read_text()
+    assert "| lever | train | 1 | 2 | 6 | 0.00 ± 0.00 |" in md
+
+
+def test_eval_scripted_video_and_lighting_sweep(tmp_path):
+    from vtpolicy.evaluation.policies import ScriptedPolicy
+
+    evaluate([ScriptedPolicy()], ["lever"], ["heldout"], [0], 1, tmp_path, envs=1, episode_steps=12,
+             lighting=True, video=True, progress=False)
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+    light = pd.read_csv(tmp_path / "lighting.csv")
+    assert set(light["sweep"]) == {"azimuth", "elevation", "intensity"}
+    assert (tmp_path / "lighting.png").stat().st_size > 1000
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "vtpolicy.cli", "eval", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120)
+
+
+def test_eval_bad_inputs_get_one_line(tmp_path):
+    r = _cli("--policy", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "nowhere" in r.stderr and r.stderr.count("\n") == 1
+    r = _cli("--policy", "scripted", "--seeds", "a,b", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "--seeds" in r.stderr and r.stderr.count("\n") == 1

@@ -105,3 +105,28 @@ def test_eval_bad_inputs_get_one_line(tmp_path):
     assert r.returncode == 2 and "nowhere" in r.stderr and r.stderr.count("\n") == 1
     r = _cli("--policy", "scripted", "--seeds", "a,b", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--seeds" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_eval_of_the_scripted_hand_matches_direct_rollouts_with_successes(tmp_path):
+    """A policy of known success: each episode's outcome and length equal an in-process rollout of the
+    scripted hand from the same reset seed, and the table's completion time is their mean."""
+    from vtpolicy.envs import make
+    from vtpolicy.evaluation.policies import ScriptedPolicy
+    from vtpolicy.scripted import ScriptedHand
+
+    summary = evaluate([ScriptedPolicy()], ["faucet"], ["train"], [0], 2, tmp_path, envs=2, progress=False)
+    eps = pd.read_csv(tmp_path / "episodes.csv").to_dict("records")
+    for r in eps:
+        env = make("faucet", image_size=0, object=r["object"])
+        hand = ScriptedHand(env)
+        obs, _ = env.reset(seed=int(r["reset_seed"]))
+        for t in range(1, 601):
+            obs, _, term, trunc, info = env.step(hand(obs))
+            if term or trunc:
+                break
+        assert (bool(r["success"]), int(r["steps"])) == (bool(info["is_success"]), t)
+    wins = [r["steps"] for r in eps if r["success"]]
+    assert wins, "the scripted faucet cycle is expected to succeed on these seeds"
+    row = summary["results"][0]
+    assert row["success"] == pytest.approx(len(wins) / len(eps))
+    assert row["completion_s"] == pytest.approx(np.mean(wins) / 60)

@@ -120,11 +120,11 @@ def test_eval_of_the_scripted_hand_matches_direct_rollouts_with_successes(tmp_pa
         env = make("faucet", image_size=0, object=r["object"])
         hand = ScriptedHand(env)
         obs, _ = env.reset(seed=int(r["reset_seed"]))
-        for t in range(1, 601):
+        steps, done = 0, False
+        while not done:
             obs, _, term, trunc, info = env.step(hand(obs))
-            if term or trunc:
-                break
-        assert (bool(r["success"]), int(r["steps"])) == (bool(info["is_success"]), t)
+            steps, done = steps + 1, term or trunc
+        assert (bool(r["success"]), int(r["steps"])) == (bool(info["is_success"]), steps)
     wins = [r["steps"] for r in eps if r["success"]]
     assert wins, "the scripted faucet cycle is expected to succeed on these seeds"
     row = summary["results"][0]

@@ -587,13 +587,12 @@ def _triton_before_egl() -> None:
     ``import triton``, which torch performs at its first optimizer (``torch._dynamo``). Loaded in this
     order both work (0.1-0.2 s once per rendering process). Seen with torch 2.14.1 + Mesa on Debian 12.
     """
+    import contextlib
     import importlib.util
 
     if importlib.util.find_spec("triton") is not None:
-        try:
+        with contextlib.suppress(Exception):  # a broken triton must not stop rendering
             import triton  # noqa: F401
-        except Exception:  # a broken triton must not stop rendering
-            pass
 
 
 def _as_index(idx: np.ndarray) -> slice | np.ndarray:

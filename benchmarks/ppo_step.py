@@ -1,7 +1,8 @@
 """PPO rollout collection and whole training against the same vector env stepping random actions.
 
-Baseline: stable-baselines3's ``SubprocVecEnv`` of K state envs (the exact vector env PPO uses, with its
-feature and normalisation wrappers) stepping uniform random actions. Candidates, alternated with the
+Baseline: stable-baselines3's ``SubprocVecEnv`` of K state envs (the vector env train-expert builds, with
+its feature and normalisation wrappers and domain randomisation on) stepping uniform random actions (the
+baseline's resets leave PPO's last observation stale: harmless for throughput). Candidates, alternated with the
 baseline over an odd number of rounds: PPO's rollout collection (``collect_rollouts``: policy forward,
 buffer, normalisation) and whole training (collection + updates, ``learn``). Target: collection ≥ 0.6 ×
 the baseline. For ``vt``: ``h_IPL`` of K observations in one batched forward vs K forwards of one (tiny
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--rounds: an odd number >= 5")
     torch.set_num_threads(1)
     feats = Features("state")
-    venv = vecenv.build(args.task, feats, args.envs, {"image_size": 0}, seed=0)
+    venv = vecenv.build(args.task, feats, args.envs, {"image_size": 0, "randomization": {"enabled": True}}, seed=0)
     hidden = [int(h) for h in args.hidden.split(",")]
     ppo = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, n_epochs=5, seed=0, device="cpu",
               policy_kwargs={"net_arch": {"pi": hidden, "vf": hidden}, "log_std_init": -1.0})

@@ -40,7 +40,7 @@ def test_report_metrics_on_known_episodes():
     for seed in (0, 1):
         rows += [{"policy": "b", "task": "lever", "split": "train", "seed": seed, "success": s, "steps": t,
                   "return": 3.0} for s, t in ((1, 300), (0, 600))]
-    runs = report.per_run(pd.DataFrame(rows), episode_steps=600)
+    runs = report.per_run(pd.DataFrame(rows).assign(config="cfg"), episode_steps=600)
     a, b = runs.iloc[0], runs.iloc[1]
     assert a.success == pytest.approx(0.5) and a.success_se == pytest.approx(0.5)  # std(1, 0) / sqrt 2
     assert a.completion_steps == pytest.approx(150) and a.completion_s == pytest.approx(2.5)
@@ -48,16 +48,29 @@ def test_report_metrics_on_known_episodes():
     agg = report.across_runs(runs).iloc[0]
     assert agg.runs == 2 and agg.success == pytest.approx(0.5) and agg.success_std_runs == pytest.approx(0.0)
     assert agg.mean_return == pytest.approx(2.0)
+    assert agg.success_se == pytest.approx(np.sqrt(0.5 ** 2 + 0.0 ** 2) / 2)  # SE of the mean of two runs
     none = report.per_run(pd.DataFrame([{**rows[2], "policy": "c"}]), episode_steps=600).iloc[0]
     assert none.success == 0 and none.completion_steps == 600  # no success: the episode length
 
 
-def test_jobs_are_seeded_independently_of_the_number_of_envs():
+def test_jobs_are_seeded_and_objects_cycled():
     jobs = rollout.plan(["lever"], ["train", "heldout"], [0, 1], 3)
     assert len(jobs) == 12 and len({j.reset_seed for j in jobs}) == 12
     assert [j.object for j in jobs[:3]] == ["knob_12", "stick_10", "paddle"]
-    again = rollout.plan(["lever"], ["train", "heldout"], [0, 1], 3)
-    assert [j.reset_seed for j in jobs] == [j.reset_seed for j in again]
+
+
+def test_episodes_do_not_depend_on_the_number_of_envs(tmp_path):
+    """Lock-stepped episodes of different lengths and padded chunks (5 episodes over 2 objects, 1 or 3
+    envs) give the same per-episode results."""
+    from vtpolicy.evaluation.policies import ScriptedPolicy
+
+    out = {}
+    for envs in (1, 3):
+        evaluate([ScriptedPolicy()], ["faucet"], ["train"], [0], 5, tmp_path / str(envs), envs=envs,
+                 episode_steps=150, progress=False)
+        out[envs] = pd.read_csv(tmp_path / str(envs) / "episodes.csv")
+    pd.testing.assert_frame_equal(out[1], out[3])
+    assert out[1]["steps"].nunique() > 1  # some episodes ended early (success), others ran out
 
 
 def test_eval_of_a_constructed_policy_matches_a_direct_rollout(tmp_path):

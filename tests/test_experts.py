@@ -119,16 +119,29 @@ def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
         vtpolicy.load(bad)
     run = tmp_path / "run"
     run.mkdir()
-    (run / "latest.json").write_text(json.dumps({"policy": "../../etc"}))
-    with pytest.raises(policy_io.PolicyError, match="not a policy directory inside the run"):
+    shutil.copytree(src, tmp_path / "outside")  # a real policy, but outside the run
+    for name in ("../outside", str(tmp_path / "outside")):
+        (run / "latest.json").write_text(json.dumps({"policy": name}))
+        with pytest.raises(policy_io.PolicyError, match="not a policy directory inside the run"):
+            vtpolicy.load(run)
+    (run / "latest.json").write_text(json.dumps({"policy": 7}))
+    with pytest.raises(policy_io.PolicyError, match="latest.json"):
         vtpolicy.load(run)
     with pytest.raises(FileNotFoundError):
         vtpolicy.load(tmp_path / "nowhere")
 
 
-def test_existing_run_is_refused_without_resume_or_overwrite(expert):
+def test_existing_run_is_refused_without_resume_or_overwrite(expert, tmp_path):
     with pytest.raises(RunExists, match="--resume"):
         train_expert(_cfg(expert))
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "precious.txt").write_text("keep")
+    with pytest.raises(RunExists, match="holds no expert run"):
+        train_expert(_cfg(tmp_path / "data"), overwrite=True)
+    assert (tmp_path / "data" / "precious.txt").read_text() == "keep"
+    before = (expert / "metrics.csv").read_text()
+    assert train_expert(_cfg(expert), resume=True, steps_given=False) == policy_io.resolve(expert)  # complete
+    assert (expert / "metrics.csv").read_text() == before
     r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(expert)],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "already holds a run" in r.stderr
@@ -138,13 +151,13 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(out),
            "--steps", "3072", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
-           "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "256", "--no-progress"]
+           "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "512", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     try:
         while time.time() < deadline and proc.poll() is None:
             ck = sorted((out / "checkpoints").glob("step_*[0-9]")) if (out / "checkpoints").exists() else []
-            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 768:
+            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 1024:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
@@ -153,9 +166,12 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
         proc.wait()
     at_kill = policy_io.resolve(out)
     step_kill = int(at_kill.name[5:])
-    assert 768 <= step_kill < 3072
+    assert 1024 <= step_kill < 3072 and step_kill % 512 == 0
     vtpolicy.load(out)  # the killed run's last checkpoint is a usable policy
-    r = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    rows = (out / "metrics.csv").read_text().splitlines()[1:]
+    assert int(rows[-1].split(",")[0]) >= step_kill  # rows may be ahead of the checkpoint: cut on resume
+    resume = [a for a in cmd if a not in ("--steps", "3072")] + ["--resume"]  # the run keeps its own --steps
+    r = subprocess.run(resume, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] == 3072  # no row twice, in order, to the end
@@ -209,6 +225,20 @@ def test_vt_expert_encodes_all_envs_in_one_batched_forward(tmp_path, monkeypatch
     weights.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="sha256"):
         vtpolicy.load(out)
+    with pytest.raises(ValueError, match="differ from those the run was trained with"):
+        train_expert(_cfg(out, obs="vt", encoder=str(enc), subprocess=False), resume=True)
+
+
+def test_resume_before_the_first_checkpoint_starts_clean(tmp_path):
+    out = tmp_path / "early"
+    cfg = _cfg(out, steps=256, checkpoint_every=10_000, subprocess=False)
+    from vtpolicy.experts.train import prepare_run
+
+    prepare_run(cfg, resume=False, overwrite=False)
+    (out / "metrics.csv").write_text("step,episodes\n999,1\n")  # rows of a run killed before checkpointing
+    train_expert(cfg, resume=True)
+    steps = [line.split(",")[0] for line in (out / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == ["256"]
 
 
 def test_obs_type_needs_a_matching_encoder(tmp_path):

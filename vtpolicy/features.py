@@ -8,7 +8,7 @@ encoder in one forward pass (``torch.inference_mode``), never one environment at
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ class EncoderRef:
     sha256: str
     modalities: str
     embed_dim: int
-    config: dict
+    config: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)

@@ -105,7 +105,9 @@ def resolve(path: str | Path) -> Path:
         try:
             name = json.loads((path / LATEST).read_text(encoding="utf-8"))["policy"]
         except (ValueError, KeyError, TypeError):
-            raise PolicyError(f"{path}/{LATEST}: expected a JSON object with a 'policy' entry") from None
+            name = None
+        if not isinstance(name, str):
+            raise PolicyError(f"{path}/{LATEST}: expected a JSON object with a 'policy' entry (a relative path)")
         target = (path / name).resolve()
         if path.resolve() not in target.parents or not (target / POLICY_JSON).is_file():
             raise PolicyError(f"{path}/{LATEST} names {name!r}, which is not a policy directory inside the run")
@@ -180,6 +182,10 @@ def load(path: str | Path, device: str = "cpu") -> Policy:
     except ValueError as e:
         raise PolicyError(f"{d / POLICY_JSON}: not valid JSON ({e})") from None
     validate_config(config, str(d / POLICY_JSON))
+    unknown = [t for t in config["tasks"] if t not in task_names()]
+    if unknown:
+        raise PolicyError(f"{d / POLICY_JSON}: field tasks: unknown task(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(task_names())}")
     if not (d / WEIGHTS).is_file():
         raise PolicyError(f"{d}: {WEIGHTS} is missing")
     tensors = load_file(str(d / WEIGHTS))

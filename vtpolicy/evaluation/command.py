@@ -13,8 +13,9 @@ Evaluate policies on the simulated tasks, as in the paper: success rate per task
 standard error over evaluation seeds, success completion time (mean duration of successful episodes; the
 episode length when none succeeds) and return.
 
---policy takes one or more policy runs (train-expert or distill outputs; several runs of one configuration,
-e.g. the paper's four training seeds, are aggregated with the spread across runs) or `scripted`.
+--policy takes one or more policy runs (train-expert or distill outputs) or `scripted`. Runs of one
+configuration (the same policy.json but for the training seed, e.g. the paper's four training seeds) are
+aggregated with the spread across runs; different configurations are reported side by side.
 --seeds are evaluation seeds: they set initial states, objects and randomisation of every episode.
 
 outputs in --out: episodes.csv (one row per episode), results.csv and results.md (the table), success.png;
@@ -68,6 +69,13 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
 
     from vtdata.tasks import task_info
     from vtpolicy.evaluation import report, rollout
+    from vtpolicy.evaluation.policies import config_key
+
+    labels: dict[str, str] = {}  # configuration key -> the name of its first run
+    config_of = {}
+    for pol in policies:
+        key = config_key(pol)
+        config_of[id(pol)] = labels.setdefault(key, pol.name)
 
     out.mkdir(parents=True, exist_ok=True)
     opts = rollout.RolloutOptions(envs=envs, episode_steps=episode_steps, randomize=randomize,
@@ -92,13 +100,13 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
         for pol, sweep, jobs in plans:
             opts.video_per_group = 1 if (video and sweep == "nominal") else 0
             for ep in rollout.run(pol, jobs, opts, bar.update):
-                rows.append({**ep.row(), "sweep": sweep})
+                rows.append({**ep.row(), "config": config_of[id(pol)], "sweep": sweep})
     finally:
         bar.close()
     df = pd.DataFrame(rows)
     df.to_csv(out / "episodes.csv", index=False)
     nominal = df[df["sweep"] == "nominal"]
-    length = episode_steps or max(task_info(t).episode_steps for t in df["task"].unique())
+    length = {t: episode_steps or task_info(t).episode_steps for t in df["task"].unique()}
     runs = report.per_run(nominal, length)
     agg = report.across_runs(runs)
     runs.to_csv(out / "results_per_run.csv", index=False)
@@ -132,10 +140,6 @@ def run(args) -> int:
     except (ValueError, FileNotFoundError, PolicyError) as e:
         print(f"vtpolicy eval: {e}", file=sys.stderr)
         return 2
-    kinds = {p.obs_type for p in policies}
-    if len(args.policy) > 1 and len(kinds) > 1:
-        print(f"vtpolicy eval: runs of different observation types ({', '.join(sorted(kinds))}) are aggregated "
-              "as one configuration; evaluate them separately to compare them", file=sys.stderr)
     splits = ["train", "heldout"] if args.objects == "all" else [args.objects]
     try:
         summary = evaluate(policies, args.tasks, splits, seeds, args.episodes, Path(args.out), args.envs,

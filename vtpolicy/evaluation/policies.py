@@ -48,3 +48,17 @@ def open_policy(spec: str, device: str = "cpu"):
     from vtpolicy.policy import load
 
     return load(spec, device)
+
+
+def config_key(policy) -> str:
+    """What makes runs "the same configuration" (everything in policy.json but the training seed)."""
+    import json
+
+    cfg = getattr(policy, "config", None)
+    if not isinstance(cfg, dict):
+        return policy.name
+    c = json.loads(json.dumps(cfg))
+    c.get("training", {}).pop("seed", None)
+    if c["obs"].get("encoder"):
+        c["obs"]["encoder"] = c["obs"]["encoder"]["sha256"]
+    return json.dumps(c, sort_keys=True)

@@ -89,6 +89,10 @@ def run(policy, jobs: list[Job], opts: RolloutOptions, progress=None) -> list[Ep
     for (task, obj, light), idx in groups.items():
         n = min(opts.envs, len(idx))
         kwargs = {"image_size": policy.image_size, "randomization": {"enabled": opts.randomize}, **opts.env}
+        action = (getattr(policy, "config", None) or {}).get("action", {})
+        if action.get("mode", "absolute") != "absolute":
+            kwargs["action_mode"] = action["mode"]
+            kwargs.update({k: v for k, v in (policy.config.get("env") or {}).items() if k == "relative_step"})
         if light:
             kwargs["lighting"] = dict(light)
         if opts.episode_steps:
@@ -138,13 +142,16 @@ def _chunk(policy, envs, jobs: list[Job], n: int, record: bool) -> list[Episode]
 
 
 def _write_video(out: Path, ep: Episode, fps: float) -> None:
+    import hashlib
+
+    from vtdata.store.files import safe_name
     from vtmae.attention import write_video
 
     frames = ep.video
     j = ep.job
     out.mkdir(parents=True, exist_ok=True)
-    from vtdata.store.files import safe_name
-
-    name = safe_name(f"{ep.policy}_{j.task}_{j.split}_{j.object}_seed{j.seed}_ep{j.episode}", 120) + ".mp4"
+    tag = hashlib.sha256(ep.policy.encode()).hexdigest()[:8]  # policy names may be long paths: short + unique
+    name = (f"{safe_name(Path(ep.policy).name, 40)}-{tag}_{j.task}_{j.split}_{safe_name(j.object, 40)}"
+            f"_seed{j.seed}_ep{j.episode}.mp4")
     path = write_video(out / name, list(frames), fps)  # type: ignore[arg-type]
     ep.video = path.name

@@ -21,8 +21,10 @@ policy each, plus what --resume needs) and latest.json.
 
 resume: after a crash or kill -9, run the same command with --resume; training continues from the last
 checkpoint (--checkpoint-every steps). Not bit-exact: the subprocess environments' random state cannot be
-restored, so a resumed run differs from an uninterrupted one after the checkpoint. --steps may be raised
-on resume to train longer; the other options come from the run's expert_config.json.
+restored, and fresh random streams are derived from the step, so a resumed run differs from an
+uninterrupted one after the checkpoint. --steps may be raised on resume to train longer; the other options
+come from the run's expert_config.json (its encoder checkpoint was pinned when the run was created).
+--overwrite replaces only an expert run (a folder with expert_config.json), never other files.
 """
 
 
@@ -36,7 +38,8 @@ def register(sub) -> None:
     p.add_argument("--task", required=True, choices=TASKS)
     p.add_argument("--obs", default="state", choices=OBS_TYPES, help="observation type (default: state)")
     p.add_argument("--encoder", metavar="MAE_RUN", help="vtmae run or checkpoint (for --obs vt|v|t)")
-    p.add_argument("--steps", type=int, default=1_000_000, help="environment steps in total (default: 1e6)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="environment steps in total (default: 1e6; on --resume: the run's own)")
     p.add_argument("--envs", type=int, default=4, help="parallel environments, one process each (default: 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="RUN", help="run directory")
@@ -70,6 +73,9 @@ def run(args) -> int:
         print(f"vtpolicy train-expert: --obs {args.obs} needs --encoder MAE_RUN (a vtmae run or checkpoint)",
               file=sys.stderr)
         return 2
+    steps_given = args.steps is not None
+    if not steps_given:
+        args.steps = 1_000_000
     for name in ("steps", "envs", "n_steps", "batch_size", "epochs", "checkpoint_every"):
         if getattr(args, name) <= 0:
             print(f"vtpolicy train-expert: --{name.replace('_', '-')} must be positive", file=sys.stderr)
@@ -86,7 +92,8 @@ def run(args) -> int:
                        ent_coef=args.ent_coef, randomize=not args.no_randomize, env=env,
                        checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress)
     try:
-        final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]])
+        final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]],
+                             steps_given=steps_given)
     except (RunExists, FileNotFoundError, PolicyError, ValueError) as e:
         print(f"vtpolicy train-expert: {e}", file=sys.stderr)
         return 2

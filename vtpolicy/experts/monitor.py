@@ -82,17 +82,23 @@ class ExpertMonitor(BaseCallback):
 
     # -- bookkeeping ---------------------------------------------------------------------------------
     def _cut_metrics(self, step: int) -> None:
+        """Keep the rows up to the checkpoint's step (rewritten under a temporary name, then replaced)."""
         path = self.run / METRICS
         if not path.is_file():
             return
         with open(path, newline="", encoding="utf-8") as fh:
             rows = [r for r in csv.DictReader(fh) if int(float(r["step"])) <= step]
-        self._write_rows(rows, "w")
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, path)
 
-    def _write_rows(self, rows: list[dict], mode: str = "a") -> None:
+    def _write_rows(self, rows: list[dict]) -> None:
         path = self.run / METRICS
-        new = mode == "w" or not path.is_file()
-        with open(path, mode if not new else "w", newline="", encoding="utf-8") as fh:
+        new = not path.is_file() or path.stat().st_size == 0
+        with open(path, "w" if new else "a", newline="", encoding="utf-8") as fh:
             w = csv.DictWriter(fh, fieldnames=COLUMNS)
             if new:
                 w.writeheader()
@@ -109,6 +115,11 @@ class ExpertMonitor(BaseCallback):
 
             self._bar = tqdm(total=self.cfg.steps, initial=self.num_timesteps, unit="step", desc=self.cfg.task,
                              dynamic_ncols=True)
+
+    def _on_rollout_start(self) -> None:
+        # Checkpoints are taken here, after the previous rollout's PPO update (on_rollout_end comes before it)
+        if self.num_timesteps - self.last_ckpt >= self.cfg.checkpoint_every:
+            self.checkpoint()
 
     def _on_step(self) -> bool:
         for info, done in zip(self.locals["infos"], self.locals["dones"]):
@@ -138,19 +149,15 @@ class ExpertMonitor(BaseCallback):
             self._last_line = now
             print(f"{self.cfg.task}: step {self.num_timesteps}/{self.cfg.steps}  success {row['success_rate']:.2f}  "
                   f"return {row['return_mean']:.1f}  {rate:.0f} steps/s", flush=True)
-        if self.num_timesteps - self.last_ckpt >= self.cfg.checkpoint_every:
-            self.checkpoint()
 
     def _on_training_end(self) -> None:
         if self._bar is not None:
             self._bar.close()
 
     # -- checkpoints ---------------------------------------------------------------------------------
-    def checkpoint(self, final: bool = False) -> Path:
+    def checkpoint(self) -> Path:
         step = self.model.num_timesteps
         path = self.run / "checkpoints" / f"step_{step:09d}"
-        if final and path.is_dir() and policy_io.resolve(self.run) == path.resolve():
-            return path  # the last rollout's checkpoint is already the final one
         tmp = path.with_name(path.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         self.export(tmp)  # writes tmp/ (policy.json, policy.safetensors, provenance.json) atomically

@@ -77,20 +77,31 @@ class RunExists(FileExistsError):
     pass
 
 
-def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool) -> ExpertConfig:
-    """Check the run directory: a run there is refused unless resumed or overwritten."""
+def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: bool = True) -> ExpertConfig:
+    """Check the run directory: a run there is refused unless resumed or overwritten.
+
+    On resume the run's own config is used (its encoder checkpoint, resolved when the run was created),
+    with this call's ``out`` (the run may have moved) and, when given, ``steps`` (to train longer)."""
     out = Path(cfg.out)
     if resume:
         if not (out / CONFIG).is_file():
             raise FileNotFoundError(f"{out}: nothing to resume ({CONFIG} missing)")
         saved = ExpertConfig(**json.loads((out / CONFIG).read_text(encoding="utf-8")))
-        saved.steps, saved.progress = cfg.steps, cfg.progress  # a resumed run may be extended
+        saved.out, saved.progress = str(out), cfg.progress
+        if steps_given:
+            saved.steps = cfg.steps
         return saved
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise RunExists(f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
+        if not (out / CONFIG).is_file():
+            raise RunExists(f"{out} is not empty and holds no expert run ({CONFIG}): --overwrite only replaces a run")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    if cfg.encoder:  # pin the checkpoint: a later checkpoint of the encoder's run must not change this run
+        from vtmae.checkpoint import resolve
+
+        cfg = dataclasses.replace(cfg, encoder=str(resolve(cfg.encoder).resolve()))
     (out / CONFIG).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
     return cfg
 
@@ -106,15 +117,17 @@ def actor(ppo, cfg: ExpertConfig, in_dim: int, out_dim: int) -> MLP:
     return mlp
 
 
-def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, out_dim: int) -> dict:
+def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, norm) -> dict:
+    out_dim = int(norm.action_space.shape[0])
+    low, high = float(norm.action_space.low.min()), float(norm.action_space.high.max())
     return {
         "format": "vtpolicy-policy", "schema_version": 1, "kind": "expert",
         "obs": {"type": cfg.obs, "image_size": features.image_size, "features": features.blocks,
                 "dim": features.dim, "encoder": features.encoder.as_dict() if features.encoder else None},
         "net": {"in_dim": features.dim, "hidden": list(parse_hidden(cfg.hidden)), "out_dim": out_dim,
                 "activation": cfg.activation},
-        "normalization": {"obs": True, "clip": 10.0, "epsilon": 1e-8},
-        "action": {"mode": env_kwargs.get("action_mode", "absolute"), "low": -1.0, "high": 1.0},
+        "normalization": {"obs": True, "clip": float(norm.clip_obs), "epsilon": float(norm.epsilon)},
+        "action": {"mode": env_kwargs.get("action_mode", "absolute"), "low": low, "high": high},
         "tasks": [cfg.task], "task_input": "none", "env": env_kwargs,
         "training": {"algorithm": "PPO (stable-baselines3)", "steps": cfg.steps, "seed": cfg.seed,
                      "envs": cfg.envs, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
@@ -142,7 +155,7 @@ def encoder_stores(ref) -> list[dict]:
 
 
 def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = False,
-                 command: list[str] | None = None) -> Path:
+                 command: list[str] | None = None, steps_given: bool = True) -> Path:
     """Train (or resume) an expert; returns the directory of its final policy."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
@@ -152,7 +165,7 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
 
     if cfg.task not in TASKS:
         raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)}")
-    cfg = prepare_run(cfg, resume, overwrite)
+    cfg = prepare_run(cfg, resume, overwrite, steps_given)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
@@ -165,9 +178,18 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
     try:
         if resume and (out / policy_io.LATEST).is_file():
             start = policy_io.resolve(out)
+            trained = json.loads((start / policy_io.POLICY_JSON).read_text(encoding="utf-8"))["obs"]["encoder"]
+            if (trained or {}).get("sha256") != (features.encoder.sha256 if features.encoder else None):
+                raise ValueError(f"{out}: the encoder's weights differ from those the run was trained with")
             vecenv.load_norm(venv, start / "resume" / "norm.safetensors")
             ppo = PPO.load(start / "resume" / "ppo.zip", env=venv, device=cfg.device)  # our own run's file
+            # PPO.load re-seeds everything with the run's seed: derive fresh streams from the step instead,
+            # so a resumed run does not replay its first episodes and action noise
+            ppo.set_random_seed(int(np.random.SeedSequence([cfg.seed, ppo.num_timesteps]).generate_state(1)[0]))
         else:
+            if resume:  # killed before its first checkpoint: start again, without the old rows
+                shutil.rmtree(out / "tb", ignore_errors=True)
+                (out / monitor.METRICS).unlink(missing_ok=True)
             policy_kwargs = {"net_arch": {"pi": list(parse_hidden(cfg.hidden)), "vf": list(parse_hidden(cfg.hidden))},
                              "activation_fn": ACTIVATIONS[cfg.activation], "log_std_init": cfg.log_std_init}
             ppo = PPO("MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
@@ -177,17 +199,18 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
         ppo.set_logger(configure(str(out / "tb"), ["tensorboard"]))
         prov = policy_io.provenance(command, encoder_stores(features.encoder))
         out_dim = int(venv.action_space.shape[0])
-        pconfig = policy_config(cfg, features, env_kwargs, out_dim)
+        pconfig = policy_config(cfg, features, env_kwargs, venv)
 
         def export(path: Path) -> None:
             net = actor(ppo, cfg, features.dim, out_dim)
             policy_io.save_policy(path, pconfig, net, venv.obs_rms.mean, venv.obs_rms.var, prov)
 
-        cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start)
         remaining = cfg.steps - ppo.num_timesteps
-        if remaining > 0:
-            ppo.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
-        cb.checkpoint(final=True)
+        if start is not None and remaining <= 0:
+            return start  # already trained this far
+        cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start)
+        ppo.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
+        cb.checkpoint()  # after learn: includes the last rollout's update
         return policy_io.resolve(out)
     finally:
         venv.close()

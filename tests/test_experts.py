@@ -114,6 +114,11 @@ def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
     (bad / "policy.json").write_text(json.dumps(cfg))
     with pytest.raises(policy_io.PolicyError, match="does not match the network"):
         vtpolicy.load(bad)
+    cfg["net"]["hidden"] = [32, 32]
+    cfg["task_ids"] = [0]  # lever is task 2
+    (bad / "policy.json").write_text(json.dumps(cfg))
+    with pytest.raises(policy_io.PolicyError, match="task_ids"):
+        vtpolicy.load(bad)
     (bad / "policy.json").write_text("{not json")
     with pytest.raises(policy_io.PolicyError, match="not valid JSON"):
         vtpolicy.load(bad)

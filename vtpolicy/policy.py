@@ -186,6 +186,10 @@ def load(path: str | Path, device: str = "cpu") -> Policy:
     if unknown:
         raise PolicyError(f"{d / POLICY_JSON}: field tasks: unknown task(s) {', '.join(unknown)}; "
                           f"known: {', '.join(task_names())}")
+    ids = config.get("task_ids")
+    if ids is not None and ids != [task_names().index(t) for t in config["tasks"]]:
+        raise PolicyError(f"{d / POLICY_JSON}: field task_ids: {ids} do not match tasks {config['tasks']} in "
+                          "schemas/tasks.json (trained with another task order?)")
     if not (d / WEIGHTS).is_file():
         raise PolicyError(f"{d}: {WEIGHTS} is missing")
     tensors = load_file(str(d / WEIGHTS))

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vtdata.tasks import task_names
 from vtpolicy import policy as policy_io
 from vtpolicy.features import Features, encoder_ref
 from vtpolicy.nets import ACTIVATIONS, MLP, parse_hidden
@@ -128,7 +129,7 @@ def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, norm)
                 "activation": cfg.activation},
         "normalization": {"obs": True, "clip": float(norm.clip_obs), "epsilon": float(norm.epsilon)},
         "action": {"mode": env_kwargs.get("action_mode", "absolute"), "low": low, "high": high},
-        "tasks": [cfg.task], "task_input": "none", "env": env_kwargs,
+        "tasks": [cfg.task], "task_ids": [task_names().index(cfg.task)], "task_input": "none", "env": env_kwargs,
         "training": {"algorithm": "PPO (stable-baselines3)", "steps": cfg.steps, "seed": cfg.seed,
                      "envs": cfg.envs, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
                      "n_epochs": cfg.n_epochs, "lr": cfg.lr, "gamma": cfg.gamma, "gae_lambda": cfg.gae_lambda,

@@ -253,3 +253,22 @@ def test_obs_type_needs_a_matching_encoder(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--obs", "vt",
                         "--out", str(tmp_path / "y")], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 2 and "needs --encoder" in r.stderr
+
+
+def test_runs_differing_only_in_seed_are_one_configuration(expert, tmp_path):
+    import shutil
+
+    from vtpolicy.evaluation.policies import ScriptedPolicy, config_key
+
+    src = policy_io.resolve(expert)
+    other = tmp_path / "seed1"
+    shutil.copytree(src, other)
+    cfg = json.loads((other / "policy.json").read_text())
+    cfg["training"]["seed"] = 1
+    cfg.pop("task_ids")  # written by newer runs only: not part of the configuration
+    (other / "policy.json").write_text(json.dumps(cfg))
+    assert config_key(vtpolicy.load(other)) == config_key(vtpolicy.load(src))
+    cfg["training"]["lr"] = 1e-3
+    (other / "policy.json").write_text(json.dumps(cfg))
+    assert config_key(vtpolicy.load(other)) != config_key(vtpolicy.load(src))
+    assert config_key(ScriptedPolicy()) != config_key(vtpolicy.load(src))

@@ -51,14 +51,15 @@ def open_policy(spec: str, device: str = "cpu"):
 
 
 def config_key(policy) -> str:
-    """What makes runs "the same configuration" (everything in policy.json but the training seed)."""
+    """What makes runs "the same configuration": what the policy sees and is, how it was trained, but
+    not the training seed (nor fields derived from others, such as task_ids)."""
     import json
 
     cfg = getattr(policy, "config", None)
     if not isinstance(cfg, dict):
         return policy.name
-    c = json.loads(json.dumps(cfg))
-    c.get("training", {}).pop("seed", None)
-    if c["obs"].get("encoder"):
-        c["obs"]["encoder"] = c["obs"]["encoder"]["sha256"]
-    return json.dumps(c, sort_keys=True)
+    obs = dict(cfg["obs"])
+    obs["encoder"] = (obs.get("encoder") or {}).get("sha256")
+    training = {k: v for k, v in (cfg.get("training") or {}).items() if k != "seed"}
+    key = {k: cfg.get(k) for k in ("kind", "net", "normalization", "action", "tasks", "task_input", "env")}
+    return json.dumps({**key, "obs": obs, "training": training}, sort_keys=True)

@@ -5,6 +5,11 @@ procedural object, says how far the task has progressed and when it has succeede
 composing the Shadow Hand into the scene with ``mujoco.MjSpec``, mapping actions to actuator targets,
 reading the 20 touch pads as one vector, rendering the egocentric camera (``offsamples = 0``),
 gymnasium's terminated/truncated semantics and domain randomisation -- lives here, once.
+
+Why one ~600-line file: the hot path (``step``, ``_observation``, ``touching``) reads views bound once in
+``_bind_views`` and indices built in ``_index_model``; keeping them beside each other keeps that contract
+visible. The randomisation and lighting methods are the part to move out next (they only touch the model's
+visual fields).
 """
 
 from __future__ import annotations

@@ -9,11 +9,12 @@ seeds) are aggregated as the mean over runs with the standard deviation across r
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from vtpolicy.figures import pyplot, save_figure
 
 CONTROL_HZ = 60.0
 
@@ -74,20 +75,8 @@ def markdown(runs: pd.DataFrame, agg: pd.DataFrame, header: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
 def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     tasks = list(dict.fromkeys(agg["task"]))
     bars = list(dict.fromkeys(zip(agg["config"], agg["split"])))
@@ -104,15 +93,12 @@ def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def lighting_chart(df: pd.DataFrame, path: Path, title: str) -> None:
     """Success against each swept lighting factor (one panel per factor), one line per task."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     factors = [f for f in ("azimuth", "elevation", "intensity") if f in df and df["sweep"].eq(f).any()]
     fig, axes = plt.subplots(1, len(factors), figsize=(4 * len(factors), 3.2), squeeze=False)
@@ -127,4 +113,4 @@ def lighting_chart(df: pd.DataFrame, path: Path, title: str) -> None:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)

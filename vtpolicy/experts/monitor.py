@@ -36,11 +36,9 @@ def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") -> None:
-    import matplotlib
+    from vtpolicy.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     m = read_metrics(metrics_csv)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
     a.plot(m["step"], m["success_rate"], color="tab:green")
@@ -51,10 +49,7 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = Path(out_png).with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, out_png)
+    save_figure(fig, out_png)
 
 
 class ExpertMonitor(BaseCallback):

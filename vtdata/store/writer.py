@@ -185,6 +185,10 @@ class _Pending:
     streams: pa.Table | StagedTable | None
 
 
+def _field(session, name: str):
+    return getattr(session, name) if hasattr(session, "row") else session[name]
+
+
 def load_manifest(root: Path) -> dict | None:
     path = Path(root) / MANIFEST
     if not path.exists():
@@ -247,13 +251,15 @@ class Writer:
             self._staged.discard(staged.path)
         staged.path.unlink(missing_ok=True)
 
-    def add_session(self, session: dict, frames: Iterable[Frame], streams: pa.Table | StagedTable | None = None) -> int:
+    def add_session(self, session, frames: Iterable[Frame], streams: pa.Table | StagedTable | None = None) -> int:
         """Write one session; ``frames`` may be a generator (samples stream to the shard).
 
-        ``session`` is read after ``frames`` is exhausted, so a producer can fill in its counts while
-        it yields. Returns the number of frames written. Staged ``streams`` are discarded if it fails.
+        ``session`` is its ``sessions`` row: a dict, or a record with ``session_id``, ``split`` and a
+        ``row() -> dict`` method. The row is taken after ``frames`` is exhausted, so a producer can fill
+        in its counts while it yields. Returns the number of frames written. Staged ``streams`` are
+        discarded if it fails.
         """
-        sid, split = session["session_id"], session["split"]
+        sid, split = _field(session, "session_id"), _field(session, "split")
         if sid in self._known:
             raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
         shard = self._shard(split)
@@ -270,12 +276,12 @@ class Writer:
             raise
         return self._session_written(session, shard, split, table, streams)
 
-    def _session_written(self, session: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
-        sid = session["session_id"]
-        session["n_frames"] = frames.num_rows
+    def _session_written(self, session, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
+        row = dict(session.row() if hasattr(session, "row") else session, n_frames=frames.num_rows)
+        sid = row["session_id"]
         shard.sessions.append(sid)
         self._known.add(sid)
-        self._pending.setdefault(split, []).append(_Pending(dict(session), frames, streams))
+        self._pending.setdefault(split, []).append(_Pending(row, frames, streams))
         if shard.pos >= self.shard_bytes:
             self._close_shard(split)
         return frames.num_rows

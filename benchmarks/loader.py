@@ -30,8 +30,9 @@ import numpy as np
 import torch
 
 import vtdata
-from vtdata.loader import decode_rgb
-from vtdata.store.writer import Frame, Writer, npy_bytes
+from vtdata.jpeg import decode_rgb
+from vtdata.store.shard import Frame, npy_bytes
+from vtdata.store.writer import Writer
 
 CACHE = Path(tempfile.gettempdir()) / "vtdex-bench-loader"
 

@@ -169,7 +169,7 @@ def test_real_ddp_ranks_get_equal_batches(stores, tmp_path):
 def test_writer_is_public_and_extra_fields_round_trip(tmp_path):
     import cv2
 
-    from vtdata.store.writer import npy_bytes
+    from vtdata.store.shard import npy_bytes
 
     jpg = cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes()
     session = {"session_id": "abcdef0123456789", "kind": "dagger", "source_path": "rollout", "source_sha256": "0" * 64,
@@ -273,7 +273,7 @@ def test_workers_end_when_the_main_process_is_killed(stores, tmp_path):
 
 
 def test_batch_ring_shrinks_to_the_shared_memory_there_is(tmp_path, monkeypatch):
-    from vtdata import loader as L
+    from vtdata import ring as L
 
     class Usage:
         free = 0
@@ -306,7 +306,7 @@ def test_frames_of_another_size_are_refused_by_name_not_mixed(tmp_path):
     """Two sessions stored at different sizes cannot share a batch unless image_size brings them to one."""
     import cv2
 
-    from vtdata.store.writer import npy_bytes
+    from vtdata.store.shard import npy_bytes
 
     def session(sid, size):
         jpg = cv2.imencode(".jpg", np.full((size, size, 3), 100, np.uint8))[1].tobytes()

@@ -7,7 +7,6 @@ access through the frames' shard offsets, and training samples stream from the W
 
 from __future__ import annotations
 
-import builtins
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,8 +19,10 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from vtdata.jpeg import decode_rgb
 from vtdata.layout import load_layout
-from vtdata.store.writer import MANIFEST, load_manifest
+from vtdata.store.manifest import MANIFEST, load_manifest
+from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
 from vtdata.tables import table_schema
 
 FILTER_KEYS = {"split": "split", "task": "task_id", "session": "session_id", "round": "round"}
@@ -66,7 +67,7 @@ class Dataset:
     def __init__(self, stores: list[Store]):
         self.stores = stores
         self.layout = load_layout(stores[0].manifest["layout"])
-        self._files: dict[str, list] = {}
+        self._shards = ShardFiles()
 
     # -- tables --------------------------------------------------------------------------------------
     def _dataset(self, kind: str) -> pads.Dataset | None:
@@ -144,46 +145,31 @@ class Dataset:
         return self.sessions.loc[session]
 
     @functools.cache  # noqa: B019 (a dataset lives as long as its caches should)
-    def _locations(self, session: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
-        """(shard paths, shard index per frame, image offset, image bytes) of one session's frames.
+    def _frames_index(self, root: Path) -> StatsIndex:
+        """The frames row groups of the store at ``root`` by session (from the Parquet statistics)."""
+        return StatsIndex(next(s for s in self.stores if s.root == root).files("frames"), "session_id")
 
-        Reads only that session's row group, found from the Parquet statistics, never the whole table.
-        """
-        store = Path(self._session_row(session)["store"])
-        for f in next(s for s in self.stores if s.root == store).files("frames"):
-            pf = pq.ParquetFile(f)
-            col = pf.schema_arrow.get_field_index("session_id")
-            for i in range(pf.num_row_groups):
-                st = pf.metadata.row_group(i).column(col).statistics
-                if st is not None and st.has_min_max and st.min <= session <= st.max:
-                    t = pf.read_row_group(i, columns=["session_id", "frame_index", "shard", "image_offset", "image_bytes"])
-                    t = t.filter(pc.equal(t["session_id"], session)).sort_by("frame_index")
-                    if t.num_rows:
-                        shards = t["shard"].to_pylist()
-                        names = sorted(set(shards))
-                        index = np.array([names.index(s) for s in shards])
-                        return ([str(store / n) for n in names], index, t["image_offset"].to_numpy(),
-                                t["image_bytes"].to_numpy())
-        raise KeyError(f"session {session} has no frames")
+    @functools.cache  # noqa: B019
+    def _locations(self, session: str) -> SessionFrames:
+        """Where one session's frames are; reads only that session's row group, never the whole table."""
+        root = Path(self._session_row(session)["store"])
+        return session_locations(root, self._frames_index(root), session, columns=["has_mask"])
 
     def image_bytes(self, session: str, index: int) -> bytes:
-        paths, shard, offset, size = self._locations(session)
-        if not 0 <= index < len(offset):
-            raise IndexError(f"session {session} has {len(offset)} frames; index {index} is out of range")
-        fh = self._file(paths[shard[index]])
-        fh.seek(int(offset[index]))
-        return fh.read(int(size[index]))
+        """The stored JPEG of frame ``index`` of ``session``."""
+        loc = self._locations(session)
+        loc.check(session, index)
+        return self._shards.read(loc.paths[loc.shard[index]], loc.offset[index], loc.size[index])
+
+    def member_bytes(self, session: str, index: int, ext: str) -> bytes | None:
+        """Shard member ``ext`` (``mask.png``, ``tactile.npy``, ...) of frame ``index``; None if it has none."""
+        loc = self._locations(session)
+        loc.check(session, index)
+        return self._shards.member(loc.paths[loc.shard[index]], f"{loc.keys[index]}.{ext}")
 
     def image(self, session: str, index: int) -> np.ndarray:
         """Frame ``index`` of ``session`` as RGB uint8 (H, W, 3), read directly at its shard offset."""
-        from vtdata.loader import decode_rgb
-
         return decode_rgb(self.image_bytes(session, index), where=f"session {session} frame {index}")
-
-    def _file(self, path: str):
-        if path not in self._files:
-            self._files[path] = builtins.open(path, "rb")  # noqa: SIM115 (kept open for random access; see close())
-        return self._files[path]
 
     # -- summaries -----------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -219,19 +205,18 @@ class Dataset:
         return f"Dataset({roots}: {len(self.sessions)} sessions, {len(self)} frames)"
 
     def close(self) -> None:
-        for fh in self._files.values():
-            fh.close()
-        self._files.clear()
+        """Close the shard files kept open for random access."""
+        self._shards.close()
 
     # -- training --------------------------------------------------------------------------------------
     def torch(self, split: str = "train", **kwargs):
         """A PyTorch-ready iterable over ``split`` (see :func:`vtdata.loader.make_loader`)."""
-        from vtdata.loader import make_loader, shard_sources
+        from vtdata.loader import make_loader
 
         sources = shard_sources(self.stores, split)
         if not sources:
             raise StoreError(f"{self}: no shards in split {split!r}")
-        return make_loader(sources, layout=self.layout, **kwargs)
+        return make_loader(sources, **kwargs)
 
     # -- views -----------------------------------------------------------------------------------------
     def _repr_html_(self) -> str:

@@ -39,8 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from vtdata.dataset import StoreError
     from vtdata.dataset import open as open_dataset
-    from vtdata.manifest import ManifestError
-    from vtdata.store.writer import MANIFEST, load_manifest
+    from vtdata.store.manifest import MANIFEST, ManifestError, load_manifest
 
     for p in args.stores:
         if not p.is_dir():

@@ -17,10 +17,6 @@ area fraction of hand ∪ object::
 
 from __future__ import annotations
 
-import builtins
-import tarfile
-from pathlib import Path
-
 import cv2
 import numpy as np
 
@@ -33,50 +29,27 @@ class MaskReader:
     """``reader(session, index)``: the label mask (H, W) uint8 of frame ``index`` (its position in the
     session, like ``Dataset.image``), or ``None`` where the frame has no mask.
 
-    Each shard is indexed once (tar member name -> data offset and size); masks are then read by seek.
+    Masks are shard members read through :meth:`vtdata.Dataset.member_bytes` (each shard's tar headers
+    are indexed once); the frames table's ``has_mask`` is read once per session.
     """
 
     def __init__(self, ds):
         self.ds = ds
-        self._sessions: dict[str, tuple[list[str], list[str], np.ndarray]] = {}
-        self._tar_index: dict[str, dict[str, tuple[int, int]]] = {}
-        self._files: dict[str, object] = {}
-
-    def _session(self, session: str):
-        if session not in self._sessions:
-            if session not in self.ds.sessions.index:
-                raise KeyError(f"unknown session {session!r}")
-            store = Path(self.ds.sessions.loc[session, "store"])
-            t = self.ds.frames(columns=["frame_index", "shard", "key", "has_mask"], filter={"session": [session]})
-            t = t.sort_by("frame_index")
-            has = t["has_mask"].to_numpy(zero_copy_only=False)
-            has = np.array([bool(h) if h is not None else False for h in has], bool)
-            self._sessions[session] = ([str(store / s) for s in t["shard"].to_pylist()], t["key"].to_pylist(), has)
-        return self._sessions[session]
-
-    def _index(self, path: str) -> dict[str, tuple[int, int]]:
-        if path not in self._tar_index:
-            with tarfile.open(path) as tf:
-                self._tar_index[path] = {m.name: (m.offset_data, m.size) for m in tf if m.isfile()}
-        return self._tar_index[path]
+        self._has: dict[str, np.ndarray] = {}
 
     def has_mask(self, session: str) -> np.ndarray:
-        return self._session(session)[2]
+        if session not in self._has:
+            if session not in self.ds.sessions.index:
+                raise KeyError(f"unknown session {session!r}")
+            t = self.ds.frames(columns=["frame_index", "has_mask"], filter={"session": [session]}).sort_by("frame_index")
+            self._has[session] = np.array([bool(h) for h in t["has_mask"].to_pylist()], bool)
+        return self._has[session]
 
     def mask_bytes(self, session: str, index: int) -> bytes | None:
-        shards, keys, has = self._session(session)
-        if not 0 <= index < len(keys):
-            raise IndexError(f"session {session} has {len(keys)} frames; index {index} is out of range")
-        if not has[index]:
-            return None
-        entry = self._index(shards[index]).get(f"{keys[index]}.mask.png")
-        if entry is None:
-            return None
-        if shards[index] not in self._files:
-            self._files[shards[index]] = builtins.open(shards[index], "rb")  # noqa: SIM115 (closed in close())
-        fh = self._files[shards[index]]
-        fh.seek(entry[0])
-        return fh.read(entry[1])
+        has = self.has_mask(session)
+        if not 0 <= index < len(has):
+            raise IndexError(f"session {session} has {len(has)} frames; index {index} is out of range")
+        return self.ds.member_bytes(session, index, "mask.png") if has[index] else None
 
     def __call__(self, session: str, index: int) -> np.ndarray | None:
         data = self.mask_bytes(session, index)
@@ -86,9 +59,7 @@ class MaskReader:
         return m if m.ndim == 2 else m[..., 0]
 
     def close(self) -> None:
-        for fh in self._files.values():
-            fh.close()
-        self._files.clear()
+        """Nothing of its own to close: the shard files belong to the dataset (``ds.close()``)."""
 
 
 def read_masks(ds, sessions, positions) -> tuple[np.ndarray | None, np.ndarray]:

@@ -1,5 +1,6 @@
 """Stores: Parquet tables + WebDataset shards + an atomically replaced manifest (see design.md)."""
 
-from vtdata.store.writer import Frame, Writer
+from vtdata.store.shard import Frame
+from vtdata.store.writer import Writer
 
 __all__ = ["Frame", "Writer"]

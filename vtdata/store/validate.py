@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from vtdata.manifest import ManifestError, validate_manifest
 from vtdata.store.files import sha256_file
-from vtdata.store.writer import MANIFEST
+from vtdata.store.manifest import MANIFEST, ManifestError, validate_manifest
+from vtdata.store.reader import ShardFiles, member_index
 from vtdata.tables import table_schema
 
 
@@ -89,8 +89,7 @@ def _check_shards(root: Path, doc: dict, frames: list[dict], listed: set[str], p
     for entry in doc["shards"]:
         f = root / entry["name"]
         try:
-            with tarfile.open(f) as tar:
-                keys = {m.name.split(".", 1)[0] for m in tar.getmembers()}
+            keys = {name.split(".", 1)[0] for name in member_index(str(f))}
         except (tarfile.TarError, OSError) as exc:
             problems.append(f"{entry['name']}: not a readable tar ({exc})")
             continue
@@ -100,12 +99,14 @@ def _check_shards(root: Path, doc: dict, frames: list[dict], listed: set[str], p
         if strangers:
             problems.append(f"{entry['name']}: samples of sessions not in the manifest: {sorted(strangers)[:3]}")
         if check_images:
-            with open(f, "rb") as fh:
+            files = ShardFiles()
+            try:
                 for r in by_shard.get(entry["name"], []):
-                    fh.seek(r["image_offset"])
-                    if fh.read(2) != b"\xff\xd8":
+                    if files.read(str(f), r["image_offset"], 2) != b"\xff\xd8":
                         problems.append(f"{entry['name']}: frame {r['key']}: no JPEG at byte {r['image_offset']}")
                         break
+            finally:
+                files.close()
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -18,114 +18,23 @@ from __future__ import annotations
 
 import io
 import itertools
-import json
 import os
-import tarfile
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vtdata.manifest import validate_manifest
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
+from vtdata.store.manifest import MANIFEST, empty_manifest, load_manifest, validate_manifest
+from vtdata.store.shard import Frame, SampleTar, npy_bytes, write_sample  # noqa: F401 (npy_bytes: until ingest imports it from shard)
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 
-MANIFEST = "manifest.json"
-SCHEMA_VERSION = 1
-_BLOCK = 512
 _ROWS_PER_CHUNK = 4096
 STREAM_ROWS = 65_536
-
-
-@dataclass
-class Frame:
-    """One training sample: its ``frames`` table row (without store bookkeeping) and its shard members.
-
-    ``members`` maps an extension (``jpg``, ``tactile.npy``, ...) to bytes; ``jpg`` is required.
-    """
-
-    row: dict
-    members: dict[str, bytes]
-
-
-_NPY_HEADERS: dict[tuple[str, tuple], bytes] = {}
-
-
-def npy_bytes(array: np.ndarray) -> bytes:
-    """``np.save`` bytes of ``array``. The header is numpy's own, made once per (dtype, shape): a frame
-    carries three small arrays, and np.save's per-call header work was 7 us of each."""
-    array = np.asarray(array, order="C")
-    key = (array.dtype.str, array.shape)
-    header = _NPY_HEADERS.get(key)
-    if header is None or array.dtype.hasobject:
-        buf = io.BytesIO()
-        np.save(buf, np.zeros(array.shape, array.dtype), allow_pickle=False)
-        header = buf.getvalue()[: buf.tell() - array.nbytes]
-        if len(_NPY_HEADERS) < 256:
-            _NPY_HEADERS[key] = header
-    return header + array.tobytes()
-
-
-class SampleTar:
-    """WebDataset samples into a tar: members ``{key}.{ext}`` in sorted order, fixed owner, mode and
-    mtime (reproducible bytes), plain ustar headers.
-
-    Headers are the standard library's ``TarInfo.tobuf`` (ustar) for the first member of each name
-    length and size field, then patched: ``tarfile.addfile`` spent ~25 us a member (copying the
-    TarInfo, rebuilding every field), a third of a frame's writing. A test holds the patched headers
-    equal to tarfile's. Not ``webdataset.TarWriter``: importing webdataset imports torch (half a
-    gigabyte in every ingest worker), and its TarWriter ignores its ``format`` argument.
-    """
-
-    def __init__(self, fh):
-        self.fh = fh
-
-    def write(self, key: str, members: dict[str, bytes]) -> None:
-        parts = []
-        for ext in sorted(members):
-            data = members[ext]
-            parts += [ustar_header(f"{key}.{ext}", len(data)), data, b"\0" * (-len(data) % _BLOCK)]
-        self.fh.write(b"".join(parts))
-
-    def close(self) -> None:
-        self.fh.write(b"\0" * (2 * _BLOCK))  # the end-of-archive blocks; the file object stays open
-
-
-def ustar_header(name: str, size: int) -> bytes:
-    """The 512-byte ustar header tarfile writes for a regular file (mode 0444, uid/gid 0, mtime 0)."""
-    raw = name.encode("utf-8")
-    if len(raw) > 100 or size >= 8**11:
-        return _tarfile_header(name, size)
-    head = bytearray(_USTAR_TEMPLATE)
-    head[0 : len(raw)] = raw
-    head[124:136] = b"%011o\0" % size
-    head[148:156] = b"%06o\0 " % sum(head)  # the checksum counts its own field as spaces (as in the template)
-    return bytes(head)
-
-
-def _tarfile_header(name: str, size: int) -> bytes:
-    info = tarfile.TarInfo(name)
-    info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
-    return info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
-
-
-def _ustar_template() -> bytes:
-    head = bytearray(_tarfile_header("", 0))
-    head[124:136] = b"\0" * 12  # size: filled per member
-    head[148:156] = b" " * 8  # checksum: computed per member
-    return bytes(head)
-
-
-_USTAR_TEMPLATE = _ustar_template()
-
-
-def _member_bytes(size: int) -> int:
-    return _BLOCK + -(-size // _BLOCK) * _BLOCK
 
 
 class FrameRows:
@@ -150,23 +59,6 @@ class FrameRows:
         return pa.concat_tables(self._chunks)
 
 
-def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
-    """Write frame ``index`` of session ``sid`` at byte ``pos`` of ``tar``; its frames row (without split
-    and shard), with ``_bytes``: how far the tar advanced."""
-    members = frame.members
-    if "jpg" not in members:
-        raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
-    key = f"{sid}_{index:06d}"
-    image_offset, size = 0, 0
-    for name in sorted(members):  # members in sorted order: header, then data
-        if name == "jpg":
-            image_offset = pos + size + _BLOCK
-        size += _member_bytes(len(members[name]))
-    tar.write(key, members)
-    return {**frame.row, "session_id": sid, "frame_index": index, "key": key, "image_offset": image_offset,
-            "image_bytes": len(members["jpg"]), "_bytes": size}
-
-
 @dataclass
 class _OpenShard:
     name: str
@@ -187,24 +79,6 @@ class _Pending:
 
 def _field(session, name: str):
     return getattr(session, name) if hasattr(session, "row") else session[name]
-
-
-def load_manifest(root: Path) -> dict | None:
-    path = Path(root) / MANIFEST
-    if not path.exists():
-        return None
-    with open(path, encoding="utf-8") as fh:
-        doc = json.load(fh)
-    validate_manifest(doc, source=str(path))
-    return doc
-
-
-def empty_manifest(layout: str, created_by: str, image_size: tuple[int, int] | None) -> dict:
-    doc = {"format": "vtdex-store", "schema_version": SCHEMA_VERSION, "layout": layout, "created_by": created_by,
-           "sessions": [], "tables": [], "shards": [], "counts": {"sessions": 0, "frames": 0}}
-    if image_size:
-        doc["image_size"] = list(image_size)
-    return doc
 
 
 class Writer:

@@ -1,0 +1,123 @@
+"""The shard format, written: WebDataset samples ``{key}.{ext}`` in a plain ustar tar.
+
+A sample's members are written in sorted extension order, each a 512-byte ustar header and its data
+padded to 512 bytes; owner, mode and mtime are fixed, so the same members give the same bytes. The
+frames table records where each sample's JPEG data starts (``image_offset``): readers slice it out
+without parsing the tar (:mod:`vtdata.store.reader`). The end of a shard is the two zero blocks of
+the tar format. Any WebDataset or tar reader reads these shards.
+
+Written by hand rather than with ``tarfile`` or ``webdataset.TarWriter``: see :class:`SampleTar`.
+"""
+
+from __future__ import annotations
+
+import io
+import tarfile
+from dataclasses import dataclass
+
+import numpy as np
+
+BLOCK = 512
+
+
+@dataclass
+class Frame:
+    """One training sample: its ``frames`` table row (without store bookkeeping) and its shard members.
+
+    ``members`` maps an extension (``jpg``, ``tactile.npy``, ...) to bytes; ``jpg`` is required.
+    """
+
+    row: dict
+    members: dict[str, bytes]
+
+
+_NPY_HEADERS: dict[tuple[str, tuple], bytes] = {}
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    """``np.save`` bytes of ``array``. The header is numpy's own, made once per (dtype, shape): a frame
+    carries three small arrays, and np.save's per-call header work was 7 us of each."""
+    array = np.asarray(array, order="C")
+    key = (array.dtype.str, array.shape)
+    header = _NPY_HEADERS.get(key)
+    if header is None or array.dtype.hasobject:
+        buf = io.BytesIO()
+        np.save(buf, np.zeros(array.shape, array.dtype), allow_pickle=False)
+        header = buf.getvalue()[: buf.tell() - array.nbytes]
+        if len(_NPY_HEADERS) < 256:
+            _NPY_HEADERS[key] = header
+    return header + array.tobytes()
+
+
+class SampleTar:
+    """WebDataset samples into a tar: members ``{key}.{ext}`` in sorted order, fixed owner, mode and
+    mtime (reproducible bytes), plain ustar headers.
+
+    Headers are the standard library's ``TarInfo.tobuf`` (ustar) for the first member of each name
+    length and size field, then patched: ``tarfile.addfile`` spent ~25 us a member (copying the
+    TarInfo, rebuilding every field), a third of a frame's writing. A test holds the patched headers
+    equal to tarfile's. Not ``webdataset.TarWriter``: importing webdataset imports torch (half a
+    gigabyte in every ingest worker), and its TarWriter ignores its ``format`` argument.
+    """
+
+    def __init__(self, fh):
+        self.fh = fh
+
+    def write(self, key: str, members: dict[str, bytes]) -> None:
+        parts = []
+        for ext in sorted(members):
+            data = members[ext]
+            parts += [ustar_header(f"{key}.{ext}", len(data)), data, b"\0" * (-len(data) % BLOCK)]
+        self.fh.write(b"".join(parts))
+
+    def close(self) -> None:
+        self.fh.write(b"\0" * (2 * BLOCK))  # the end-of-archive blocks; the file object stays open
+
+
+def ustar_header(name: str, size: int) -> bytes:
+    """The 512-byte ustar header tarfile writes for a regular file (mode 0444, uid/gid 0, mtime 0)."""
+    raw = name.encode("utf-8")
+    if len(raw) > 100 or size >= 8**11:
+        return _tarfile_header(name, size)
+    head = bytearray(_USTAR_TEMPLATE)
+    head[0 : len(raw)] = raw
+    head[124:136] = b"%011o\0" % size
+    head[148:156] = b"%06o\0 " % sum(head)  # the checksum counts its own field as spaces (as in the template)
+    return bytes(head)
+
+
+def _tarfile_header(name: str, size: int) -> bytes:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode, info.uname, info.gname = size, 0, 0o444, "", ""
+    return info.tobuf(tarfile.USTAR_FORMAT, "utf-8", "surrogateescape")
+
+
+def _ustar_template() -> bytes:
+    head = bytearray(_tarfile_header("", 0))
+    head[124:136] = b"\0" * 12  # size: filled per member
+    head[148:156] = b" " * 8  # checksum: computed per member
+    return bytes(head)
+
+
+_USTAR_TEMPLATE = _ustar_template()
+
+
+def member_bytes(size: int) -> int:
+    return BLOCK + -(-size // BLOCK) * BLOCK
+
+
+def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
+    """Write frame ``index`` of session ``sid`` at byte ``pos`` of ``tar``; its frames row (without split
+    and shard), with ``_bytes``: how far the tar advanced."""
+    members = frame.members
+    if "jpg" not in members:
+        raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
+    key = f"{sid}_{index:06d}"
+    image_offset, size = 0, 0
+    for name in sorted(members):  # members in sorted order: header, then data
+        if name == "jpg":
+            image_offset = pos + size + BLOCK
+        size += member_bytes(len(members[name]))
+    tar.write(key, members)
+    return {**frame.row, "session_id": sid, "frame_index": index, "key": key, "image_offset": image_offset,
+            "image_bytes": len(members["jpg"]), "_bytes": size}

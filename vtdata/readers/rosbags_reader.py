@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vtdata.readers.discover import STORAGE_SUFFIXES, sniff
 from vtdata.readers.mcap_reader import McapFile
+from vtdata.readers.sniff import STORAGE_SUFFIXES, sniff
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
 from vtdata.readers.stamps import cdr_stamp, ros1_stamp
 from vtdata.rosmsg import ROS2, normalize_type, typestore

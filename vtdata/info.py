@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vtdata.display import counts_text, format_duration, session_rows, summary
+from vtdata.textable import write_table
 
 BAR = 20
 
@@ -92,12 +93,12 @@ def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
     rows = session_rows(ds)
     if rows and max_sessions > 0:
         out.write("\nsessions\n")
-        write_table(rows[:max_sessions], out)
+        write_table(rows[:max_sessions], out, right="numbers")
         if len(rows) > max_sessions:
             out.write(f"... and {len(rows) - max_sessions} more sessions (--max-sessions)\n")
     if sensors and sm["sessions"]:
         out.write("\nsensors (activation = share of frames in contact; segments = contact runs)\n")
-        write_table(sensor_rows(ds.stats(), unicode=_can_write(out, "█▏·")), out)
+        write_table(sensor_rows(ds.stats(), unicode=_can_write(out, "█▏·")), out, right="numbers")
 
 
 def sensor_rows(stats: dict, unicode: bool = True) -> list[dict]:
@@ -130,29 +131,5 @@ def _can_write(out, text: str) -> bool:
     try:
         text.encode(getattr(out, "encoding", None) or "utf-8")
     except (UnicodeEncodeError, LookupError):
-        return False
-    return True
-
-
-def write_table(rows: list[dict], out) -> None:
-    cols = list(rows[0])
-    cells = [[str(r[c]) for c in cols] for r in rows]
-    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
-    numeric = [all(_is_number(row[i]) for row in cells) for i in range(len(cols))]
-
-    def line(values: list[str]) -> str:
-        return "  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(values, widths, numeric)).rstrip()
-
-    out.write(line(cols) + "\n")
-    for row in cells:
-        out.write(line(row) + "\n")
-
-
-def _is_number(text: str) -> bool:
-    if text == "-":
-        return True
-    try:
-        float(text)
-    except ValueError:
         return False
     return True

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import IngestReport, ingest
-from vtdata.synth.command import print_table
 from vtdata.tasks import task_names
+from vtdata.textable import write_table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -101,7 +101,7 @@ def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None
                  + (" (truncated)" if o.truncated else ""), session=o.session_id or "-", frames=o.frames,
                  dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages, seconds=round(o.duration_s, 1))
             for o in report.outcomes]
-    print_table(rows, out)
+    write_table(rows, out)
     ingested = [o for o in report.outcomes if o.status == "ingested"]
     out.write(
         f"\n{len(ingested)} {verb}, {report.count('present')} already present, "

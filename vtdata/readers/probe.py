@@ -12,6 +12,7 @@ from typing import Any, TextIO
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers.discover import find_sources, is_bag_dir, open_source
 from vtdata.readers.source import SourceError
+from vtdata.textable import write_table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -56,13 +57,12 @@ def print_report(r: dict[str, Any], out: TextIO) -> None:
     flags += [f"{st[name]} {name.replace('_', ' ')}" for name in ("messages_lost", "chunks_skipped", "undecodable") if st[name]]
     out.write(f"{r['path']}\n  format {r['format']}, {r['messages']} messages, {r['duration_s']:.3f} s"
               f"{', ' + ', '.join(flags) if flags else ''}\n")
-    rows = [("topic", "type", "count", "rate Hz")]
+    rows = []
     for t in r["topics"]:
         count = str(t["count"]) if t["count"] == t["declared"] else f"{t['count']} (declared {t['declared']})"
-        rows.append((t["topic"], t["type"], count, f"{t['rate_hz']:.1f}" if t["rate_hz"] else "-"))
-    widths = [max(len(row[i]) for row in rows) for i in range(4)]
-    for row in rows:
-        out.write("  " + "  ".join(c.rjust(w) if i >= 2 else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths))).rstrip() + "\n")
+        rows.append({"topic": t["topic"], "type": t["type"], "count": count,
+                     "rate Hz": f"{t['rate_hz']:.1f}" if t["rate_hz"] else "-"})
+    write_table(rows, out, columns=("topic", "type", "count", "rate Hz"), right=("count", "rate Hz"), indent="  ")
     if r["roles"] is not None:
         out.write("  profile match:\n")
         for role, topic in r["roles"].items():

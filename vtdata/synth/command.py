@@ -14,6 +14,7 @@ from vtdata.recording import FORMATS
 from vtdata.synth import damage
 from vtdata.synth.session import DAMAGES, SynthConfig, synth_session
 from vtdata.tasks import task_names
+from vtdata.textable import write_table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -81,15 +82,6 @@ def run(args: argparse.Namespace) -> int:
                          reordered=truth.tactile_reordered, mb=round(size / 1e6, 2),
                          seconds=round(time.perf_counter() - t0, 2), note=note))
         (args.out / f"{name}.truth.json").write_text(json.dumps(truth.summary(), indent=1, sort_keys=True))
-    print_table(rows, sys.stdout)
+    write_table(rows, sys.stdout)
     return 0
 
-
-def print_table(rows: list[dict], out) -> None:
-    if not rows:
-        return
-    cols = list(rows[0])
-    widths = {c: max(len(c), *(len(str(r[c])) for r in rows)) for c in cols}
-    out.write("  ".join(c.ljust(widths[c]) for c in cols).rstrip() + "\n")
-    for r in rows:
-        out.write("  ".join(str(r[c]).ljust(widths[c]) for c in cols).rstrip() + "\n")

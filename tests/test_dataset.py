@@ -356,3 +356,22 @@ def test_a_truncated_shard_is_named_not_read_past(stores, tmp_path):
     with pytest.raises(ValueError, match=r"past the shard's .* bytes"):
         for _ in vtdata.open(root).torch("train", fields=("image",), batch_size=2, shuffle_buffer=0):
             pass
+
+
+def test_balance_gives_every_task_equal_counts_in_every_batch(stores):
+    ds = vtdata.open(list(stores))
+    counts = ds.frames(columns=["task_id"], filter={"split": "train"}, pandas=True).task_id.value_counts()
+    assert len(counts) == 3 and counts.max() > counts.min()  # uneven on purpose: faucet, lever, bottle cap
+    for workers in (0, 2):
+        loader = ds.torch("train", fields=("task_id", "key"), batch_size=8, seed=3, balance="task_id",
+                          num_workers=workers, epoch_length=8 * 12)
+        batches = list(loader)
+        assert len(batches) == 12
+        for b in batches:
+            n = np.bincount(b["task_id"].numpy(), minlength=3)[sorted(counts.index)]
+            assert n.sum() == 8 and n.max() - n.min() <= 1, n
+    unbalanced = [np.bincount(b["task_id"].numpy(), minlength=3)
+                  for b in ds.torch("train", fields=("task_id",), batch_size=8, seed=3, epoch_length=8 * 12)]
+    assert any(n.max() - n.min() > 1 for n in unbalanced)  # without it, batches follow the data
+    with pytest.raises(ValueError, match="smaller than the 3 values"):
+        next(iter(ds.torch("train", fields=("task_id",), batch_size=2, balance="task_id")))

@@ -22,6 +22,7 @@ import itertools
 import multiprocessing
 import os
 import random
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
@@ -35,7 +36,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from vtdata.jpeg import decode_into, decode_rgb, jpeg_size
 from vtdata.procs import watch
 from vtdata.ring import PREFETCH, BatchRing, ring_slots
-from vtdata.store.reader import STRING_FIELDS, OpenShard, ShardSource
+from vtdata.store.reader import STRING_FIELDS, OpenShard, ShardSource, batch_column, read_rows
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -73,6 +74,7 @@ class LoaderConfig:
     seed: int
     epoch_length: int | None
     num_workers: int
+    balance: str | None = None
 
     @property
     def shuffled(self) -> bool:
@@ -111,6 +113,55 @@ def shard_rows(mine: Sequence[ShardSource], columns: Sequence[str], members: Seq
         order = rng.permutation(shard.n) if shuffled else range(shard.n)
         for r in order:
             yield shard, int(r)
+
+
+# -- stage 2b: batches balanced over a column's values ------------------------------------------------------------
+def balanced(batch_size: int, column: str, values: Sequence, cap: int):
+    """A webdataset-style stage: rows -> lists of ``batch_size`` rows holding each of ``values`` of frames
+    column ``column`` equally often (counts differ by at most one; which values get the one more rotates).
+
+    Rows of each value wait in their own pool; a pool past ``cap`` rows drops its oldest (rows of an
+    abundant value are skipped rather than held: memory stays bounded, and the source cycles)."""
+    values = list(values)
+    if not values:
+        raise ValueError(f"balance={column!r}: the shards hold no values of {column!r}")
+    base, extra = divmod(batch_size, len(values))
+    if base == 0:
+        raise ValueError(f"balance={column!r}: batch_size {batch_size} is smaller than the {len(values)} values to balance")
+
+    def stage(rows):
+        pools: dict = {v: deque() for v in values}
+        k = 0
+        quota = _quotas(values, base, extra, k)
+        for shard, r in rows:
+            v = shard.columns[column][r]
+            pool = pools.get(v)
+            if pool is None:
+                raise KeyError(f"{shard.src.path}: {column} {v!r} is not among the values to balance {values}")
+            if len(pool) >= cap:
+                pool.popleft()
+            pool.append((shard, r))
+            if len(pool) >= quota[v] and all(len(pools[u]) >= quota[u] for u in values):
+                yield [pools[u].popleft() for u in values for _ in range(quota[u])]
+                k += 1
+                quota = _quotas(values, base, extra, k)
+    return stage
+
+
+def _quotas(values: list, base: int, extra: int, k: int) -> dict:
+    n = len(values)
+    return {v: base + (1 if (i - k) % n < extra else 0) for i, v in enumerate(values)}
+
+
+def shard_values(sources: Sequence[ShardSource], column: str) -> list:
+    """The distinct values of frames column ``column`` in these shards (read from their row groups)."""
+    found: set = set()
+    for src in sources:
+        col = batch_column(read_rows(src.row_groups, [column], "shard", src.name), column)
+        if col is None or (isinstance(col, np.ndarray) and col.ndim != 1):
+            raise ValueError(f"{src.path}: frames column {column!r} has nulls or is not a scalar column; cannot balance on it")
+        found.update(col.tolist() if isinstance(col, np.ndarray) else col)
+    return sorted(found)
 
 
 # -- stage 3: one batch ---------------------------------------------------------------------------------------------
@@ -229,15 +280,24 @@ class ShardSamples(IterableDataset):
         """The pipeline of one (rank, worker) slot for one epoch: rows -> shuffle -> batched decode."""
         cfg = self.cfg
         slot, n_slots = self.rank * self.num_workers + worker, self.world * self.num_workers
-        mine = [self.sources[i] for i in assign_shards(len(self.sources), cfg.seed, epoch, slot, n_slots)]
         rng = random.Random(hash((cfg.seed, epoch, slot)))
         np_rng = np.random.default_rng([cfg.seed, epoch, slot])
-        columns, members = sorted(set(self.columns.values())), sorted(set(self.members.values()))
+        if cfg.balance:  # every slot samples from all shards (in its own order), so every batch can hold every value
+            mine = [self.sources[i] for i in np_rng.permutation(len(self.sources))]
+        else:
+            mine = [self.sources[i] for i in assign_shards(len(self.sources), cfg.seed, epoch, slot, n_slots)]
+        columns = sorted(set(self.columns.values()) | ({cfg.balance} if cfg.balance else set()))
+        members = sorted(set(self.members.values()))
         stages = [lambda: shard_rows(mine, columns, members, np_rng, cfg.shuffled)]
         if cfg.shuffled:  # rows come permuted per shard; the buffer mixes across shard boundaries
             stages.append(wds.shuffle(cfg.shuffle_buffer, initial=min(cfg.shuffle_buffer, 100), rng=rng))
         decoder = BatchDecoder(cfg, self.columns, self.members, self.ring, worker, epoch, np_rng)
-        stages.append(wds.batched(cfg.batch_size, collation_fn=decoder, partial=False))
+        if cfg.balance:
+            values = shard_values(self.sources, cfg.balance)
+            stages += [balanced(cfg.batch_size, cfg.balance, values, cap=max(4 * cfg.batch_size, cfg.shuffle_buffer)),
+                       wds.map(decoder)]
+        else:
+            stages.append(wds.batched(cfg.batch_size, collation_fn=decoder, partial=False))
         return stages
 
     def __iter__(self) -> Iterator[dict]:
@@ -309,7 +369,8 @@ class StoreLoader:
 def make_loader(sources: Sequence[ShardSource], fields: Sequence[str] = ("image", "tactile"),
                 image_size: int | None = None, augment: Callable | None = None, shuffle_buffer: int = 1000,
                 batch_size: int = 32, num_workers: int = 0, seed: int = 0, epoch_length: int | None = None,
-                image_format: str = "uint8", tactile: str = "binary", mp_context: str | None = "forkserver") -> StoreLoader:
+                image_format: str = "uint8", tactile: str = "binary", mp_context: str | None = "forkserver",
+                balance: str | None = None) -> StoreLoader:
     """Batches of ``fields``: image, tactile, mask, key, session_id, frame_index, timestamp_ns, task_id,
     any other ``frames`` column (proprio, action, reward, ...) or any ``.npy`` shard member.
 
@@ -318,13 +379,15 @@ def make_loader(sources: Sequence[ShardSource], fields: Sequence[str] = ("image"
     is read in a seeded random order and a buffer of that many samples mixes across shards.
     ``epoch_length`` in samples over all ranks (default: the split's size). ``augment(img, rng)`` maps
     an RGB uint8 HWC array to another of the same size. ``mp_context`` starts the worker processes
-    ("forkserver", "spawn" or "fork")."""
+    ("forkserver", "spawn" or "fork"). ``balance`` (a frames column, e.g. ``task_id``) makes every batch
+    hold each of that column's values equally often (± 1): every worker then samples from all shards in its
+    own seeded order (with replacement across workers), rarer values more often."""
     if image_format not in ("uint8", "float"):
         raise ValueError(f"image_format {image_format!r}: expected 'uint8' or 'float'")
     if tactile not in ("binary", "raw"):
         raise ValueError(f"tactile {tactile!r}: expected 'binary' or 'raw'")
     cfg = LoaderConfig(tuple(fields), batch_size, image_size, image_format, tactile, augment, shuffle_buffer, seed,
-                       epoch_length, num_workers)
+                       epoch_length, num_workers, balance)
     ring = None
     if "image" in cfg.fields and sources:
         workers, slot = max(num_workers, 1), image_batch_bytes(sources, cfg)

@@ -32,19 +32,18 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
-import pyarrow as pa
 from tqdm import tqdm
 
 from vtdata.ingest.command import print_report
-from vtdata.ingest.images import MAX_IMAGE_PIXELS, decode_image, fit
+from vtdata.ingest.frames import Aligned, Returning, frames_of, streams_table
+from vtdata.ingest.images import MAX_IMAGE_PIXELS, ImageFitter, decode_image, jpeg_bytes
+from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import IngestReport, SessionOutcome
 from vtdata.ingest.session import split_for
 from vtdata.layout import Layout, load_layout
 from vtdata.readers.records import Image
-from vtdata.store.writer import Frame, Writer, npy_bytes
-from vtdata.tables import list_column, table_schema
+from vtdata.store.writer import Writer
 from vtdata.tasks import task_info, task_names
 
 SOURCE_FORMAT = "vtdexmanip"
@@ -293,11 +292,7 @@ def _encode(path: Path, opts: ImportOptions) -> bytes | None:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
         return None
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    out = fit(img, opts.image_size, "center", cv2.INTER_AREA)
-    ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])
-    return jpg.tobytes() if ok else None
+    return jpeg_bytes(ImageFitter(opts.image_size, "center").fit(img), opts.jpeg_quality)
 
 
 def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout: Layout,
@@ -331,52 +326,48 @@ def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout:
     binary = (raw > opts.threshold_for(layout)).astype(np.uint8)
     period = int(round(1e9 / float(cand.info.get("fps") or DEFAULT_FPS)))
     task_id = task_info(opts.task).id if opts.task else None
-    session = {
-        "session_id": sid, "kind": "glove", "source_path": str(cand.pickle_path), "source_sha256": digest,
-        "source_format": SOURCE_FORMAT, "profile": SOURCE_FORMAT,
-        "topics": json.dumps({"camera": str(cand.video_dir), "tactile": str(cand.pickle_path),
-                              "info": str(cand.info_path)}, sort_keys=True),
-        "task": opts.task, "task_id": task_id, "subject": None, "object": f"class-{cand.info['class_id']}",
-        "layout": layout.id, "calibration": None, "camera_info": None,
-        "split": split_for(sid, opts.split_seed, opts.val_fraction), "round": None,
-        "truncated": False, "repaired": False, "n_tactile": n_grids, "n_joints": 0,
-        "frames_dropped_decode": 0, "frames_dropped_sync": max(0, len(pngs) - len(frames)),
-        "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-        "tactile_gap_max_ns": period if n_grids > 1 else 0, "clock_offset_ns": 0,
-        "image_height": opts.image_size, "image_width": opts.image_size,
-        "options": json.dumps(opts.fingerprint(layout), sort_keys=True),
-    }
+    record = SessionRecord(
+        session_id=sid, kind="glove", source_path=str(cand.pickle_path), source_sha256=digest,
+        source_format=SOURCE_FORMAT, profile=SOURCE_FORMAT,
+        topics=json.dumps({"camera": str(cand.video_dir), "tactile": str(cand.pickle_path),
+                           "info": str(cand.info_path)}, sort_keys=True),
+        task=opts.task, task_id=task_id, subject=None, object=f"class-{cand.info['class_id']}",
+        layout=layout.id, calibration=None, camera_info=None,
+        split=split_for(sid, opts.split_seed, opts.val_fraction), round=None,
+        start_ns=0, end_ns=0, duration_s=0.0,  # of the frames stored: set once they are written
+        n_tactile=n_grids, n_joints=0, frames_dropped_sync=max(0, len(pngs) - len(frames)),
+        messages_dropped=0, messages_reordered=0, tactile_gap_max_ns=period if n_grids > 1 else 0, clock_offset_ns=0,
+        image_height=opts.image_size, image_width=opts.image_size,
+        options=json.dumps(opts.fingerprint(layout), sort_keys=True),
+    )
+    t = np.arange(n_grids, dtype=np.int64) * period  # grid i belongs to PNG i
 
-    def produce() -> Iterator[Frame]:
-        stamps = []
+    def encoded() -> Iterator[tuple]:
+        warned = False
         for i, path in tqdm(frames, desc=cand.name[:30], unit="frame", leave=False, disable=disable):
             jpg = _encode(path, opts)
-            if jpg is None:
-                session["frames_dropped_decode"] += 1
-                if session["frames_dropped_decode"] == 1:
-                    warnings.append(f"{path}: cannot be decoded as an image; such frames are dropped")
-                continue
-            stamp = i * period
-            meta = {"session_id": sid, "frame_index": len(stamps), "timestamp_ns": stamp, "task_id": task_id}
-            stamps.append(stamp)
-            yield Frame({"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": raw[i].tolist(),
-                         "tactile": binary[i].tolist(), "proprio": None, "has_mask": False},
-                        {"jpg": jpg, "tactile.npy": npy_bytes(binary[i]), "tactile_raw.npy": npy_bytes(raw[i]),
-                         "json": json.dumps(meta, sort_keys=True).encode()})
-        if not stamps:
-            raise _NoFrames(f"{cand.video_dir}: none of {len(frames)} PNG frames could be decoded")
-        session.update(start_ns=stamps[0], end_ns=stamps[-1], duration_s=(stamps[-1] - stamps[0]) / 1e9)
+            if jpg is None and not warned:
+                warnings.append(f"{path}: cannot be decoded as an image; such frames are dropped")
+                warned = True
+            yield i, jpg, None, None
 
-    t = np.arange(n_grids, dtype=np.int64) * period
-    streams = pa.table({"session_id": pa.array([sid] * n_grids, pa.string()), "stream": pa.array(["tactile"] * n_grids),
-                        "timestamp_ns": pa.array(t, pa.int64()), "stamp_ns": pa.array(t, pa.int64()),
-                        "values": list_column(raw)}).cast(table_schema("streams"))
+    written = Returning(frames_of(encoded(), Aligned(t, raw, binary, None), sid, task_id))
+
+    def produce() -> Iterator:
+        yield from written
+        counts = written.value
+        if not counts.written:
+            raise _NoFrames(f"{cand.video_dir}: none of {len(frames)} PNG frames could be decoded")
+        record.frames_dropped_decode = counts.dropped_decode
+        record.start_ns, record.end_ns = counts.first_ns, counts.last_ns
+        record.duration_s = (counts.last_ns - counts.first_ns) / 1e9
+
     try:
-        n = writer.add_session(session, produce(), streams)
+        n = writer.add_session(record, produce(), streams_table(sid, t, t, raw))
     except (ValueError, OSError) as exc:  # the writer has cut the session off its shard
         return SessionOutcome(cand.name, "failed", sid, message=str(exc), warnings=warnings)
-    return SessionOutcome(cand.name, "ingested", sid, n, session["frames_dropped_decode"] + session["frames_dropped_sync"],
-                          0, session["duration_s"], warnings=warnings)
+    return SessionOutcome(cand.name, "ingested", sid, n, record.frames_dropped_decode + record.frames_dropped_sync,
+                          0, record.duration_s, warnings=warnings)
 
 
 def import_vtdexmanip(root: str | Path, store: str | Path, opts: ImportOptions | None = None,

@@ -79,8 +79,12 @@ class ImageFitter:
             img = decode_image(payload)
             if img is None:
                 return None
-            if img.ndim == 2:
-                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        return self.fit(img)
+
+    def fit(self, img: np.ndarray) -> np.ndarray:
+        """Decoded pixels (BGR or gray, 8 bits) at the store resolution, in BGR."""
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         return fit(img, self.size, self.crop, cv2.INTER_AREA)
 
     def _factor(self, payload: Image) -> int:
@@ -108,17 +112,21 @@ def encode_frame(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[byt
     if image is None:
         return None, None
     out = ImageFitter(spec.size, spec.crop)(image)
-    if out is None:
-        return None, None
-    ok, jpg = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, spec.jpeg_quality])
-    if not ok:
+    jpg = None if out is None else jpeg_bytes(out, spec.jpeg_quality)
+    if jpg is None:
         return None, None
     png = None
     if mask is not None and (labels := decode_image(mask)) is not None:
         labels = labels if labels.ndim == 2 else labels[..., 0]
         ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
         png = buf.tobytes() if ok else None
-    return jpg.tobytes(), png
+    return jpg, png
+
+
+def jpeg_bytes(pixels: np.ndarray, quality: int) -> bytes | None:
+    """The store's JPEG of fitted pixels (see :meth:`ImageFitter.fit`), or None if OpenCV refuses."""
+    ok, jpg = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return jpg.tobytes() if ok else None
 
 
 def _encode_batch(spec: ImageSpec, batch: list[tuple[Image, Image | None]]) -> list[tuple[bytes | None, bytes | None]]:

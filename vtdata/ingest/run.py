@@ -13,17 +13,11 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
+from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions
-from vtdata.ingest.session import (
-    Plan,
-    frames_of,
-    plan_session,
-    planned_camera,
-    session_id_for,
-    split_for,
-    task_of,
-)
+from vtdata.ingest.record import SessionRecord
+from vtdata.ingest.session import Plan, plan_session, planned_camera, session_id_for, split_for, task_of
 from vtdata.layout import load_layout
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
@@ -68,8 +62,7 @@ class Prepared:
     source: object
     roles: dict[str, str]
     plan: Plan
-    session: dict
-    task_id: int | None
+    record: SessionRecord  # its counts of pass 2 are filled in by finish_session
 
 
 def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
@@ -107,43 +100,42 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
     release_freed_memory()  # pass 1's temporaries: freed, but resident until trimmed (70 MB of 30 minutes)
     task, task_id = task_of(opts, plan)
     stamps = plan.frame_stamps
-    session = {
-        "session_id": sid, "kind": plan.session_info.get("kind", "glove"), "source_path": str(path),
-        "source_sha256": sha, "source_format": source.format, "profile": opts.profile or "auto",
-        "topics": json.dumps(roles, sort_keys=True), "task": task, "task_id": task_id,
-        "subject": plan.session_info.get("subject"), "object": plan.session_info.get("object"),
-        "layout": layout.id, "calibration": json.dumps(binarize.calibration) if binarize.calibration else None,
-        "camera_info": json.dumps(plan.camera_info) if plan.camera_info else None,
-        "split": split_for(sid, opts.split_seed, opts.val_fraction), "round": None,
-        "start_ns": int(stamps[0]), "end_ns": int(stamps[-1]), "duration_s": float((stamps[-1] - stamps[0]) / 1e9),
-        "n_tactile": plan.counts["tactile"], "n_joints": plan.counts["joints"],
-        "frames_dropped_sync": plan.sync.frames_dropped_sync,
-        "messages_dropped": plan.counts["tactile_wrong_length"] + plan.counts["tactile_nonfinite"] + plan.counts["joints_bad"],
-        "messages_reordered": plan.sync.messages_reordered, "tactile_gap_max_ns": plan.sync.tactile_gap_max_ns,
-        "clock_offset_ns": plan.sync.clock_offset_ns, "image_height": opts.image_size, "image_width": opts.image_size,
-        "options": json.dumps(opts.fingerprint(), sort_keys=True),
-    }
-    return Prepared(source, roles, plan, session, task_id)
+    record = SessionRecord(
+        session_id=sid, kind=plan.session_info.get("kind", "glove"), source_path=str(path), source_sha256=sha,
+        source_format=source.format, profile=opts.profile or "auto", topics=json.dumps(roles, sort_keys=True),
+        task=task, task_id=task_id, subject=plan.session_info.get("subject"), object=plan.session_info.get("object"),
+        layout=layout.id, calibration=json.dumps(binarize.calibration) if binarize.calibration else None,
+        camera_info=json.dumps(plan.camera_info) if plan.camera_info else None,
+        split=split_for(sid, opts.split_seed, opts.val_fraction), round=None,
+        start_ns=int(stamps[0]), end_ns=int(stamps[-1]), duration_s=float((stamps[-1] - stamps[0]) / 1e9),
+        n_tactile=plan.counts["tactile"], n_joints=plan.counts["joints"],
+        frames_dropped_sync=plan.sync.frames_dropped_sync, messages_dropped=plan.messages_invalid,
+        messages_reordered=plan.sync.messages_reordered, tactile_gap_max_ns=plan.sync.tactile_gap_max_ns,
+        clock_offset_ns=plan.sync.clock_offset_ns, image_height=opts.image_size, image_width=opts.image_size,
+        options=json.dumps(opts.fingerprint(), sort_keys=True),
+    )
+    return Prepared(source, roles, plan, record)
 
 
-def finish_session(prep: Prepared) -> dict:
-    """Counts known only after pass 2 (and after the readers' recovery)."""
-    s, first, second = prep.session, prep.plan.read_stats, prep.source.stats
-    s["truncated"] = bool(first.truncated or second.truncated)
-    s["repaired"] = bool(first.repaired or second.repaired)
+def finish_session(prep: Prepared, counts: FrameCounts, missing: int) -> SessionRecord:
+    """Fill in the counts known only after pass 2: the frame generator's ``counts``, the ``missing``
+    planned frames that pass 2 never met, and the readers' recovery in both passes."""
+    rec, first, second = prep.record, prep.plan.read_stats, prep.source.stats
+    rec.truncated = bool(first.truncated or second.truncated)
+    rec.repaired = bool(first.repaired or second.repaired)
     # both passes meet the same lost chunks; count them once
-    s["messages_lost"] = int(max(first.messages_lost, second.messages_lost))
-    s["messages_dropped"] += int(max(first.undecodable, second.undecodable))
-    s["frames_dropped_decode"] = int(s.get("frames_dropped_decode", 0)) + int(s.pop("frames_missing_pass2", 0))
-    return s
+    rec.messages_lost = int(max(first.messages_lost, second.messages_lost))
+    rec.messages_dropped = prep.plan.messages_invalid + int(max(first.undecodable, second.undecodable))
+    rec.frames_dropped_decode = counts.dropped_decode + missing
+    return rec
 
 
 def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
-    s = prep.session
+    r = prep.record
     return SessionOutcome(
-        s["source_path"], "ingested", s["session_id"], n_frames,
-        s["frames_dropped_decode"] + s["frames_dropped_sync"], s["messages_dropped"] + s["messages_lost"],
-        s["duration_s"], s["repaired"], s["truncated"], warnings=prep.plan.warnings + list(prep.source.stats.warnings))
+        r.source_path, "ingested", r.session_id, n_frames, r.frames_dropped_decode + r.frames_dropped_sync,
+        r.messages_dropped + r.messages_lost, r.duration_s, r.repaired, r.truncated,
+        warnings=prep.plan.warnings + list(prep.source.stats.warnings))
 
 
 # -- the run -----------------------------------------------------------------------------------------------
@@ -181,9 +173,16 @@ def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: Local
             overall.update()
 
 
+@dataclass(frozen=True)
+class _SessionEnd:
+    """The carry of a session's end marker in the image pipeline: what pass 2's reading counted."""
+
+    missing: int = 0  # planned frames that pass 2 never met
+
+
 def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadPoolExecutor) -> Iterator[tuple]:
-    """``((k, prep, rank, record), image, mask)`` for every planned frame of every session, in order;
-    each session closed by ``((k, prep, None, None), None, None)``, also for one that has no frames."""
+    """``((k, prep, (rank, record)), image, mask)`` for every planned frame of every session, in order;
+    each session closed by ``((k, prep, _SessionEnd), None, None)``, also for one that has no frames."""
     upcoming = planner.submit(prepare, sources[0], opts, writer.has_session, writer.stage_streams) if sources else None
     for k in range(len(sources)):
         if not upcoming.done():
@@ -191,10 +190,13 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
         prep = upcoming.result()
         if k + 1 < len(sources):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
+        end = _SessionEnd()
         if isinstance(prep, Prepared):
-            for (r, rec), image, mask in planned_camera(prep.source, prep.roles, prep.plan, prep.session):
-                yield (k, prep, r, rec), image, mask
-        yield (k, prep, None, None), None, None
+            camera = Returning(planned_camera(prep.source, prep.roles, prep.plan))
+            for planned, image, mask in camera:
+                yield (k, prep, planned), image, mask
+            end = _SessionEnd(camera.value)
+        yield (k, prep, end), None, None
 
 
 def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
@@ -203,36 +205,39 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
     prep = first[0][1]
     if isinstance(prep, SessionOutcome):
         return prep
-    session = prep.session
-    if writer.has_session(session["session_id"]):  # the same recording twice in one run
+    record = prep.record
+    if writer.has_session(record.session_id):  # the same recording twice in one run
         for _ in group:
             pass
         if isinstance(prep.plan.streams, StagedTable):
             writer.discard_staged(prep.plan.streams)
-        return SessionOutcome(str(path), "present", session["session_id"])
+        return SessionOutcome(str(path), "present", record.session_id)
 
     def encoded():
-        for (_, _, r, rec), jpg, png in chain([first], group):
-            if r is None:
-                return
-            yield (r, rec), jpg, png
+        """``(rank, jpg, png, original)`` of the session's planned frames; returns its end marker."""
+        for (_, _, carry), jpg, png in chain([first], group):
+            if isinstance(carry, _SessionEnd):
+                return carry
+            r, rec = carry
+            original = bytes(rec.payload.data) if jpg is not None and opts.keep_original and \
+                rec.payload.format in ("jpeg", "jpg") else None
+            yield r, jpg, png, original
+        raise AssertionError("the image pipeline lost a session's end marker")
 
-    frames = frames_of(encoded(), prep.plan, opts, session, prep.task_id)
+    pictures = Returning(encoded())
+    frames = Returning(frames_of(pictures, prep.plan, record.session_id, record.task_id))
     bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
     def finished_frames():
-        n = 0
-        for frame in bar:
-            n += 1
-            yield frame
-        finish_session(prep)
-        if n == 0:  # every frame was undecodable: an empty session would be no data, reported as success
+        yield from bar
+        finish_session(prep, frames.value, pictures.value.missing)
+        if frames.value.written == 0:  # every frame was undecodable: an empty session would be no data, reported as success
             raise _NothingDecoded
 
     try:
-        n = writer.add_session(session, finished_frames(), prep.plan.streams)
+        n = writer.add_session(record, finished_frames(), prep.plan.streams)
     except _NothingDecoded:  # add_session wrote nothing (and discarded the staged streams)
-        return SessionOutcome(str(path), "failed", session["session_id"], dropped_frames=len(prep.plan.frame_stamps),
+        return SessionOutcome(str(path), "failed", record.session_id, dropped_frames=len(prep.plan.frame_stamps),
                               message=f"{path}: nothing to store: none of the {len(prep.plan.frame_stamps)} planned frames "
                                       f"on {prep.roles['camera']} decodes as an image",
                               warnings=prep.plan.warnings + list(prep.source.stats.warnings))

@@ -6,7 +6,7 @@ import copy
 import hashlib
 import json
 from array import array
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,22 +20,18 @@ from vtdata.ingest.align import (
     max_gap,
     tactile_per_frame,
 )
+from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.layout import Layout
 from vtdata.store.staged import StagedTable
-from vtdata.store.writer import Frame, npy_bytes
-from vtdata.tables import list_column, numpy_column, repeated_string, table_schema
 from vtdata.tasks import task_info
 
 
 @dataclass
-class Plan:
-    """What pass 1 learned: frame times in order, aligned tactile/joints, counts, warnings."""
+class Plan(Aligned):
+    """What pass 1 learned: frame times in order (the camera stamps of the frames to store), aligned
+    tactile/joints, counts, warnings."""
 
-    frame_stamps: np.ndarray  # camera stamps of the frames to store, sorted
-    tactile_raw: np.ndarray
-    tactile: np.ndarray
-    proprio: np.ndarray | None
     streams: pa.Table | StagedTable  # staged on disk by the ingest once planned
     sync: SyncStats
     counts: dict = field(default_factory=dict)
@@ -43,6 +39,12 @@ class Plan:
     session_info: dict = field(default_factory=dict)
     camera_info: dict | None = None
     read_stats: object = None  # the reader's stats after pass 1 (pass 2 restarts them)
+
+    @property
+    def messages_invalid(self) -> int:
+        """Tactile and joint messages that pass 1 dropped as invalid (wrong length, NaN/inf)."""
+        c = self.counts
+        return c["tactile_wrong_length"] + c["tactile_nonfinite"] + c["joints_bad"]
 
 
 class _Rows:
@@ -169,41 +171,17 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
         proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
         proprio = proprio[valid]
-    streams = _streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
+    streams = streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
     counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
                   duplicate_frames=len(cam_stamp_a) - len(frames))
     return Plan(frames[valid], raw[valid], binarize.for_session(info)(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats))
 
 
-def _streams_table(session_id: str, tac_t, tac_dev, tac_v, jnt_t, jnt_dev, jnt_v) -> pa.Table:
-    """The full-rate streams, built in the table's schema (a cast would copy every value once more)."""
-    parts = [("tactile", tac_t, tac_dev, tac_v)]
-    if jnt_t is not None:
-        parts.append(("joints", jnt_t, jnt_dev, jnt_v))
-    schema = table_schema("streams")
-    tables = [pa.Table.from_arrays([repeated_string(session_id, len(t)), repeated_string(name, len(t)),
-                                    numpy_column(t, pa.int64()), numpy_column(d, pa.int64()), list_column(v)], schema=schema)
-              for name, t, d, v in parts]
-    return pa.concat_tables(tables)
-
-
 # -- pass 2: images ----------------------------------------------------------------------------------------
-def frames_of(encoded: Iterable[tuple], plan: Plan, opts: IngestOptions, session: dict, task_id: int | None) -> Iterator[Frame]:
-    """One session's frames from its planned frames' encoded pictures, ``((rank, record), jpg, png)``
-    in time order (see :func:`planned_camera`); undecodable frames are counted and left out."""
-    session.setdefault("frames_dropped_decode", 0)
-    emitted = 0
-    for (r, rec), jpg, png in encoded:
-        if jpg is None:
-            session["frames_dropped_decode"] += 1
-            continue
-        yield _make_frame(rec, jpg, png, plan, r, emitted, opts, session, task_id)
-        emitted += 1
-
-
-def planned_camera(source, roles: dict[str, str], plan: Plan, session: dict) -> Iterator[tuple]:
-    """Pass 2's input: ``((rank, record), image, mask)`` of each planned frame, by stamp.
+def planned_camera(source, roles: dict[str, str], plan: Plan) -> Generator[tuple, None, int]:
+    """Pass 2's input: ``((rank, record), image, mask)`` of each planned frame, by stamp. Returns how
+    many planned frames never came (lost since pass 1, or given up on by the reorder buffer).
 
     A small reorder buffer emits frames by stamp even when the camera delivered them out of order, and
     waits one camera message so that a frame's segmentation mask (same stamp) has arrived.
@@ -237,25 +215,7 @@ def planned_camera(source, roles: dict[str, str], plan: Plan, session: dict) -> 
         if len(pending) > 256:  # a frame that never arrives must not stall the buffer
             next_rank = min(pending)
     yield from ready(True)
-    session["frames_missing_pass2"] = len(plan.frame_stamps) - next_rank
-
-
-def _make_frame(rec, jpg: bytes, png: bytes | None, plan: Plan, r: int, index: int, opts: IngestOptions,
-                session: dict, task_id: int | None) -> Frame:
-    members = {"jpg": jpg, "tactile.npy": npy_bytes(plan.tactile[r]), "tactile_raw.npy": npy_bytes(plan.tactile_raw[r])}
-    stamp = int(plan.frame_stamps[r])
-    meta = {"session_id": session["session_id"], "frame_index": index, "timestamp_ns": stamp, "task_id": task_id}
-    if plan.proprio is not None:
-        members["proprio.npy"] = npy_bytes(plan.proprio[r])
-    if png is not None:
-        members["mask.png"] = png
-    if opts.keep_original and rec.payload.format in ("jpeg", "jpg"):
-        members["orig.jpg"] = bytes(rec.payload.data)
-    members["json"] = json.dumps(meta, sort_keys=True).encode()
-    row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": plan.tactile_raw[r].tolist(),
-           "tactile": plan.tactile[r].tolist(), "proprio": None if plan.proprio is None else plan.proprio[r].tolist(),
-           "has_mask": png is not None}
-    return Frame(row, members)
+    return len(plan.frame_stamps) - next_rank
 
 
 def task_of(opts: IngestOptions, plan: Plan) -> tuple[str | None, int | None]:

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from vtdata.cli import main
-from vtdata.importers import vtdexmanip
+from vtdata.importers import pickles, vtdexmanip
 from vtdata.importers.vtdexmanip import load_grids, restricted_loads
 from vtdata.layout import load_layout
 from vtdata.store.validate import validate_store
@@ -232,7 +232,7 @@ def test_broken_persistent_and_oversized_pickles_are_refused(tmp_path, monkeypat
     monkeypatch.setattr(vtdexmanip, "MAX_PICKLE_BYTES", 100)
     assert "limit" in _refused(tmp_path, pickle.dumps(_grids(5, 0)))
     monkeypatch.setattr(vtdexmanip, "MAX_PICKLE_BYTES", 256 << 20)
-    monkeypatch.setattr(vtdexmanip, "MAX_GRIDS", 4)
+    monkeypatch.setattr(pickles, "MAX_GRIDS", 4)
     assert "more than the limit of 4 frames" in _refused(tmp_path, pickle.dumps(_grids(5, 0)))
     assert restricted_loads(pickle.dumps([1, 2.5, None, True, (3,)]), "x") == [1, 2.5, None, True, (3,)]
 

@@ -10,20 +10,16 @@ Grid values are already normalised in the prior work, so they are stored as ``ta
 and binarised against the threshold directly (default: the layout's glove threshold, 0.2). Grids map to
 the 20-vector through the layout (``load_layout().grid_to_vector``), never through a hand-written order.
 
-The pickles are untrusted input. :class:`RestrictedUnpickler` refuses every global (so no class, function
-or ``__reduce__`` payload can run or even be looked up); only the builtin containers and scalars that the
-pickle opcodes build by themselves can appear, and :func:`grids_from` then refuses anything that is not
-a list of grids of the layout's shape. Sizes are bounded before anything is parsed.
+The pickles are untrusted input: they are read by :mod:`vtdata.importers.pickles`, which runs and
+imports nothing; sizes are bounded here before anything is parsed.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import json
 import math
-import pickle
 import re
 import struct
 import sys
@@ -35,9 +31,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from vtdata.importers.pickles import grids_from, restricted_loads
 from vtdata.ingest.command import print_report
+from vtdata.ingest.flags import add_flags, option, options_from_args
 from vtdata.ingest.frames import Aligned, Returning, frames_of, streams_table
 from vtdata.ingest.images import MAX_IMAGE_PIXELS, ImageFitter, decode_image, jpeg_bytes
+from vtdata.ingest.options import shard_bytes_of, shard_mb
 from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import IngestReport, SessionOutcome
 from vtdata.ingest.session import split_for
@@ -48,79 +47,12 @@ from vtdata.tasks import task_info, task_names
 
 SOURCE_FORMAT = "vtdexmanip"
 MAX_PICKLE_BYTES = 256 << 20  # a tactile pickle larger than this is refused unread
-MAX_GRIDS = 1_000_000  # frames per session
 MAX_INFO_BYTES = 1 << 20
 MAX_PNG_BYTES = 64 << 20
 DEFAULT_FPS = 30.0  # frame i at i * 33_333_333 ns unless the info gives "fps"
 _PNG_NAME = re.compile(r"^(?P<id>.+)_idx=(?P<i>\d{1,9})\.png$")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-.]{0,199}$")  # ids name files: no separators, no '..'
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a tactile value
-
-
-class PickleRefused(pickle.UnpicklingError):
-    """The pickle asked for something a plain list of numbers never needs (a global, a persistent id)."""
-
-
-class RestrictedUnpickler(pickle.Unpickler):
-    """Unpickle builtin data only: every global is refused, so nothing can be imported or called.
-
-    Without globals the opcodes can only build None, bools, ints, floats, strings, bytes, lists, tuples,
-    dicts and sets; :func:`grids_from` accepts only the lists/tuples of numbers among them.
-    """
-
-    def find_class(self, module: str, name: str):
-        raise PickleRefused(f"the pickle needs the global {module}.{name}; only plain lists of numbers are accepted "
-                            "(a numpy array must be saved as array.tolist())")
-
-    def persistent_load(self, pid):
-        raise PickleRefused("the pickle uses a persistent id; only plain lists of numbers are accepted")
-
-
-def restricted_loads(data: bytes, source: str) -> object:
-    """Decode untrusted pickle bytes with :class:`RestrictedUnpickler`; errors name ``source``."""
-    try:
-        return RestrictedUnpickler(io.BytesIO(data)).load()
-    except PickleRefused as exc:
-        raise ValueError(f"{source}: refused: {exc}") from None
-    except Exception as exc:  # any failure of a hostile or broken stream is a refusal
-        raise ValueError(f"{source}: not a readable pickle ({type(exc).__name__}: {exc})") from None
-
-
-def _describe(obj: object) -> str:
-    if isinstance(obj, list | tuple | dict | set | frozenset | str | bytes | bytearray):
-        return f"{type(obj).__name__} of length {len(obj)}"
-    return f"{type(obj).__name__} {obj!r}"[:80]
-
-
-def grids_from(obj: object, source: str, shape: tuple[int, int]) -> np.ndarray:
-    """``(n, rows, cols)`` float32 from a decoded list of grids, or ValueError naming ``source`` and what was found."""
-    rows, cols = shape
-    if not isinstance(obj, list | tuple):
-        raise ValueError(f"{source}: expected a list of {rows}x{cols} grids (one per frame), found {_describe(obj)}")
-    if len(obj) > MAX_GRIDS:
-        raise ValueError(f"{source}: {len(obj)} grids, more than the limit of {MAX_GRIDS} frames per session")
-    out = np.empty((len(obj), rows, cols), np.float64)
-    for i, grid in enumerate(obj):
-        if not isinstance(grid, list | tuple) or len(grid) != rows:
-            raise ValueError(f"{source}: grid {i}: expected {rows} rows of {cols} numbers, found {_describe(grid)}")
-        for r, row in enumerate(grid):
-            if not isinstance(row, list | tuple) or len(row) != cols:
-                raise ValueError(f"{source}: grid {i} row {r}: expected {cols} numbers, found {_describe(row)}")
-            for c, v in enumerate(row):
-                if type(v) not in _NUMBER:
-                    raise ValueError(f"{source}: grid {i} cell [{r}][{c}]: expected a number, found {_describe(v)}")
-            try:
-                out[i, r] = row
-            except OverflowError:
-                raise ValueError(f"{source}: grid {i} row {r}: a value is too large for float32") from None
-    out32 = out.astype(np.float32)
-    bad = np.argwhere(~np.isfinite(out32))
-    if len(bad):
-        i, r, c = (int(v) for v in bad[0])
-        raise ValueError(f"{source}: grid {i} cell [{r}][{c}]: {float(out[i, r, c])!r} is not a finite float32 "
-                         f"({len(bad)} such cells)")
-    return out32
 
 
 def load_grids(path: Path, layout: Layout, data: bytes | None = None) -> np.ndarray:
@@ -239,15 +171,25 @@ def list_pngs(folder: Path, sid: str) -> tuple[list[tuple[int, Path]], list[str]
 
 
 # -- options, one session ----------------------------------------------------------------------------------
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    return value
+
+
 @dataclass
 class ImportOptions:
-    image_size: int = 224
-    jpeg_quality: int = 90
-    threshold: float | None = None  # on the normalised grid values; default the layout's glove threshold
-    task: str | None = None
-    split_seed: int = 0
-    val_fraction: float = 0.2
-    shard_bytes: int = 256 << 20
+    """What shapes an import; each field is also a flag of ``vtdata import-vtdexmanip``."""
+
+    image_size: int = option(224, "stored image size in pixels (square, center crop)", within=(16, 4096))
+    jpeg_quality: int = option(90, "JPEG quality of stored frames", within=(1, 100))
+    threshold: float | None = option(None, "binarisation threshold on the normalised grid values (default: the "
+                                     "layout's glove threshold, 0.2)", type=float, convert=_finite)
+    task: str | None = option(None, "task of every session (default: none)", choices=task_names)
+    split_seed: int = option(0, "seed of the per-session train/val split")
+    val_fraction: float = option(0.2, "fraction of sessions in the val split")
+    shard_bytes: int = option(256 << 20, "target shard size in MB", flag="--shard-mb", type=float, shown=shard_mb,
+                              convert=shard_bytes_of)
 
     def fingerprint(self, layout: Layout) -> dict:
         return {"importer": SOURCE_FORMAT, "image_size": self.image_size, "crop": "center",
@@ -401,28 +343,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("dir", type=Path, help="the dataset folder (holding videos/, tactile/, info/)")
     p.add_argument("--out", required=True, type=Path, help="store folder (created or appended to)")
-    p.add_argument("--image-size", type=int, default=224, help="stored image size in pixels (square, center crop)")
-    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of stored frames")
-    p.add_argument("--threshold", type=float, help="binarisation threshold on the normalised grid values "
-                   "(default: the layout's glove threshold, 0.2)")
-    p.add_argument("--task", choices=task_names(), help="task of every session (default: none)")
-    p.add_argument("--split-seed", type=int, default=0, help="seed of the per-session train/val split")
-    p.add_argument("--val-fraction", type=float, default=0.2, help="fraction of sessions in the val split")
-    p.add_argument("--shard-mb", type=float, default=256, help="target shard size in MB")
+    add_flags(p, ImportOptions)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 16 <= args.image_size <= 4096:
-        raise SystemExit("vtdata import-vtdexmanip: --image-size must be within 16..4096")
-    if not 1 <= args.jpeg_quality <= 100:
-        raise SystemExit("vtdata import-vtdexmanip: --jpeg-quality must be within 1..100")
-    if args.threshold is not None and not math.isfinite(args.threshold):
-        raise SystemExit("vtdata import-vtdexmanip: --threshold must be a finite number")
-    opts = ImportOptions(image_size=args.image_size, jpeg_quality=args.jpeg_quality, threshold=args.threshold,
-                         task=args.task, split_seed=args.split_seed, val_fraction=args.val_fraction,
-                         shard_bytes=int(args.shard_mb * (1 << 20)))
+    opts = options_from_args(ImportOptions, args, "vtdata import-vtdexmanip")
     try:
         report = import_vtdexmanip(args.dir, args.out, opts, progress=False if args.no_progress else None)
     except ValueError as exc:

@@ -9,25 +9,59 @@ from pathlib import Path
 
 import numpy as np
 
+from vtdata.ingest.flags import option
 from vtdata.layout import Calibration, Layout
+
+
+def parse_thresholds(text: str) -> tuple[float, ...] | None:
+    """``--threshold``: one number or comma-separated numbers (None for an empty text)."""
+    if not text:
+        return None
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{text!r}: expected a number or 20 comma-separated numbers") from None
+
+
+def _task_names() -> list[str]:
+    from vtdata.tasks import task_names
+
+    return task_names()
+
+
+def shard_mb(shard_bytes: int) -> int:
+    return shard_bytes >> 20
+
+
+def shard_bytes_of(mb: float) -> int:
+    return int(mb * (1 << 20))
 
 
 @dataclass
 class IngestOptions:
-    image_size: int = 224
-    crop: str = "center"  # center | none
-    jpeg_quality: int = 90
-    keep_original: bool = False
-    threshold: tuple[float, ...] | None = None  # one value or one per sensor; newtons with a calibration
-    calibration: str | None = None  # JSON file: {"a", "b", "c"} (each a number or one per sensor)
-    tactile_align: str = "window-max"  # window-max | hold
-    task: str | None = None
-    split_seed: int = 0
-    val_fraction: float = 0.2
-    profile: str | None = None
-    clock_offset_ms: float | None = None  # given instead of estimated
-    tolerance_ms: float = 50.0
-    shard_bytes: int = 256 << 20
+    """What shapes an ingest; each field is also a flag of ``vtdata ingest`` (:mod:`vtdata.ingest.flags`)."""
+
+    profile: str | None = option(None, "recording profile name (glove-ros2, glove-ros1) or a JSON file; default: detect "
+                                 "by message type")
+    image_size: int = option(224, "stored image size in pixels (square)", within=(16, 4096))
+    crop: str = option("center", "center-crop to square before resizing, or squash", choices=("center", "none"))
+    jpeg_quality: int = option(90, "JPEG quality of stored frames", within=(1, 100))
+    keep_original: bool = option(False, "also store the original JPEG of each frame")
+    threshold: tuple[float, ...] | None = option(  # one value or one per sensor; newtons with a calibration
+        None, "binarisation threshold: one value or 20 comma-separated (normalised volts; newtons with --calibration). "
+        "Default 0.2 normalised, 0.5 N with a calibration", type=str, convert=parse_thresholds)
+    calibration: str | None = option(  # JSON file: {"a", "b", "c"} (each a number or one per sensor)
+        None, "JSON file with the glove law's a, b, c (global or per sensor)", type=Path, convert=str)
+    tactile_align: str = option("window-max", "tactile per frame: max since the previous frame, or the latest sample",
+                                choices=("window-max", "hold"))
+    clock_offset_ms: float | None = option(None, "glove clock minus camera clock, if known (default: estimated)",
+                                           type=float)  # given instead of estimated
+    tolerance_ms: float = option(50.0, "a frame needs a tactile sample this close")
+    task: str | None = option(None, "task of every session (default: from the recording)", choices=_task_names)
+    split_seed: int = option(0, "seed of the per-session train/val split")
+    val_fraction: float = option(0.2, "fraction of sessions in the val split")
+    shard_bytes: int = option(256 << 20, "target shard size in MB (shards close at session boundaries)",
+                              flag="--shard-mb", type=float, shown=shard_mb, convert=shard_bytes_of)
 
     def fingerprint(self) -> dict:
         """The options that shape a session's content (stored with the session)."""

@@ -1,0 +1,68 @@
+"""The ingest and import command lines are made from their options dataclasses: one default, one help each."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from vtdata.cli import build_parser
+from vtdata.importers.vtdexmanip import ImportOptions
+from vtdata.ingest.flags import options_from_args
+from vtdata.ingest.options import IngestOptions
+
+COMMANDS = {"ingest": (IngestOptions, ["rec"]), "import-vtdexmanip": (ImportOptions, ["tree"])}
+
+
+def _options(command: str, *flags: str):
+    cls, positional = COMMANDS[command]
+    args = build_parser().parse_args([command, *positional, "--out", "store", *flags])
+    return options_from_args(cls, args, f"vtdata {command}")
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_no_flags_give_the_dataclass_defaults_and_every_field_has_a_flag(command):
+    cls, _ = COMMANDS[command]
+    assert _options(command) == cls()
+    assert all("flag" in f.metadata and f.metadata["flag"]["help"] for f in dataclasses.fields(cls))
+
+
+def test_ingest_flags_reach_their_fields():
+    got = _options("ingest", "--profile", "glove-ros1", "--image-size", "64", "--crop", "none", "--jpeg-quality", "70",
+                   "--keep-original", "--threshold", "0.1,0.3", "--calibration", "cal.json", "--tactile-align", "hold",
+                   "--clock-offset-ms", "-4.5", "--tolerance-ms", "20", "--task", "lever", "--split-seed", "3",
+                   "--val-fraction", "0.5", "--shard-mb", "1.5")
+    assert got == IngestOptions(profile="glove-ros1", image_size=64, crop="none", jpeg_quality=70, keep_original=True,
+                                threshold=(0.1, 0.3), calibration="cal.json", tactile_align="hold", clock_offset_ms=-4.5,
+                                tolerance_ms=20.0, task="lever", split_seed=3, val_fraction=0.5,
+                                shard_bytes=int(1.5 * (1 << 20)))
+
+
+def test_import_flags_reach_their_fields():
+    got = _options("import-vtdexmanip", "--image-size", "32", "--jpeg-quality", "80", "--threshold", "0.4",
+                   "--task", "faucet", "--split-seed", "1", "--val-fraction", "0", "--shard-mb", "2")
+    assert got == ImportOptions(image_size=32, jpeg_quality=80, threshold=0.4, task="faucet", split_seed=1,
+                                val_fraction=0.0, shard_bytes=2 << 20)
+
+
+@pytest.mark.parametrize(("command", "flags", "message"), [
+    ("ingest", ["--image-size", "8"], "vtdata ingest: --image-size must be within 16..4096"),
+    ("ingest", ["--jpeg-quality", "0"], "vtdata ingest: --jpeg-quality must be within 1..100"),
+    ("ingest", ["--threshold", "0.2,x"], "vtdata ingest: --threshold '0.2,x': expected a number or 20 comma-separated numbers"),
+    ("import-vtdexmanip", ["--image-size", "5000"], "vtdata import-vtdexmanip: --image-size must be within 16..4096"),
+    ("import-vtdexmanip", ["--threshold", "nan"], "vtdata import-vtdexmanip: --threshold must be a finite number"),
+])
+def test_bad_values_exit_naming_the_flag(command, flags, message):
+    with pytest.raises(SystemExit) as exc:
+        _options(command, *flags)
+    assert str(exc.value) == message
+
+
+def test_help_explains_every_flag_with_its_default(capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["ingest", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--image-size IMAGE_SIZE stored image size in pixels (square) (default: 224)" in text
+    assert "--shard-mb SHARD_MB target shard size in MB (shards close at session boundaries) (default: 256)" in text
+    assert "--tactile-align {window-max,hold} tactile per frame" in text and "(default: window-max)" in text
+    assert "--keep-original also store the original JPEG of each frame (default: False)" in text

@@ -1,10 +1,8 @@
-"""vtdata.readers: the four synth formats, damaged recordings, the external samples, vtdata probe."""
+"""vtdata.readers: the four synth formats, other encodings, the external samples, vtdata probe (damage: test_readers_damage.py)."""
 
 from __future__ import annotations
 
-import io
 import json
-import os
 import shutil
 import struct
 from pathlib import Path
@@ -18,9 +16,8 @@ from mcap.writer import CompressionType, Writer
 from tests.conftest import SAMPLES
 from vtdata import rosmsg
 from vtdata.cli import main as cli_main
-from vtdata.profiles import ProfileMismatch, detect
+from vtdata.profiles import detect
 from vtdata.readers import CameraInfo, Image, Joints, SourceError, Tactile, find_sources, open_source
-from vtdata.readers.source import MAX_RECORD_BYTES
 from vtdata.readers.stamps import cdr_stamp, first_field_is_header, ros1_stamp
 from vtdata.recording import FORMATS
 from vtdata.synth import SynthConfig, damage, synth_session
@@ -29,15 +26,18 @@ CFG = SynthConfig(seconds=2, width=96, height=72)
 SEED = 11
 
 
-@pytest.fixture(scope="module")
-def sessions(tmp_path_factory):
+def synth_sessions(out: Path) -> dict:
     """The same seed in every format: {fmt: (SessionTruth, path)}."""
-    out = tmp_path_factory.mktemp("readers")
     result = {}
     for fmt in FORMATS:
         truth = synth_session(out / f"s_{fmt}", fmt, seed=SEED, task="bottle_cap", cfg=CFG)
         result[fmt] = (truth, Path(truth.path))
     return result
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    return synth_sessions(tmp_path_factory.mktemp("readers"))
 
 
 def read_all(path: Path) -> tuple[object, dict[str, list]]:
@@ -153,7 +153,7 @@ def test_find_sources(sessions, tmp_path):
         find_sources([tmp_path / "missing"])
 
 
-# -- damage -------------------------------------------------------------------------------------------
+# -- damage (the tests: test_readers_damage.py) ------------------------------------------------------
 
 
 def rechunk(src: Path, dst: Path, chunk_size: int = 16 * 1024) -> Path:
@@ -171,123 +171,6 @@ def rechunk(src: Path, dst: Path, chunk_size: int = 16 * 1024) -> Path:
             writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
         writer.finish()
     return dst
-
-
-def chunk_counts(path: Path) -> list[tuple[int, int]]:
-    """(chunk end offset, messages in it) of an intact file."""
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    return [(c.chunk_start_offset + c.chunk_length, damage._messages_in_chunk(path, c.chunk_start_offset, c.chunk_length))
-            for c in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)]
-
-
-def test_truncated_mcap_recovers_complete_records(sessions, tmp_path):
-    path = rechunk(sessions["mcap"][1], tmp_path / "t.mcap")
-    chunks = chunk_counts(path)
-    assert len(chunks) >= 5
-    cut = damage.truncate(path)
-    with open(path, "rb") as fh, pytest.raises(Exception):  # noqa: B017 (what the stock reader does)
-        list(make_reader(fh).iter_messages())
-    src = open_source(path)
-    assert src.stats.truncated and any("truncated" in w for w in src.stats.warnings)
-    before_cut = sum(n for end, n in chunks if end <= cut)
-    assert sum(src.counts.values()) == before_cut > 0
-    recs = list(src.read(detect(src.topics)))
-    assert len(recs) == before_cut and src.stats.undecodable == 0 and src.stats.truncated
-    assert all(isinstance(r.payload, Tactile | Image | Joints | CameraInfo | str) for r in recs)
-
-
-def test_corrupt_chunk_is_skipped_and_counted(sessions, tmp_path):
-    good = rechunk(sessions["mcap"][1], tmp_path / "good.mcap")
-    bad = shutil.copy(good, tmp_path / "bad.mcap")
-    _, lost_in_chunk = damage.corrupt_chunk(Path(bad))
-    total = sum(open_source(good).counts.values())
-    src = open_source(bad)
-    assert sum(src.counts.values()) == total  # the summary's counts; the damage shows when reading
-    recs = list(src.read(detect(src.topics)))
-    assert src.stats.chunks_skipped == 1 and src.stats.messages_lost == lost_in_chunk > 0
-    assert len(recs) + src.stats.messages_lost == total
-    assert src.stats.undecodable == 0 and any("damaged" in w for w in src.stats.warnings)
-    recs2 = list(src.read(detect(src.topics)))  # a second read does not double the counts
-    assert len(recs2) == len(recs) and src.stats.chunks_skipped == 1
-
-
-def test_message_level_damage_passes_through(tmp_path):
-    truth = synth_session(tmp_path / "w", "mcap", seed=2, cfg=SynthConfig(seconds=1, width=96, height=72, damage="wrong-length",
-                                                                           damage_fraction=0.2))
-    src = open_source(truth.path)
-    lengths = {len(r.payload.values) for r in src.read({"tactile": "/glove/tactile"})}
-    assert 20 in lengths and lengths & {19, 21}  # lengths are validated later, not here
-
-
-def test_bad_files_raise_source_error(sessions, tmp_path):
-    cases = {}
-    (cases.setdefault("empty", tmp_path / "empty.mcap")).write_bytes(b"")
-    (cases.setdefault("text", tmp_path / "text.mcap")).write_text("hello, I am not a recording\n")
-    cut = cases.setdefault("ten", tmp_path / "ten.mcap")
-    cut.write_bytes(sessions["mcap"][1].read_bytes()[:10])
-    (cases.setdefault("dir", tmp_path / "dir.mcap")).mkdir()
-    bag = cases.setdefault("ros1-truncated", tmp_path / "cut.bag")
-    bag.write_bytes(sessions["ros1"][1].read_bytes()[:20000])
-    for name, path in cases.items():
-        with pytest.raises(SourceError) as err:
-            open_source(path)
-        assert str(path) in str(err.value), name
-    locked = Path(shutil.copy(sessions["mcap"][1], tmp_path / "locked.mcap"))
-    locked.chmod(0)
-    try:
-        if os.geteuid() == 0:  # root reads anyway: the recording opens
-            assert open_source(locked).counts == open_source(sessions["mcap"][1]).counts
-        else:
-            with pytest.raises(SourceError, match="cannot be read"):
-                open_source(locked)
-    finally:
-        locked.chmod(0o644)
-
-
-def test_oversized_record_is_refused(tmp_path):
-    path = tmp_path / "huge.mcap"
-    with open(path, "wb") as fh:  # a sparse file whose only record claims 600 MB
-        fh.write(b"\x89MCAP0\r\n" + bytes([0x05]) + (600 * 2**20).to_bytes(8, "little"))
-        fh.truncate(8 + 9 + 600 * 2**20 + 100)
-    with pytest.raises(SourceError, match=f"limit of {MAX_RECORD_BYTES}"):
-        open_source(path)
-
-
-# -- rosbag2 repairs (synth bags edited) --------------------------------------------------------------
-
-
-def test_metadata_disagreeing_with_storage_is_repaired(sessions, tmp_path):
-    for fmt in ("ros2-sqlite3", "ros2-mcap"):
-        bag = shutil.copytree(sessions[fmt][1], tmp_path / fmt)
-        meta = bag / "metadata.yaml"
-        text = meta.read_text()
-        assert "message_count: 400" in text
-        meta.write_text(text.replace("message_count: 400", "message_count: 5").replace("reliability: 1", "reliability: 2"))
-        src = open_source(bag)
-        assert src.stats.repaired and src.counts["/glove/tactile"] == 400
-        assert any("disagrees" in w and "/glove/tactile" in w for w in src.stats.warnings)
-        assert len(list(src.read({"tactile": "/glove/tactile"}))) == 400
-        meta.unlink()
-        src = open_source(bag)
-        assert src.stats.repaired and any("no metadata.yaml" in w for w in src.stats.warnings)
-        assert len(list(src.read({"tactile": "/glove/tactile"}))) == 400
-
-
-def test_zstd_file_compressed_bag(sessions, tmp_path):
-    import zstandard
-
-    bag = shutil.copytree(sessions["ros2-sqlite3"][1], tmp_path / "zbag")
-    db = next(bag.glob("*.db3"))
-    (bag / (db.name + ".zstd")).write_bytes(zstandard.ZstdCompressor().compress(db.read_bytes()))
-    db.unlink()
-    meta = bag / "metadata.yaml"
-    text = meta.read_text().replace(f"- {db.name}", f"- {db.name}.zstd").replace(f"path: {db.name}", f"path: {db.name}.zstd")
-    meta.write_text(text.replace('compression_format: ""', "compression_format: zstd").replace('compression_mode: ""', "compression_mode: FILE"))
-    src = open_source(bag)
-    assert not src.stats.repaired, src.stats.warnings
-    assert len(list(src.read({"tactile": "/glove/tactile"}))) == 400
-    src.close()
 
 
 # -- other encodings in MCAP --------------------------------------------------------------------------
@@ -422,50 +305,3 @@ def test_probe_reports_profile_mismatch_and_damage(sessions, tmp_path, capsys):
         assert cli_main(["probe", str(SAMPLES / "rosbag2_older" / "test_bag.bag")]) == 0
         out = capsys.readouterr().out
         assert "no match" in out and "required role" in out and "string_topic" in out
-
-
-def test_source_error_messages_are_plain(tmp_path):
-    """A SourceError says what was found and expected, in one line, without a traceback."""
-    p = tmp_path / "x.bag"
-    p.write_bytes(b"#ROSBAG V1.2\n" + b"\0" * 64)
-    with pytest.raises(SourceError, match="1.2.*2.0"):
-        open_source(p)
-    buf = io.StringIO(str(SourceError("x")))
-    assert buf.read() == "x"
-
-
-@pytest.mark.parametrize("fmt", ["mcap", "ros1", "ros2-sqlite3"])
-def test_random_damage_never_escapes_as_a_traceback(sessions, tmp_path, fmt):
-    """Flipped bytes and cuts anywhere: a SourceError, or a source that reads to its end."""
-    src_path = sessions[fmt][1]
-    data_file = src_path if src_path.is_file() else next(src_path.glob("*.db3"))
-    blob = data_file.read_bytes()
-    rng = np.random.default_rng(0)
-    outcomes = set()
-    for k in range(25):
-        work = tmp_path / f"{k}"
-        target = work / (src_path.name if src_path.is_file() else data_file.name)
-        if src_path.is_dir():
-            shutil.copytree(src_path, work)
-        else:
-            work.mkdir()
-        mutated = bytearray(blob)
-        if k % 3 == 0:
-            mutated = mutated[: int(rng.integers(1, len(blob)))]
-        else:
-            for at in rng.integers(0, len(blob), size=int(rng.integers(1, 40))):
-                mutated[at] ^= 0xFF
-        target.write_bytes(bytes(mutated))
-        try:
-            src = open_source(work if src_path.is_dir() else target)
-            n = sum(1 for _ in src.read(detect(src.topics))) if src.topics else 0
-            outcomes.add("read")
-            assert n >= 0
-        except SourceError as exc:
-            assert str(work) in str(exc)
-            outcomes.add("error")
-        except Exception as exc:  # noqa: BLE001
-            if not isinstance(exc, ProfileMismatch):
-                raise
-            outcomes.add("mismatch")
-    assert outcomes  # ran

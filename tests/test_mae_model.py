@@ -171,3 +171,71 @@ def test_checkpoint_round_trip(tmp_path):
     assert meta["step"] == 1
     # every file is safetensors or JSON: nothing to unpickle
     assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors", "state.json", "state.safetensors"]
+
+
+@pytest.mark.parametrize("modalities,tactile_loss,loss_on", [("VT", "mse", "masked"), ("VT", "bce", "all"),
+                                                             ("V", "mse", "masked"), ("T", "bce", "masked")])
+def test_forward_loss_is_the_papers_loss(modalities, tactile_loss, loss_on):
+    """forward = encoder + decoder + forward_loss; the loss written out here from the MAE recipe."""
+    m = small(modalities=modalities, tactile_loss=tactile_loss, loss_on=loss_on, lambda_v=2.0)
+    x, t = batch()
+    out = m(x, t, generator=torch.Generator().manual_seed(1))
+    expected = torch.zeros(())
+    if "V" in modalities:
+        target = m.patchify(x)
+        target = (target - target.mean(-1, keepdim=True)) / (target.var(-1, keepdim=True) + 1e-6) ** 0.5
+        per_patch = ((out.pred_image - target) ** 2).mean(-1)
+        w = out.mask_image if loss_on == "masked" else torch.ones_like(out.mask_image)
+        torch.testing.assert_close(out.loss_image, (per_patch * w).sum() / w.sum())
+        expected = expected + 2.0 * out.loss_image
+    if "T" in modalities:
+        p = out.pred_tactile
+        per = -(t * torch.log(torch.sigmoid(p)) + (1 - t) * torch.log(1 - torch.sigmoid(p))) if tactile_loss == "bce" \
+            else (p - t) ** 2
+        w = out.mask_tactile if loss_on == "masked" else torch.ones_like(out.mask_tactile)
+        torch.testing.assert_close(out.loss_tactile, (per * w).sum() / w.sum())
+        expected = expected + 10.0 * out.loss_tactile
+    torch.testing.assert_close(out.loss, expected)
+    masks = {k: v for k, v in (("image", out.mask_image), ("tactile", out.mask_tactile)) if v is not None}
+    again = m.forward_loss(x, t, out.pred_image, out.pred_tactile, masks)
+    assert all((a is None and b is None) or torch.equal(a, b)
+               for a, b in zip(again, (out.loss, out.loss_image, out.loss_tactile)))
+
+
+@pytest.mark.parametrize("modalities", ["VT", "V", "T"])
+def test_encode_tokens_is_the_unmasked_encoder(modalities):
+    """Every token in contract order (IPL, patches, pads) through the blocks; no randomness consumed."""
+    m = small(modalities=modalities).eval()
+    x, t = batch()
+    parts = [m.ipl_token.expand(3, -1, -1)]
+    if "V" in modalities:
+        parts.append(m.image_tokens(x))
+    if "T" in modalities:
+        parts.append(m.tactile_tokens(t))
+    h = torch.cat(parts, dim=1)
+    for blk in m.blocks:
+        h = blk(h)
+    rng = torch.get_rng_state()
+    with torch.no_grad():
+        tokens = m.encode_tokens(x if "V" in modalities else None, t if "T" in modalities else None)
+    assert torch.equal(torch.get_rng_state(), rng)
+    torch.testing.assert_close(tokens, m.norm(h).detach(), rtol=0, atol=0)
+    latent, masks, restore = m.forward_encoder(x, t, masked=False)
+    assert masks == {} == restore and latent.shape == tokens.shape
+
+
+def test_weight_decay_only_on_weight_matrices():
+    """timm's groups with FusionMAE.no_weight_decay(): decay on weight matrices, none on biases, norms,
+    the IPL and mask tokens or the modality embeddings."""
+    from timm.optim import param_groups_weight_decay
+
+    m = small()
+    groups = param_groups_weight_decay(m, 0.05, no_weight_decay_list=m.no_weight_decay())
+    decayed = {id(p) for g in groups if g["weight_decay"] == 0.05 for p in g["params"]}
+    names = {id(p): n for n, p in m.named_parameters()}
+    assert sum(len(g["params"]) for g in groups) == len(names)
+    expect = {n for n, p in m.named_parameters() if p.ndim > 1 and not n.endswith(".bias")
+              and n not in ("ipl_token", "mask_token", "image_embed", "tactile_embed", "decoder_image_embed",
+                            "decoder_tactile_embed")}
+    assert {names[i] for i in decayed} == expect
+    assert {"tactile_weight", "tactile_bias", "patch_embed.proj.weight", "decoder_embed.weight"} <= expect

@@ -8,8 +8,8 @@ Token sequence seen by the encoder (all modalities on, "VT")::
 Image patches and tactile tokens are masked per sample with separate ratios; the encoder sees only the
 visible tokens and the IPL token. The decoder inserts mask tokens back into each modality's full sequence,
 adds its own positions and modality embeddings, and predicts per-patch-normalised pixels and the 20
-tactile values. ``encode`` runs the encoder on every token (no masking) and returns ``h_IPL``, the
-representation policies use.
+tactile values; ``forward_loss`` scores them (as in MAE: ``forward`` = encoder, decoder, loss). ``encode``
+runs the same encoder on every token (no masking) and returns ``h_IPL``, the representation policies use.
 
 Modalities ``V`` (image only) and ``T`` (tactile only) are the paper's ablations; the module then simply
 has no parameters for the missing modality. Everything comes from timm's ``PatchEmbed`` and ``Block``.
@@ -218,6 +218,11 @@ class FusionMAE(nn.Module):
             nn.init.ones_(m.weight)
             nn.init.zeros_(m.bias)
 
+    def no_weight_decay(self) -> set[str]:
+        """Parameters kept out of weight decay besides biases and 1-D ones (timm's convention, read by
+        ``timm.optim.param_groups_weight_decay``): the learned tokens and modality embeddings."""
+        return {name for name, _ in self.named_parameters() if name.endswith(("_token", "_embed"))}
+
     # ---- pixels <-> patches
     def patchify(self, imgs: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, L, p*p*C), patches row-major, each patch (p, p, C) flattened."""
@@ -250,21 +255,24 @@ class FusionMAE(nn.Module):
         return {"encoder": 1 + vis_img + vis_tac, "decoder": 1 + n_img + n_tac}
 
     # ---- encoder / decoder
-    def forward_encoder(self, imgs, tactile, generator=None):
-        """Masked encoding: (latent (B, 1 + visible, D), masks {modality: (B, L)}, ids_restore {modality: ...})."""
+    def forward_encoder(self, imgs, tactile, generator=None, masked: bool = True):
+        """Encoding: (latent (B, 1 + visible, D), masks {modality: (B, L)}, ids_restore {modality: ...}).
+
+        ``masked=False`` keeps every token (no randomness; ``masks`` and ``ids_restore`` are empty).
+        """
         parts, masks, restore = [], {}, {}
-        ref = imgs if self.use_image else tactile
-        b = ref.shape[0]
+        b = (imgs if self.use_image else tactile).shape[0]
+        streams = []
         if self.use_image:
-            x = self.image_tokens(imgs)
-            keep, masks["image"], restore["image"] = random_masking(b, x.shape[1], self.cfg.mask_ratio_image,
-                                                                    x.device, generator)
-            parts.append(_gather(x, keep))
+            streams.append(("image", self.image_tokens, imgs, self.cfg.mask_ratio_image))
         if self.use_tactile:
-            x = self.tactile_tokens(tactile)
-            keep, masks["tactile"], restore["tactile"] = random_masking(b, x.shape[1], self.cfg.mask_ratio_tactile,
-                                                                        x.device, generator)
-            parts.append(_gather(x, keep))
+            streams.append(("tactile", self.tactile_tokens, tactile, self.cfg.mask_ratio_tactile))
+        for name, embed, data, ratio in streams:  # image first: the masks consume ``generator`` in this order
+            x = embed(data)
+            if masked:
+                keep, masks[name], restore[name] = random_masking(b, x.shape[1], ratio, x.device, generator)
+                x = _gather(x, keep)
+            parts.append(x)
         x = torch.cat([self.ipl_token.expand(b, -1, -1), *parts], dim=1)
         for blk in self.blocks:
             x = blk(x)
@@ -307,18 +315,17 @@ class FusionMAE(nn.Module):
             return per_token.mean()
         return (per_token * mask).sum() / mask.sum().clamp_min(1.0)
 
-    def forward(self, images=None, tactile=None, generator: torch.Generator | None = None) -> MAEOutput:
-        latent, masks, restore = self.forward_encoder(images, tactile, generator)
-        pred_image, pred_tactile = self.forward_decoder(latent, restore)
-        loss = latent.new_zeros((), dtype=torch.float32)
+    def forward_loss(self, images, tactile, pred_image, pred_tactile, masks) -> tuple:
+        """(loss, loss_image, loss_tactile) of float32 predictions against the inputs:
+        ``lambda_v`` × image MSE (per-patch-normalised target) + ``lambda_c`` × tactile MSE or BCE, each
+        over the masked tokens (``loss_on="masked"``) or all of them. A missing modality's loss is ``None``."""
+        loss = (pred_image if self.use_image else pred_tactile).new_zeros((), dtype=torch.float32)
         loss_image = loss_tactile = None
         if self.use_image:
-            pred_image = pred_image.float()
             per_patch = ((pred_image - self.image_target(images.float())) ** 2).mean(dim=-1)
             loss_image = self._reduce(per_patch, masks["image"])
             loss = loss + self.cfg.lambda_v * loss_image
         if self.use_tactile:
-            pred_tactile = pred_tactile.float()
             target = tactile.float()
             if self.cfg.tactile_loss == "bce":
                 per_sensor = F.binary_cross_entropy_with_logits(pred_tactile, target, reduction="none")
@@ -326,6 +333,14 @@ class FusionMAE(nn.Module):
                 per_sensor = (pred_tactile - target) ** 2
             loss_tactile = self._reduce(per_sensor, masks["tactile"])
             loss = loss + self.cfg.lambda_c * loss_tactile
+        return loss, loss_image, loss_tactile
+
+    def forward(self, images=None, tactile=None, generator: torch.Generator | None = None) -> MAEOutput:
+        latent, masks, restore = self.forward_encoder(images, tactile, generator)
+        pred_image, pred_tactile = self.forward_decoder(latent, restore)
+        pred_image = None if pred_image is None else pred_image.float()
+        pred_tactile = None if pred_tactile is None else pred_tactile.float()
+        loss, loss_image, loss_tactile = self.forward_loss(images, tactile, pred_image, pred_tactile, masks)
         return MAEOutput(loss, loss_image, loss_tactile, pred_image, pred_tactile,
                          masks.get("image"), masks.get("tactile"))
 
@@ -336,16 +351,7 @@ class FusionMAE(nn.Module):
     # ---- representation
     def encode_tokens(self, images=None, tactile=None) -> torch.Tensor:
         """Encoder output over every token, no masking: (B, 1 + L + T, D); index 0 is the IPL token."""
-        parts = []
-        ref = images if self.use_image else tactile
-        if self.use_image:
-            parts.append(self.image_tokens(images))
-        if self.use_tactile:
-            parts.append(self.tactile_tokens(tactile))
-        x = torch.cat([self.ipl_token.expand(ref.shape[0], -1, -1), *parts], dim=1)
-        for blk in self.blocks:
-            x = blk(x)
-        return self.norm(x)
+        return self.forward_encoder(images, tactile, masked=False)[0]
 
     def encode(self, images=None, tactile=None) -> torch.Tensor:
         """``h_IPL`` (B, D): the IPL token's encoder output with every token visible (what policies use)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -85,12 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=20)
     p.add_argument("--size", default="640x480")
     p.add_argument("--image-size", type=int, default=224)
-    p.add_argument("--rounds", type=int, default=2, help="floor / 1 worker / 2 workers rounds; medians are reported")
+    p.add_argument("--rounds", type=int, default=5, help="floor / 1 worker / 2 workers rounds, alternated; the median "
+                   "ratio and the spread (min-max) over the rounds are reported (an odd number: the median is a round)")
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "vtdex-bench")
     p.add_argument("--memory", action="store_true", help="also measure peak RSS for a long and a 5-minute session")
     p.add_argument("--long-minutes", type=float, default=30)
     p.add_argument("--memory-size", default="160x120", help="frame size of the long sessions (synth time)")
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        p.error("--rounds must be >= 1")
 
     src = synth(args.cache / f"thr-{args.sessions}x{args.seconds}-{args.size}", args.sessions, args.seconds, args.size)
     warm = synth(args.cache / "warm-1x2-160x120", 1, 2, "160x120", seed=3)
@@ -108,11 +112,19 @@ def main(argv: list[str] | None = None) -> int:
                        "ratio_1w_vs_floor": round(one_fps / floor_fps, 3), "ratio_2w_vs_1w": round(two_fps / one_fps, 3)})
     out = {"frames": n, "rounds": rounds}
     for key in ("ratio_1w_vs_floor", "ratio_2w_vs_1w"):
-        out[key] = sorted(r[key] for r in rounds)[len(rounds) // 2]
+        values = [r[key] for r in rounds]
+        out[key] = round(statistics.median(values), 3)
+        out[f"{key}_range"] = [min(values), max(values)]
     print(f"frames {n} (ingested {n1}, {n2}); per round: " + "; ".join(
         f"floor {r['floor_fps']} fps, 1 worker {r['ingest_1w_fps']} ({r['ratio_1w_vs_floor']} x floor), "
         f"2 workers {r['ingest_2w_fps']} ({r['ratio_2w_vs_1w']} x 1 worker)" for r in rounds))
-    print(f"median: 1 worker {out['ratio_1w_vs_floor']} x floor (target >= 0.85); 2 workers {out['ratio_2w_vs_1w']} x 1 worker (target >= 1.6)")
+
+    def spread(key: str) -> str:
+        low, high = out[f"{key}_range"]
+        return f"{out[key]} (range {low}-{high})"
+
+    print(f"median of {len(rounds)} rounds: 1 worker {spread('ratio_1w_vs_floor')} x floor (target >= 0.85); "
+          f"2 workers {spread('ratio_2w_vs_1w')} x 1 worker (target >= 1.6)")
     if args.memory:
         for minutes in (5, args.long_minutes):
             msrc = synth(args.cache / f"mem-{minutes}min-{args.memory_size}", 1, minutes * 60, args.memory_size, seed=9)

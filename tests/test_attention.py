@@ -14,14 +14,8 @@ import torch
 import torch.nn.functional as F
 
 from vtmae.analysis import MaskReader, attention_lift, frame_lifts, lift_report, patch_fractions
-from vtmae.attention import (
-    AttentionMaps,
-    attention_rollout,
-    frame_panel,
-    ipl_attention_maps,
-    overlay,
-    tile,
-)
+from vtmae.attention import AttentionMaps, attention_rollout, ipl_attention_maps
+from vtmae.figures import frame_panel, overlay, tile
 from vtmae.model import FusionMAE, make_config, record_attention
 
 SMALL = dict(image_size=32, patch_size=8, embed_dim=32, depth=2, num_heads=2, decoder_embed_dim=32,
@@ -197,7 +191,7 @@ def test_fused_and_unfused_attention_give_the_same_outputs():
 # ---- drawing -----------------------------------------------------------------------------------------------
 def test_overlay_and_panels_match_frame_sizes():
     from vtdata.layout import load_layout
-    from vtmae.attention import HandPanel
+    from vtmae.figures import HandPanel
 
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (37, 53, 3), np.uint8)

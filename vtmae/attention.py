@@ -11,8 +11,8 @@ of the attention matrices (:func:`vtmae.model.record_attention`).
   chosen one or every block (``layer="last" | int | "all"``); or attention rollout (Abnar & Zuidema 2020:
   average the heads, add the identity for the residual, renormalise rows, multiply through the blocks).
 * :func:`store_attention` does the same for frames of a store (random access, like ``vtmae encode``).
-* :func:`overlay`, :func:`frame_panel`, :func:`export` draw and write them: an overlay per frame with the
-  20 pads beside it in their hand layout, a grid per session, an MP4 per session, and the raw maps in one
+* :func:`export` writes them: an overlay per frame with the 20 pads beside it in their hand layout, a grid
+  per session, an MP4 per session (drawn by :mod:`vtmae.figures`), and the raw maps in one
   ``attention.npz``. ``vtmae attention`` is the command line.
 """
 
@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 import torch
 
+from vtmae.data import frames_table, normalise
+from vtmae.figures import HandPanel, auto_zoom, frame_panel, imwrite, overlay, tile, write_video
 from vtmae.model import FusionMAE, record_attention
 
 LAYERS = ("last", "all")
@@ -104,8 +106,6 @@ class AttentionMaps:
 # ---- computing ------------------------------------------------------------------------------------------
 def _as_input(model: FusionMAE, images, device) -> torch.Tensor:
     """Model input from normalised float tensors (as-is) or uint8 frames (N, H, W, 3) / (N, 3, H, W)."""
-    from vtmae.encode import normalise
-
     if isinstance(images, torch.Tensor) and images.is_floating_point():
         return images.to(device)
     x = np.asarray(images.cpu() if isinstance(images, torch.Tensor) else images)
@@ -236,7 +236,6 @@ def store_attention(model: FusionMAE, data, sessions: list[str] | None = None, s
     ``stride``-th frame), with session ids, frame indices, timestamps, contacts and, on request, the
     frames (store resolution) and hand/object masks. ``data`` is a store path (or list), or a Dataset."""
     import vtdata
-    from vtmae.encode import frames_table
 
     ds = vtdata.open(data) if isinstance(data, (str, Path, list, tuple)) else data
     try:
@@ -273,126 +272,7 @@ def store_attention(model: FusionMAE, data, sessions: list[str] | None = None, s
     return maps
 
 
-# ---- drawing --------------------------------------------------------------------------------------------
-def _lut(cmap: str) -> np.ndarray:
-    import matplotlib as mpl
-
-    return (mpl.colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
-
-
-def upsample(grid: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """A (gh, gw) map to (H, W) by bilinear interpolation (values keep their scale, not their sum)."""
-    h, w = size
-    return cv2.resize(np.asarray(grid, np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-
-
-def overlay(frame: np.ndarray, grid: np.ndarray, alpha: float = 0.5, cmap: str = "jet", vmax: float | None = None,
-            vmin: float = 0.0) -> np.ndarray:
-    """The map upsampled to the frame and blended over it: (H, W, 3) uint8, the frame's own size.
-
-    Colour scale ``[vmin, vmax]`` (default: the map's maximum, so the map's peak is the hottest colour).
-    """
-    frame = np.asarray(frame, np.uint8)
-    h, w = frame.shape[:2]
-    up = upsample(grid, (h, w))
-    top = float(up.max()) if vmax is None else float(vmax)
-    scaled = np.clip((up - vmin) / max(top - vmin, 1e-12), 0.0, 1.0)
-    colour = _lut(cmap)[(scaled * 255).astype(np.uint8)]
-    rgb = frame if frame.ndim == 3 else np.repeat(frame[..., None], 3, axis=2)
-    return ((1.0 - alpha) * rgb + alpha * colour).round().clip(0, 255).astype(np.uint8)
-
-
-class HandPanel:
-    """Renders the 20 pads in their hand layout (``vtdata.plot.hand_diagram``) to RGB arrays of a fixed
-    pixel size: pad colour = attention (``cmap``), pads in contact outlined in red, a caption on top."""
-
-    def __init__(self, layout, height: int, width: int | None = None, cmap: str = "viridis"):
-        import matplotlib
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        from vtdata.plot import hand_diagram
-
-        self.height, self.width = int(height), int(width or height)
-        dpi = 100
-        self.fig = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)  # no pyplot, no global state
-        self.canvas = FigureCanvasAgg(self.fig)
-        self.ax = self.fig.add_axes((0.02, 0.08, 0.96, 0.72))
-        self.layout = layout
-        self.patches = hand_diagram(self.ax, np.zeros(len(layout)), layout, cmap=cmap)
-        for lbl in self.ax.get_xticklabels():
-            lbl.set_fontsize(max(3, self.height / 45))
-        self.cmap = matplotlib.colormaps[cmap]
-        self.text = self.fig.text(0.5, 0.98, "", ha="center", va="top", fontsize=max(3.5, self.height / 30))
-
-    def render(self, values: np.ndarray | None, contact: np.ndarray | None = None, vmax: float | None = None,
-               caption: str = "") -> np.ndarray:
-        vals = np.zeros(len(self.layout)) if values is None else np.asarray(values, float)
-        top = float(vals.max()) if vmax is None else float(vmax)
-        for k, p in enumerate(self.patches.values()):
-            p.set_facecolor("#dddddd" if values is None else self.cmap(float(np.clip(vals[k] / max(top, 1e-12), 0, 1))))
-            on = contact is not None and bool(contact[k])
-            p.set_edgecolor("#e00000" if on else "#444444")
-            p.set_linewidth(max(1.0, self.height / 60) if on else 0.6)
-        self.text.set_text(caption)
-        self.canvas.draw()
-        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
-
-
-def auto_zoom(frame_height: int, target: int = 192) -> int:
-    """An integer zoom that makes small store frames readable (1 for frames of ``target`` px or more)."""
-    return max(1, math.ceil(target / max(frame_height, 1)))
-
-
-def frame_panel(frame: np.ndarray, maps: np.ndarray, pads: HandPanel | None, pad_values=None, contact=None,
-                zoom: int = 1, alpha: float = 0.5, cmap: str = "jet", vmax: float | None = None,
-                pad_vmax: float | None = None, caption: str = "") -> np.ndarray:
-    """One frame: the overlay of every map in ``maps`` ((k, gh, gw) or (gh, gw)) side by side, each
-    ``zoom`` × the frame's size, then the hand panel. (zoom·H, k·zoom·W + panel width, 3) uint8."""
-    maps = np.asarray(maps)
-    maps = maps[None] if maps.ndim == 2 else maps
-    tiles = [overlay(frame, m, alpha, cmap, vmax) for m in maps]
-    if zoom > 1:
-        tiles = [cv2.resize(t, (t.shape[1] * zoom, t.shape[0] * zoom), interpolation=cv2.INTER_NEAREST) for t in tiles]
-    if pads is not None:
-        tiles.append(pads.render(pad_values, contact, pad_vmax, caption))
-    return np.concatenate(tiles, axis=1)
-
-
-def tile(images: list[np.ndarray], cols: int) -> np.ndarray:
-    """Images of one size on a grid, ``cols`` wide (blank tiles fill the last row)."""
-    h, w = images[0].shape[:2]
-    rows = math.ceil(len(images) / cols)
-    out = np.full((rows * h, cols * w, 3), 255, np.uint8)
-    for i, im in enumerate(images):
-        r, c = divmod(i, cols)
-        out[r * h:(r + 1) * h, c * w:(c + 1) * w] = im
-    return out
-
-
-def write_video(path: str | Path, images: list[np.ndarray], fps: float) -> Path:
-    """RGB frames to an MP4 (OpenCV's ``mp4v``); odd sizes are padded to even."""
-    h, w = images[0].shape[:2]
-    he, we = h + h % 2, w + w % 2
-    path = Path(path)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (we, he))
-    if not writer.isOpened():
-        raise RuntimeError(f"OpenCV cannot write MP4 (mp4v) to {path}")
-    try:
-        for im in images:
-            if (he, we) != im.shape[:2]:
-                im = cv2.copyMakeBorder(im, 0, he - h, 0, we - w, cv2.BORDER_CONSTANT, value=(255, 255, 255))
-            writer.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
-    return path
-
-
-def _imwrite(path: Path, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise RuntimeError(f"cannot write {path}")
-
-
+# ---- writing ----------------------------------------------------------------------------------------
 def save_npz(path: str | Path, maps: AttentionMaps, **attrs) -> Path:
     """The raw maps in one ``.npz`` (loads with ``allow_pickle=False``): ``maps`` (frames, [layer], [head],
     gh, gw) on the patch grid, ``image_share``, ``tactile_share``, ``tactile_attention`` (touch models),
@@ -455,17 +335,17 @@ def export(maps: AttentionMaps, out: str | Path, layout=None, video: bool = Fals
             caption = f"frame {fi}  {t:.2f} s\n{share}  ({n_on} pad{'' if n_on == 1 else 's'} on)"
             strip = np.concatenate([overlay(maps.frames[i], m, alpha, cmap, vmax) for m in disp[i]], axis=1)
             if frame_pngs:
-                _imwrite(sdir / f"overlay_{fi:06d}.png", strip)
+                imwrite(sdir / f"overlay_{fi:06d}.png", strip)
             panel = frame_panel(maps.frames[i], disp[i], pads, None if pad_vals is None else pad_vals[i],
                                 None if maps.contact is None else maps.contact[i], zoom, alpha, cmap, vmax, pvmax,
                                 caption)
             if frame_pngs:
-                _imwrite(sdir / f"frame_{fi:06d}.png", panel)
+                imwrite(sdir / f"frame_{fi:06d}.png", panel)
             panels.append(panel)
         picked = pick_frames(len(panels), grid_frames)
         rows = math.ceil(len(picked) / grid_cols)
         grid = tile([panels[j] for j in picked], math.ceil(len(picked) / rows))  # balanced: 6 -> 2 x 3
-        _imwrite(sdir / "grid.png", grid)
+        imwrite(sdir / "grid.png", grid)
         entry = {"frames": len(idx), "grid": str(sdir / "grid.png")}
         if video:
             ts = maps.timestamps_ns[idx] if maps.timestamps_ns is not None else None
@@ -504,11 +384,8 @@ def attention_command(checkpoint, data, out, sessions=None, split=None, layer="l
     model, _ = load_model(checkpoint, device)
     ds = vtdata.open(data)
     try:
-        if not sessions and split:
-            from vtmae.encode import frames_table
-
-            if not len(frames_table(ds, split)):
-                split = None  # like `vtmae reconstruct`: fall back to every frame
+        if not sessions and split and not len(frames_table(ds, split)):
+            split = None  # like `vtmae reconstruct`: fall back to every frame
         maps = store_attention(model, ds, sessions=sessions, split=split, stride=stride, layer=layer, heads=heads,
                                rollout=rollout, batch_size=batch_size)
         layout = ds.layout

@@ -14,15 +14,15 @@ import numpy as np
 import torch
 
 from vtmae.checkpoint import load_model
-from vtmae.encode import frame_images, frames_table, normalise
-from vtmae.train import IMAGENET_MEAN, IMAGENET_STD
-
-
-def _to_rgb(x: torch.Tensor) -> np.ndarray:
-    """ImageNet-normalised (3, H, W) -> (H, W, 3) in [0, 1]."""
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    return (x.float().cpu() * std + mean).clamp(0, 1).permute(1, 2, 0).numpy()
+from vtmae.data import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    frame_images,
+    frames_table,
+    normalise,
+    tactile_tensor,
+    to_rgb,
+)
 
 
 def pick_frames(df, n: int, seed: int):
@@ -48,7 +48,7 @@ def reconstruct(checkpoint: str | Path, data: list[str], out: str | Path, n: int
         df = frames_table(ds, None)
     rows = pick_frames(df, n, seed)
     images = normalise(frame_images(ds, rows, cfg.image_size), device)
-    tactile = torch.from_numpy(np.stack(rows["tactile"].to_numpy()).astype(np.float32)).to(device)
+    tactile = tactile_tensor(rows, device)
     g = torch.Generator(device=device)
     g.manual_seed(seed)
     res = model(images if model.use_image else None, tactile if model.use_tactile else None, generator=g)
@@ -81,7 +81,7 @@ def reconstruct(checkpoint: str | Path, data: list[str], out: str | Path, n: int
         for j, (title, value) in enumerate(cols):
             ax = axes[i, j]
             if isinstance(value, torch.Tensor):
-                ax.imshow(_to_rgb(value[i]))
+                ax.imshow(to_rgb(value[i]))
             else:
                 ax.imshow(layout.vector_to_grid(value[i], fill=np.nan), cmap=cmap, vmin=0, vmax=1)
                 if title == "pads predicted":  # outline the masked pads

@@ -96,7 +96,7 @@ class Features:
         """``h_IPL`` (B, D) of a batch: one batched encoder forward."""
         import torch
 
-        from vtmae.encode import normalise
+        from vtmae.data import normalise
 
         with torch.inference_mode():
             images = tactile = None

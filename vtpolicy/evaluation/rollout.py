@@ -145,7 +145,7 @@ def _write_video(out: Path, ep: Episode, fps: float) -> None:
     import hashlib
 
     from vtdata.store.files import safe_name
-    from vtmae.attention import write_video
+    from vtmae.figures import write_video
 
     frames = ep.video
     j = ep.job

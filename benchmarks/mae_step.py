@@ -26,9 +26,10 @@ import time
 from pathlib import Path
 
 import torch
+from timm.optim import param_groups_weight_decay
 
+from vtmae.data import prepare_batch
 from vtmae.model import FusionMAE, make_config
-from vtmae.train import param_groups, prepare_batch
 
 
 def _sync(device: torch.device) -> None:
@@ -44,7 +45,8 @@ class Stepper:
     def __init__(self, cfg, device, bf16: bool, batch: int, seed: int = 0):
         torch.manual_seed(seed)
         self.model = FusionMAE(cfg).to(device).train()
-        self.opt = torch.optim.AdamW(param_groups(self.model, 0.05), lr=1e-4, betas=(0.9, 0.95))
+        groups = param_groups_weight_decay(self.model, 0.05, no_weight_decay_list=self.model.no_weight_decay())
+        self.opt = torch.optim.AdamW(groups, lr=1e-4, betas=(0.9, 0.95))
         self.device, self.bf16, self.batch = device, bf16, batch
         g = torch.Generator().manual_seed(seed)
         self.images = torch.randn(batch, 3, cfg.image_size, cfg.image_size, generator=g).to(device)

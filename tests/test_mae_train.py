@@ -173,7 +173,7 @@ def test_learns_tactile_from_pixels_and_exports(store, tmp_path):
     assert table.num_rows == ds.frames(columns=["session_id"]).num_rows
     h = np.asarray(table["h_ipl"].combine_chunks().flatten()).reshape(table.num_rows, 96)
     assert np.isfinite(h).all()
-    from vtmae.encode import frame_images, frames_table, normalise
+    from vtmae.data import frame_images, frames_table, normalise
 
     m, _ = ckpt_io.load_model(run)
     df = frames_table(ds, None).iloc[:4]
@@ -191,3 +191,58 @@ def test_learns_tactile_from_pixels_and_exports(store, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     meta = json.loads((fig_dir / "reconstruction.json").read_text())
     assert len(meta["frames"]) == 3 and 0 <= meta["masked_tactile_acc"] <= 1
+
+
+def _formula_lr(step: int, lr: float, warmup: int, total: int, min_lr: float) -> float:
+    """The schedule as vtmae wrote it by hand before timm: linear warm-up (step s: lr (s + 1) / warmup),
+    then cosine from the peak at step ``warmup`` to ``min_lr`` at ``total``."""
+    total = max(total, 1)
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+    return min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@pytest.mark.parametrize("lr,warmup,total,min_lr", [(1e-3, 5, 36, 0.0), (1.5e-4 * 96 / 256, 10, 100, 1e-6),
+                                                    (3e-4, 0, 10, 0.0), (1e-3, 1, 2, 0.0), (1e-3, 7, 7, 0.0),
+                                                    (1e-3, 9, 5, 0.0), (2e-4, 40, 4000, 1e-5), (1e-3, 0, 1, 0.0)])
+def test_lr_per_step_is_warmup_then_cosine(lr, warmup, total, min_lr):
+    """timm's CosineLRScheduler, stepped per optimizer step, gives the formula's lr at every step (to float
+    rounding: the two evaluate the same expression in a different order)."""
+    from vtmae.engine_pretrain import schedule_index
+    from vtmae.train import make_schedule
+
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(2))], lr=lr)
+    sched = make_schedule(opt, warmup, total, min_lr)
+    got = []
+    for step in range(total + 3):  # past the end: min_lr
+        sched.step_update(schedule_index(step, warmup))
+        got.append(opt.param_groups[0]["lr"])
+    want = [_formula_lr(s, lr, warmup, total, min_lr) for s in range(total + 3)]
+    for s, (a, b) in enumerate(zip(got, want)):
+        assert abs(a - b) <= 4 * math.ulp(lr) and math.isclose(a, b, rel_tol=1e-11, abs_tol=1e-300), (s, a, b)
+    if 0 < warmup < total:
+        assert got[warmup - 1] == got[warmup] == lr  # the peak: last warm-up step and first cosine step
+    assert got[0] == (lr / warmup if warmup else lr)
+
+
+def test_checkpoint_of_the_old_scheduler_loads_but_does_not_resume(store, tmp_path, capsys):
+    """A checkpoint written with the hand-written scheduler's state: encode still reads it; --resume
+    refuses in one line instead of continuing on a different schedule."""
+    from vtmae.model import FusionMAE, make_config
+
+    model = FusionMAE(make_config("tiny", image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2,
+                                  decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    run = tmp_path / "old"
+    path = ckpt_io.save_checkpoint(run / "checkpoints" / "step_00000004", model, model.cfg, opt, {
+        "step": 4, "epoch": 0, "steps_per_epoch": 9, "total_steps": 36, "world_size": 1,
+        "scheduler": {"lr": 1e-3, "warmup": 5, "total": 36, "min_lr": 0.0, "step": 4}})
+    ckpt_io.mark_latest(run, path)
+    out = tmp_path / "h.parquet"
+    assert main(["encode", "--checkpoint", str(run), "--data", str(store), "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["train", "--data", str(store), "--out", str(run), *TINY, "--num-workers", "0", "--no-progress",
+                 "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot be resumed exactly" in err and str(path) in err

@@ -4,9 +4,11 @@ IPL attention maps."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+import typing
 
-from vtmae.model import MODALITIES, PRESETS
+from vtmae.model import MODALITIES, MAEConfig
 
 MODEL_FLAGS = {  # flag -> (MAEConfig field, type, help)
     "--image-size": ("image_size", int, "input size in pixels (square)"),
@@ -24,70 +26,72 @@ MODEL_FLAGS = {  # flag -> (MAEConfig field, type, help)
 }
 
 
+def add_config_options(p, cls) -> None:
+    """One argparse option per dataclass field that has a ``help`` (``vtmae.train._opt``): flag, type,
+    default and help come from the field, so each default is stated once (in the dataclass)."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if "help" not in f.metadata:
+            continue
+        cli = dict(f.metadata)
+        text, flag = cli.pop("help"), cli.pop("flag", "--" + f.name.replace("_", "-"))
+        if isinstance(f.default, bool):  # a switch that flips the default
+            p.add_argument(flag, dest=f.name, action="store_false" if f.default else "store_true", help=text)
+            continue
+        typ = next((t for t in typing.get_args(hints[f.name]) if t is not type(None)), hints[f.name])
+        if typing.get_origin(typ) is list:
+            cli.setdefault("nargs", "+")
+            typ = typing.get_args(typ)[0]
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if not required and f.default is not None:
+            text += " (default: %(default)s)"
+        p.add_argument(flag, type=typ, required=required, default=None if required else f.default, help=text,
+                       **cli)
+
+
 def _train_parser(sub) -> None:
+    from vtmae.train import TrainConfig
+
     p = sub.add_parser("train", help="pretrain the MAE on store shards (DDP under torchrun)",
                        description="Pretrain the fusion MAE on the train split of one or more stores; validation "
                                    "loss on the val split every epoch. Writes RUN/metrics.csv (and TensorBoard "
                                    "events when tensorboard is installed), RUN/checkpoints/step_*/ (safetensors "
                                    "+ JSON) and RUN/latest.json. Multi-GPU / multi-node: "
                                    "`torchrun --nproc-per-node N -m vtmae.cli train ...`.")
-    p.add_argument("--data", nargs="+", required=True, metavar="STORE", help="store directories")
-    p.add_argument("--out", required=True, metavar="RUN", help="run directory")
-    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
-                   help="tiny: 112 px, dim 192, depth 4 (CPU); vits: the paper's ViT-S/16 at 224 px")
-    p.add_argument("--modalities", default=None, choices=MODALITIES, help="VT fusion (default), V or T ablations")
+    add_config_options(p, TrainConfig)
+    m = p.add_argument_group("model", "MAEConfig settings over the preset (sizes default to the preset's)")
+    default = {f.name: f.default for f in dataclasses.fields(MAEConfig)}
+    m.add_argument("--modalities", default=None, choices=MODALITIES,
+                   help=f"VT fusion, V or T ablations (default: {default['modalities']})")
     for flag, (_, typ, text) in MODEL_FLAGS.items():
-        p.add_argument(flag, type=typ, default=None, help=text + " (default: the preset's)")
-    p.add_argument("--tactile-loss", choices=("mse", "bce"), default=None, help="tactile loss (default mse)")
-    p.add_argument("--loss-on", choices=("masked", "all"), default=None, help="loss on masked tokens only (default) or all")
-    p.add_argument("--no-norm-pix-loss", action="store_true", help="raw pixels as the image target")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps (sets the schedule)")
-    p.add_argument("--batch-size", type=int, default=64, help="per process and micro-batch")
-    p.add_argument("--accum-steps", type=int, default=1, help="gradient accumulation micro-batches per step")
-    p.add_argument("--lr", type=float, default=None, help="absolute peak lr (default: base-lr x effective batch / 256)")
-    p.add_argument("--base-lr", type=float, default=1.5e-4)
-    p.add_argument("--min-lr", type=float, default=0.0)
-    p.add_argument("--warmup-epochs", type=float, default=1.0)
-    p.add_argument("--warmup-steps", type=int, default=None, help="overrides --warmup-epochs")
-    p.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay, on weight matrices only")
-    p.add_argument("--num-workers", type=int, default=2, help="loader worker processes")
-    p.add_argument("--shuffle-buffer", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-every", type=int, default=0, metavar="N",
-                   help="also checkpoint every N optimizer steps (checkpoints are always written at epoch ends)")
-    p.add_argument("--keep", type=int, default=2, help="checkpoints to keep")
-    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
-                   help="continue exactly from a checkpoint (default: RUN's latest)")
-    p.add_argument("--amp", choices=("auto", "bf16", "none"), default="auto",
-                   help="auto: bf16 autocast on CUDA devices that support it, float32 otherwise")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--no-val", action="store_true", help="skip validation")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--log-every", type=int, default=1, help="train rows in metrics.csv every N steps")
+        m.add_argument(flag, type=typ, default=None, help=text)
+    m.add_argument("--tactile-loss", choices=("mse", "bce"), default=None,
+                   help=f"tactile loss (default: {default['tactile_loss']})")
+    m.add_argument("--loss-on", choices=("masked", "all"), default=None,
+                   help=f"loss on masked tokens only or all (default: {default['loss_on']})")
+    m.add_argument("--no-norm-pix-loss", action="store_true", help="raw pixels as the image target")
 
 
 def _run_train(args) -> int:
-    from vtmae.train import NonFiniteLoss, TrainConfig, cleanup_distributed, train
+    from vtmae.train import CannotResume, NonFiniteLoss, TrainConfig, cleanup_distributed, train
 
     model = {field: getattr(args, flag[2:].replace("-", "_")) for flag, (field, _, _) in MODEL_FLAGS.items()}
     model.update(modalities=args.modalities, tactile_loss=args.tactile_loss, loss_on=args.loss_on)
     if args.no_norm_pix_loss:
         model["norm_pix_loss"] = False
     model = {k: v for k, v in model.items() if v is not None}
-    tc = TrainConfig(
-        data=args.data, out=args.out, preset=args.preset, model=model, epochs=args.epochs, max_steps=args.max_steps,
-        batch_size=args.batch_size, accum_steps=args.accum_steps, lr=args.lr, base_lr=args.base_lr,
-        min_lr=args.min_lr, warmup_epochs=args.warmup_epochs, warmup_steps=args.warmup_steps,
-        weight_decay=args.weight_decay, num_workers=args.num_workers, shuffle_buffer=args.shuffle_buffer,
-        seed=args.seed, save_every=args.save_every, keep=args.keep,
-        resume=(args.out if args.resume == "" else args.resume), amp=args.amp, device=args.device,
-        val=not args.no_val, progress=not args.no_progress, log_every=args.log_every)
+    options = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if "help" in f.metadata}
+    if options["resume"] == "":  # bare --resume: the run directory's latest checkpoint
+        options["resume"] = args.out
+    tc = TrainConfig(**options, model=model)
     try:
         summary = train(tc)
     except NonFiniteLoss as exc:
         print(f"vtmae train: {exc}", file=sys.stderr)
         return 3
+    except CannotResume as exc:
+        print(f"vtmae train: {exc}", file=sys.stderr)
+        return 2
     finally:
         cleanup_distributed()
     first, last = summary["val_first"], summary["val_last"]

@@ -1,14 +1,21 @@
 """``vtmae train``: MAE pretraining on store shards, single process or DDP (torchrun).
 
+This module is the set-up (config, ranks, model, loaders, AdamW with timm's weight-decay groups, timm's
+warm-up + cosine schedule, metrics, resume) and the epoch sequence; the loop of optimizer steps,
+validation and checkpoints is :mod:`vtmae.engine_pretrain`.
+
 Determinism and exact resume
     * Model init is seeded (same on every rank).
     * The loader's order is a function of (seed, epoch) (``set_epoch``), and every rank gets the same
       number of batches.
     * The masks of optimizer step ``s``, micro-batch ``k`` on rank ``r`` come from a generator seeded with
       (seed, r, s, k), so they do not depend on how the run got to step ``s``.
-    * A checkpoint stores weights, optimizer state, scheduler step and RNG states. On ``--resume`` the
-      run re-enters epoch ``step // steps_per_epoch`` with ``set_epoch`` and skips the batches already
-      consumed in it, so the remaining steps see exactly the data and masks of an uninterrupted run.
+    * The lr is a function of the optimizer step (``CosineLRScheduler.step_update`` before each step).
+    * A checkpoint stores weights, optimizer state, scheduler state, the step and RNG states. On
+      ``--resume`` the run re-enters epoch ``step // steps_per_epoch`` with ``set_epoch`` and skips the
+      batches already consumed in it, so the remaining steps see exactly the data and masks of an
+      uninterrupted run. Checkpoints written before the timm scheduler load for encode, attention and
+      reconstruct, but are not resumed (:class:`CannotResume`).
 """
 
 from __future__ import annotations
@@ -17,94 +24,80 @@ import contextlib
 import csv
 import hashlib
 import json
+import logging
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from timm.optim import param_groups_weight_decay
+from timm.scheduler import CosineLRScheduler
 from tqdm import tqdm
 
 from vtmae import checkpoint as ckpt_io
-from vtmae.model import FusionMAE, MAEConfig, make_config
+from vtmae.engine_pretrain import NonFiniteLoss, Progress, Run, save, train_one_epoch, validate
+from vtmae.model import PRESETS, FusionMAE, MAEConfig, make_config
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+__all__ = ["NonFiniteLoss", "TrainConfig", "CannotResume", "train", "cleanup_distributed"]
+
 CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "lr", "samples_per_s",
               "tactile_acc", "majority_acc", "per_sensor_majority_acc", "wall_s")
 
 
-class NonFiniteLoss(RuntimeError):
-    pass
+class CannotResume(ValueError):
+    """A checkpoint this run cannot continue exactly (the message is one line for the command line)."""
+
+
+def _opt(default=MISSING, help: str = "", **cli):
+    """A TrainConfig field that is also a ``vtmae train`` option: ``help`` and argparse settings (``flag``,
+    ``choices``, ``metavar``, ``nargs``, ``const``) in its metadata; the default is stated here only."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"help": help, **cli})
+    return field(default=default, metadata={"help": help, **cli})
 
 
 @dataclass
 class TrainConfig:
-    data: list[str]
-    out: str
-    preset: str = "tiny"
-    model: dict = field(default_factory=dict)  # MAEConfig overrides
-    epochs: int = 10
-    max_steps: int | None = None  # optimizer steps; also the schedule's length when given
-    batch_size: int = 64  # per rank and micro-batch
-    accum_steps: int = 1
-    lr: float | None = None  # absolute; default base_lr * effective batch / 256
-    base_lr: float = 1.5e-4
-    min_lr: float = 0.0
-    warmup_epochs: float = 1.0
-    warmup_steps: int | None = None
-    weight_decay: float = 0.05
-    betas: tuple[float, float] = (0.9, 0.95)
-    num_workers: int = 2
-    shuffle_buffer: int = 1000
-    seed: int = 0
-    save_every: int = 0  # optimizer steps; checkpoints are also written at every epoch end
-    keep: int = 2
-    resume: str | None = None  # a checkpoint or run directory
-    amp: str = "auto"  # auto (bf16 on CUDA when supported) | bf16 | none
-    device: str = "auto"
-    val: bool = True
-    progress: bool = True
-    log_every: int = 1
+    """A training run. Fields with a ``help`` are ``vtmae train``'s options (``vtmae.cli`` builds them)."""
+
+    data: list[str] = _opt(help="store directories", metavar="STORE")
+    out: str = _opt(help="run directory", metavar="RUN")
+    preset: str = _opt("tiny", "tiny: 112 px, dim 192, depth 4 (CPU); vits: the paper's ViT-S/16 at 224 px",
+                       choices=tuple(sorted(PRESETS)))
+    model: dict = field(default_factory=dict)  # MAEConfig overrides (the CLI's model options)
+    epochs: int = _opt(10, "epochs of the train split")
+    max_steps: int | None = _opt(None, "stop after this many optimizer steps (sets the schedule)")
+    batch_size: int = _opt(64, "per process and micro-batch")
+    accum_steps: int = _opt(1, "gradient accumulation micro-batches per step")
+    lr: float | None = _opt(None, "absolute peak lr (default: base-lr x effective batch / 256)")
+    base_lr: float = _opt(1.5e-4, "peak lr per 256 samples of effective batch, when --lr is not given")
+    min_lr: float = _opt(0.0, "lr at the end of the cosine")
+    warmup_epochs: float = _opt(1.0, "linear warm-up length in epochs")
+    warmup_steps: int | None = _opt(None, "linear warm-up length in optimizer steps; overrides --warmup-epochs")
+    weight_decay: float = _opt(0.05, "AdamW weight decay, on weight matrices only")
+    betas: tuple[float, float] = (0.9, 0.95)  # AdamW
+    num_workers: int = _opt(2, "loader worker processes")
+    shuffle_buffer: int = _opt(1000, "samples in the loader's shuffle buffer")
+    seed: int = _opt(0, "model init, data order and masks")
+    save_every: int = _opt(0, "also checkpoint every N optimizer steps (checkpoints are always written at "
+                              "epoch ends)", metavar="N")
+    keep: int = _opt(2, "checkpoints to keep")
+    resume: str | None = _opt(None, "continue exactly from a checkpoint or run directory (default: RUN's latest)",
+                              nargs="?", const="", metavar="CHECKPOINT")
+    amp: str = _opt("auto", "auto: bf16 autocast on CUDA devices that support it, float32 otherwise; bf16; none",
+                    choices=("auto", "bf16", "none"))
+    device: str = _opt("auto", "auto | cpu | cuda")
+    val: bool = _opt(True, "skip validation", flag="--no-val")
+    progress: bool = _opt(True, "no progress bar", flag="--no-progress")
+    log_every: int = _opt(1, "train rows in metrics.csv every N steps")
 
 
-# ---- schedule
-class WarmupCosine:
-    """Linear warm-up to ``lr`` over ``warmup`` steps, then cosine to ``min_lr`` at ``total``."""
-
-    def __init__(self, lr: float, warmup: int, total: int, min_lr: float = 0.0):
-        self.lr, self.warmup, self.total, self.min_lr = lr, warmup, max(total, 1), min_lr
-        self.step = 0
-
-    def lr_at(self, step: int) -> float:
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        progress = min((step - self.warmup) / max(self.total - self.warmup, 1), 1.0)
-        return self.min_lr + (self.lr - self.min_lr) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    def state_dict(self) -> dict:
-        return {"lr": self.lr, "warmup": self.warmup, "total": self.total, "min_lr": self.min_lr, "step": self.step}
-
-    def load_state_dict(self, d: dict) -> None:
-        self.lr, self.warmup, self.total, self.min_lr, self.step = d["lr"], d["warmup"], d["total"], d["min_lr"], d["step"]
-
-
-def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
-    """Weight decay on weight matrices only: not on biases, norms, tokens or embeddings."""
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        if not p.requires_grad:
-            continue
-        (no_decay if p.ndim <= 1 or name.endswith(".bias") or name.endswith("_token") or name.endswith("_embed")
-         else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-# ---- helpers
+# ---- set-up
 def setup_distributed(device: str) -> tuple[int, int, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
@@ -115,20 +108,6 @@ def setup_distributed(device: str) -> tuple[int, int, torch.device]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if cuda else "gloo")
     return rank, world, dev
-
-
-def prepare_batch(batch: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """uint8 CHW images -> ImageNet-normalised float on ``device``; tactile 0/1 float."""
-    img = batch["image"].to(device, non_blocking=True).float().div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
-    return (img - mean) / std, batch["tactile"].to(device, non_blocking=True).float()
-
-
-def mask_generator(device: torch.device, seed: int, rank: int, step: int, micro: int) -> torch.Generator:
-    g = torch.Generator(device=device)
-    g.manual_seed(((seed * 1_000_003 + rank) * 1_000_033 + step) * 64 + micro)
-    return g
 
 
 def autocast_context(amp: str, device: torch.device):
@@ -192,53 +171,6 @@ class Metrics:
                 self.tb.close()
 
 
-def _all_reduce(t: torch.Tensor, world: int) -> torch.Tensor:
-    if world > 1:
-        dist.all_reduce(t)
-    return t
-
-
-@torch.no_grad()
-def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int, autocast) -> dict:
-    """Validation loss with fixed masks, and the masked-tactile accuracy against majority baselines."""
-    was_training = model.training
-    model.eval()
-    loader.set_epoch(0)
-    t = model.cfg.num_tactile
-    sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, loss_image, loss_tactile, batches
-    counts = torch.zeros(3, t, dtype=torch.float64, device=device)  # masked, masked positives, correct
-    for i, batch in enumerate(loader):
-        imgs, tac = prepare_batch(batch, device)
-        with autocast():
-            out = model(imgs, tac, generator=mask_generator(device, seed + 7919, rank, i, 0))
-        sums += torch.tensor([out.loss.item(), _item(out.loss_image), _item(out.loss_tactile), 1.0],
-                             dtype=torch.float64, device=device)
-        if out.mask_tactile is not None:
-            m = out.mask_tactile.double()
-            pred = (model.tactile_probability(out.pred_tactile) > 0.5).double()
-            counts[0] += m.sum(0)
-            counts[1] += (m * tac).sum(0)
-            counts[2] += (m * (pred == tac)).sum(0)
-    _all_reduce(sums, world)
-    _all_reduce(counts, world)
-    model.train(was_training)
-    n = max(sums[3].item(), 1.0)
-    res = {"loss": sums[0].item() / n, "loss_image": sums[1].item() / n if model.use_image else None,
-           "loss_tactile": sums[2].item() / n if model.use_tactile else None,
-           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None}
-    total = counts[0].sum().item()
-    if model.use_tactile and total > 0:
-        pos = counts[1]
-        res["tactile_acc"] = counts[2].sum().item() / total
-        res["majority_acc"] = max(pos.sum().item(), total - pos.sum().item()) / total
-        res["per_sensor_majority_acc"] = torch.maximum(pos, counts[0] - pos).sum().item() / total
-    return res
-
-
-def _item(x) -> float:
-    return 0.0 if x is None else float(x.item())
-
-
 def _split_samples(ds, split: str) -> int:
     return sum(s["samples"] for st in ds.stores for s in st.shards(split))
 
@@ -268,17 +200,47 @@ def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
     return train, val
 
 
-def train(tc: TrainConfig) -> dict:
-    """Run (or resume) a training run; returns a summary. Raises :class:`NonFiniteLoss` on a NaN/inf loss."""
+def make_schedule(optimizer, warmup: int, total: int, min_lr: float) -> CosineLRScheduler:
+    """Linear warm-up to the optimizer's lr over ``warmup`` steps, then cosine to ``min_lr`` at ``total``;
+    step it with ``step_update(engine_pretrain.schedule_index(step, warmup))`` before each optimizer step.
+
+    Optimizer step ``s`` gets ``lr * (s + 1) / warmup`` while ``s < warmup``, then
+    ``min_lr + (lr - min_lr) / 2 * (1 + cos(pi * min((s - warmup) / max(total - warmup, 1), 1)))``.
+    """
+    log = logging.getLogger(CosineLRScheduler.__module__)
+    level = log.level
+    log.setLevel(logging.ERROR)  # its "no effect when t_initial = 1" warning ignores the warm-up before it
+    try:
+        return CosineLRScheduler(optimizer, t_initial=max(max(total, 1) - warmup, 1), lr_min=min_lr,
+                                 warmup_t=warmup, warmup_lr_init=0.0, warmup_prefix=True, t_in_epochs=False)
+    finally:
+        log.setLevel(level)
+
+
+def check_resumable(meta: dict, path, steps_per_epoch: int | None = None) -> None:
+    """Raise :class:`CannotResume` for a checkpoint this run cannot continue exactly (the step count of
+    an epoch is checked once the loaders exist)."""
+    if "t_initial" not in meta.get("scheduler", {}):
+        raise CannotResume(f"{ckpt_io.resolve(path)} was written before vtmae used timm's CosineLRScheduler and "
+                           "cannot be resumed exactly; start a new run (its weights still load for encode, "
+                           "attention and reconstruct)")
+    if steps_per_epoch is not None and meta.get("steps_per_epoch") not in (None, steps_per_epoch):
+        raise CannotResume(f"cannot resume exactly: the checkpoint had {meta['steps_per_epoch']} steps an "
+                           f"epoch, this run has {steps_per_epoch} (same data, batch size, workers and ranks?)")
+
+
+def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
+    """Build the run: ranks and device, model, loaders, optimizer, schedule, metrics; restore a checkpoint
+    with ``tc.resume``. Returns (run, progress, resumed)."""
     rank, world, device = setup_distributed(tc.device)
-    run = Path(tc.out)
-    main_rank = rank == 0
-    if main_rank:
-        run.mkdir(parents=True, exist_ok=True)
+    out = Path(tc.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
 
     resume_meta = None
     if tc.resume:
         resume_meta, state_tensors, optim_state = ckpt_io.load_training_state(tc.resume)
+        check_resumable(resume_meta, tc.resume)
         cfg = MAEConfig.from_dict(json.loads((ckpt_io.resolve(tc.resume) / "config.json").read_text()))
     else:
         cfg = make_config(tc.preset, **tc.model)
@@ -291,133 +253,73 @@ def train(tc: TrainConfig) -> dict:
     steps_per_epoch = len(loader) // accum
     if steps_per_epoch == 0:
         raise ValueError(f"{len(loader)} batches an epoch cannot make one step of {accum} accumulated batches")
+    if resume_meta is not None:
+        check_resumable(resume_meta, tc.resume, steps_per_epoch)
     total = tc.max_steps or tc.epochs * steps_per_epoch
-    n_epochs = math.ceil(total / steps_per_epoch)
     eff_batch = tc.batch_size * accum * world
     lr = tc.lr if tc.lr is not None else tc.base_lr * eff_batch / 256
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
-    optimizer = torch.optim.AdamW(param_groups(model, tc.weight_decay), lr=lr, betas=tuple(tc.betas))
-    sched = WarmupCosine(lr, warmup, total, tc.min_lr)
+    groups = param_groups_weight_decay(model, tc.weight_decay, no_weight_decay_list=model.no_weight_decay())
+    optimizer = torch.optim.AdamW(groups, lr=lr, betas=tuple(tc.betas))
+    scheduler = make_schedule(optimizer, warmup, total, tc.min_lr)
 
-    step = 0
+    progress = Progress(step=0)
     if resume_meta is not None:
         model.load_state_dict(ckpt_io.load_file_state(tc.resume))
         optimizer.load_state_dict(optim_state)
-        sched.load_state_dict(resume_meta["scheduler"])
+        scheduler.load_state_dict(resume_meta["scheduler"])
+        warmup = scheduler.warmup_t  # the checkpoint's schedule continues
         ckpt_io.set_rng(state_tensors)
-        step = int(resume_meta["step"])
-        if resume_meta.get("steps_per_epoch") not in (None, steps_per_epoch):
-            raise ValueError(f"cannot resume exactly: the checkpoint had {resume_meta['steps_per_epoch']} steps an "
-                             f"epoch, this run has {steps_per_epoch} (same data, batch size, workers and ranks?)")
+        progress = Progress(step=int(resume_meta["step"]), last_good=str(ckpt_io.resolve(tc.resume)))
 
     autocast, bf16 = autocast_context(tc.amp, device)
-    ddp = None
+    net = model
     if world > 1:
-        ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    net = ddp or model
-    metrics = Metrics(run, step if resume_meta is not None else None, main_rank)
-    if main_rank:
-        (run / "train_config.json").write_text(json.dumps(asdict(tc), indent=1, default=str), encoding="utf-8")
-    t_start = time.perf_counter()
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    metrics = Metrics(out, progress.step if resume_meta is not None else None, rank == 0)
+    if rank == 0:
+        (out / "train_config.json").write_text(json.dumps(asdict(tc), indent=1, default=str), encoding="utf-8")
+    run = Run(tc=tc, cfg=cfg, dir=out, rank=rank, world=world, device=device, model=model, net=net,
+              optimizer=optimizer, scheduler=scheduler, loader=loader, val_loader=val_loader, accum=accum,
+              steps_per_epoch=steps_per_epoch, total=total, warmup=warmup, lr=lr, eff_batch=eff_batch,
+              autocast=autocast, bf16=bf16, metrics=metrics, t_start=time.perf_counter())
+    return run, progress, resume_meta is not None
 
-    def save(epoch: int) -> Path | None:
-        if main_rank:
-            path = run / "checkpoints" / f"step_{step:08d}"
-            ckpt_io.save_checkpoint(path, model, cfg, optimizer, {
-                "step": step, "epoch": epoch, "steps_per_epoch": steps_per_epoch, "total_steps": total,
-                "scheduler": sched.state_dict(), "world_size": world, "train_config": asdict(tc)})
-            ckpt_io.mark_latest(run, path)
-            ckpt_io.prune(run, tc.keep)
-        if world > 1:
-            dist.barrier()
-        return run / "checkpoints" / f"step_{step:08d}"
 
-    def validate(epoch: int) -> dict | None:
-        if val_loader is None:
-            return None
-        res = evaluate(model, val_loader, device, tc.seed, rank, world, autocast)
-        metrics.log("val", step, epoch, wall_s=time.perf_counter() - t_start, **res)
-        if main_rank and tc.progress:
-            acc = "" if res["tactile_acc"] is None else (
-                f", masked tactile acc {res['tactile_acc']:.3f} (majority {res['majority_acc']:.3f})")
-            tqdm.write(f"epoch {epoch} step {step}: val loss {res['loss']:.4f}{acc}")
-        return res
-
-    first_val = validate(-1) if resume_meta is None else None
+def train(tc: TrainConfig) -> dict:
+    """Run (or resume) a training run; returns a summary. Raises :class:`NonFiniteLoss` on a NaN/inf loss
+    and :class:`CannotResume` for a checkpoint that cannot be continued exactly."""
+    run, progress, resumed = setup(tc)
+    n_epochs = math.ceil(run.total / run.steps_per_epoch)
+    first_val = validate(run, progress, -1) if not resumed else None
     last_val = first_val
-    bar = tqdm(total=total, initial=step, desc="train", unit="step", disable=not (main_rank and tc.progress),
-               dynamic_ncols=True)
-    model.train()
-    last_good = None if resume_meta is None else str(ckpt_io.resolve(tc.resume))
-    wait_s = 0.0
+    bar = tqdm(total=run.total, initial=progress.step, desc="train", unit="step",
+               disable=not (run.main and tc.progress), dynamic_ncols=True)
+    run.model.train()
     t_steps = time.perf_counter()
-    steps_timed = 0
     try:
-        for epoch in range(step // steps_per_epoch, n_epochs):
-            if step >= total:
+        for epoch in range(progress.step // run.steps_per_epoch, n_epochs):
+            if progress.step >= run.total:
                 break
-            loader.set_epoch(epoch)
-            it = iter(loader)
-            for _ in range((step - epoch * steps_per_epoch) * accum):  # resume inside an epoch: skip consumed batches
-                next(it)
-            while step < min((epoch + 1) * steps_per_epoch, total):
-                t0 = time.perf_counter()
-                losses = torch.zeros(3, dtype=torch.float64, device=device)
-                for k in range(accum):
-                    tw = time.perf_counter()
-                    batch = next(it)
-                    wait_s += time.perf_counter() - tw
-                    imgs, tac = prepare_batch(batch, device)
-                    sync = ddp.no_sync() if ddp is not None and k < accum - 1 else contextlib.nullcontext()
-                    with sync:
-                        with autocast():
-                            out = net(imgs, tac, generator=mask_generator(device, tc.seed, rank, step, k))
-                        (out.loss / accum).backward()
-                    losses += torch.tensor([out.loss.item(), _item(out.loss_image), _item(out.loss_tactile)],
-                                           dtype=torch.float64, device=device) / accum
-                _all_reduce(losses, world)
-                losses /= world
-                if not torch.isfinite(losses).all():
-                    raise NonFiniteLoss(
-                        f"non-finite loss ({losses[0].item()}) at step {step} (epoch {epoch}); stopping. "
-                        f"Weights were not updated. Last good checkpoint: {last_good or 'none (no checkpoint yet)'}. "
-                        "Try a lower --lr, --amp none, or check the data.")
-                cur_lr = sched.lr_at(step)
-                for g in optimizer.param_groups:
-                    g["lr"] = cur_lr
-                optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-                step += 1
-                sched.step = step
-                dt = time.perf_counter() - t0
-                steps_timed += 1
-                sps = eff_batch / dt
-                if step % tc.log_every == 0 or step == total:
-                    metrics.log("train", step, epoch, loss=losses[0].item(),
-                                loss_image=losses[1].item() if model.use_image else None,
-                                loss_tactile=losses[2].item() if model.use_tactile else None,
-                                lr=cur_lr, samples_per_s=sps, wall_s=time.perf_counter() - t_start)
-                bar.update()
-                bar.set_postfix(loss=f"{losses[0].item():.4f}", lr=f"{cur_lr:.2e}", samples_s=f"{sps:.1f}")
-                end_of_epoch = step == (epoch + 1) * steps_per_epoch or step == total
-                if tc.save_every and step % tc.save_every == 0 and not end_of_epoch:
-                    last_good = str(save(epoch))
-            last_val = validate(epoch)
-            last_good = str(save(epoch))
+            train_one_epoch(run, epoch, progress, bar)
+            last_val = validate(run, progress, epoch)
+            save(run, progress, epoch)
     finally:
         bar.close()
-        metrics.close()
+        run.metrics.close()
     elapsed = time.perf_counter() - t_steps
-    summary = {"steps": step, "epochs": n_epochs, "steps_per_epoch": steps_per_epoch, "world_size": world,
-               "bf16": bf16, "effective_batch": eff_batch, "lr": lr, "checkpoint": last_good,
-               "val_first": first_val, "val_last": last_val, "loader_wait_s": wait_s, "train_s": elapsed,
-               "weights_sha256": weights_digest(model)}
-    if world > 1:
-        (run / f"rank{rank}.json").write_text(json.dumps({"rank": rank, "steps": step, "steps_run": steps_timed,
-                                                          "weights_sha256": summary["weights_sha256"]}))
+    summary = {"steps": progress.step, "epochs": n_epochs, "steps_per_epoch": run.steps_per_epoch,
+               "world_size": run.world, "bf16": run.bf16, "effective_batch": run.eff_batch, "lr": run.lr,
+               "checkpoint": progress.last_good,
+               "val_first": first_val, "val_last": last_val, "loader_wait_s": progress.wait_s, "train_s": elapsed,
+               "weights_sha256": weights_digest(run.model)}
+    if run.world > 1:
+        (run.dir / f"rank{run.rank}.json").write_text(json.dumps({
+            "rank": run.rank, "steps": progress.step, "steps_run": progress.steps_run,
+            "weights_sha256": summary["weights_sha256"]}))
         dist.barrier()
-    if main_rank:
-        (run / "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
+    if run.main:
+        (run.dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
     return summary
 
 

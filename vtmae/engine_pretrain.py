@@ -1,0 +1,219 @@
+"""The pretraining loop: one epoch of optimizer steps, validation and checkpoints (as in MAE's
+``engine_pretrain.py``); :func:`vtmae.train.train` does the set-up and calls these epoch by epoch.
+
+What the set-up built is a :class:`Run` (fixed for the run); what the loop advances is a
+:class:`Progress` (the optimizer step, the last good checkpoint, timings). Both are passed explicitly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from vtmae import checkpoint as ckpt_io
+from vtmae.data import prepare_batch
+from vtmae.model import FusionMAE, MAEConfig
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+@dataclass
+class Run:
+    """Everything the set-up built; the loop reads it and never replaces a field."""
+
+    tc: Any  # the TrainConfig
+    cfg: MAEConfig
+    dir: Path
+    rank: int
+    world: int
+    device: torch.device
+    model: FusionMAE
+    net: torch.nn.Module  # the model, or its DistributedDataParallel wrapper
+    optimizer: torch.optim.Optimizer
+    scheduler: Any  # timm.scheduler.CosineLRScheduler
+    loader: Any
+    val_loader: Any
+    accum: int
+    steps_per_epoch: int
+    total: int  # optimizer steps of the run (and the schedule's length)
+    warmup: int
+    lr: float  # the peak lr this run's settings give (a resumed run follows its checkpoint's schedule)
+    eff_batch: int
+    autocast: Any  # a context-manager factory
+    bf16: bool
+    metrics: Any  # vtmae.train.Metrics
+    t_start: float
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def ddp(self) -> torch.nn.parallel.DistributedDataParallel | None:
+        return self.net if self.net is not self.model else None
+
+
+@dataclass
+class Progress:
+    """What the loop advances: optimizer steps done, the newest checkpoint, time spent waiting on data."""
+
+    step: int
+    last_good: str | None = None
+    wait_s: float = 0.0
+    steps_run: int = 0
+
+
+def schedule_index(step: int, warmup: int) -> int:
+    """timm's update count for optimizer step ``step`` (from 0).
+
+    Our schedule: warm-up step ``s`` uses ``lr * (s + 1) / warmup`` (its last step reaches the peak), then
+    the cosine starts again at the peak on step ``warmup``. ``CosineLRScheduler(warmup_t=warmup,
+    warmup_lr_init=0, warmup_prefix=True, t_initial=total - warmup)`` gives that when warm-up steps are
+    counted from 1 and the cosine's from ``warmup``: the update count is ``step + 1`` during warm-up and
+    ``step`` after it.
+    """
+    return step + 1 if step < warmup else step
+
+
+def mask_generator(device: torch.device, seed: int, rank: int, step: int, micro: int) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(((seed * 1_000_003 + rank) * 1_000_033 + step) * 64 + micro)
+    return g
+
+
+def all_reduce(t: torch.Tensor, world: int) -> torch.Tensor:
+    if world > 1:
+        dist.all_reduce(t)
+    return t
+
+
+def _item(x) -> float:
+    return 0.0 if x is None else float(x.item())
+
+
+def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> None:
+    """The optimizer steps of ``epoch`` from ``progress.step`` on (a resumed run skips the batches its
+    checkpoint already consumed), with mid-epoch checkpoints every ``save_every`` steps.
+
+    Raises :class:`NonFiniteLoss` before the update of a step whose loss is NaN/inf.
+    """
+    tc, model, device, accum = run.tc, run.model, run.device, run.accum
+    run.loader.set_epoch(epoch)
+    it = iter(run.loader)
+    for _ in range((progress.step - epoch * run.steps_per_epoch) * accum):  # resume inside an epoch
+        next(it)
+    while progress.step < min((epoch + 1) * run.steps_per_epoch, run.total):
+        step = progress.step
+        t0 = time.perf_counter()
+        losses = torch.zeros(3, dtype=torch.float64, device=device)
+        for k in range(accum):
+            tw = time.perf_counter()
+            batch = next(it)
+            progress.wait_s += time.perf_counter() - tw
+            imgs, tac = prepare_batch(batch, device)
+            sync = run.ddp.no_sync() if run.ddp is not None and k < accum - 1 else contextlib.nullcontext()
+            with sync:
+                with run.autocast():
+                    out = run.net(imgs, tac, generator=mask_generator(device, tc.seed, run.rank, step, k))
+                (out.loss / accum).backward()
+            losses += torch.tensor([out.loss.item(), _item(out.loss_image), _item(out.loss_tactile)],
+                                   dtype=torch.float64, device=device) / accum
+        all_reduce(losses, run.world)
+        losses /= run.world
+        if not torch.isfinite(losses).all():
+            raise NonFiniteLoss(
+                f"non-finite loss ({losses[0].item()}) at step {step} (epoch {epoch}); stopping. "
+                f"Weights were not updated. Last good checkpoint: {progress.last_good or 'none (no checkpoint yet)'}. "
+                "Try a lower --lr, --amp none, or check the data.")
+        run.scheduler.step_update(schedule_index(step, run.warmup))
+        cur_lr = run.optimizer.param_groups[0]["lr"]
+        run.optimizer.step()
+        run.optimizer.zero_grad(set_to_none=True)
+        progress.step = step = step + 1
+        dt = time.perf_counter() - t0
+        progress.steps_run += 1
+        sps = run.eff_batch / dt
+        if step % tc.log_every == 0 or step == run.total:
+            run.metrics.log("train", step, epoch, loss=losses[0].item(),
+                            loss_image=losses[1].item() if model.use_image else None,
+                            loss_tactile=losses[2].item() if model.use_tactile else None,
+                            lr=cur_lr, samples_per_s=sps, wall_s=time.perf_counter() - run.t_start)
+        bar.update()
+        bar.set_postfix(loss=f"{losses[0].item():.4f}", lr=f"{cur_lr:.2e}", samples_s=f"{sps:.1f}")
+        end_of_epoch = step == (epoch + 1) * run.steps_per_epoch or step == run.total
+        if tc.save_every and step % tc.save_every == 0 and not end_of_epoch:
+            save(run, progress, epoch)
+
+
+def save(run: Run, progress: Progress, epoch: int) -> Path:
+    """A training checkpoint at ``progress.step`` (rank 0 writes; every rank waits), now the last good one."""
+    path = run.dir / "checkpoints" / f"step_{progress.step:08d}"
+    if run.main:
+        ckpt_io.save_checkpoint(path, run.model, run.cfg, run.optimizer, {
+            "step": progress.step, "epoch": epoch, "steps_per_epoch": run.steps_per_epoch, "total_steps": run.total,
+            "scheduler": run.scheduler.state_dict(), "world_size": run.world, "train_config": asdict(run.tc)})
+        ckpt_io.mark_latest(run.dir, path)
+        ckpt_io.prune(run.dir, run.tc.keep)
+    if run.world > 1:
+        dist.barrier()
+    progress.last_good = str(path)
+    return path
+
+
+def validate(run: Run, progress: Progress, epoch: int) -> dict | None:
+    """:func:`evaluate` on the val loader (``None`` without one), logged as a ``val`` row."""
+    if run.val_loader is None:
+        return None
+    res = evaluate(run.model, run.val_loader, run.device, run.tc.seed, run.rank, run.world, run.autocast)
+    run.metrics.log("val", progress.step, epoch, wall_s=time.perf_counter() - run.t_start, **res)
+    if run.main and run.tc.progress:
+        acc = "" if res["tactile_acc"] is None else (
+            f", masked tactile acc {res['tactile_acc']:.3f} (majority {res['majority_acc']:.3f})")
+        tqdm.write(f"epoch {epoch} step {progress.step}: val loss {res['loss']:.4f}{acc}")
+    return res
+
+
+@torch.no_grad()
+def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int, autocast) -> dict:
+    """Validation loss with fixed masks, and the masked-tactile accuracy against majority baselines."""
+    was_training = model.training
+    model.eval()
+    loader.set_epoch(0)
+    t = model.cfg.num_tactile
+    sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, loss_image, loss_tactile, batches
+    counts = torch.zeros(3, t, dtype=torch.float64, device=device)  # masked, masked positives, correct
+    for i, batch in enumerate(loader):
+        imgs, tac = prepare_batch(batch, device)
+        with autocast():
+            out = model(imgs, tac, generator=mask_generator(device, seed + 7919, rank, i, 0))
+        sums += torch.tensor([out.loss.item(), _item(out.loss_image), _item(out.loss_tactile), 1.0],
+                             dtype=torch.float64, device=device)
+        if out.mask_tactile is not None:
+            m = out.mask_tactile.double()
+            pred = (model.tactile_probability(out.pred_tactile) > 0.5).double()
+            counts[0] += m.sum(0)
+            counts[1] += (m * tac).sum(0)
+            counts[2] += (m * (pred == tac)).sum(0)
+    all_reduce(sums, world)
+    all_reduce(counts, world)
+    model.train(was_training)
+    n = max(sums[3].item(), 1.0)
+    res = {"loss": sums[0].item() / n, "loss_image": sums[1].item() / n if model.use_image else None,
+           "loss_tactile": sums[2].item() / n if model.use_tactile else None,
+           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None}
+    total = counts[0].sum().item()
+    if model.use_tactile and total > 0:
+        pos = counts[1]
+        res["tactile_acc"] = counts[2].sum().item() / total
+        res["majority_acc"] = max(pos.sum().item(), total - pos.sum().item()) / total
+        res["per_sensor_majority_acc"] = torch.maximum(pos, counts[0] - pos).sum().item() / total
+    return res

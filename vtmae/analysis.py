@@ -20,7 +20,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT = 0, 1, 2
+from vtdata.labels import LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT  # noqa: F401 (all three re-exported)
+
 HAND_OBJECT = (LABEL_HAND, LABEL_OBJECT)
 
 

@@ -11,11 +11,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vtdata.labels import LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT
 from vtdata.layout import Layout, load_layout
 
 SHIFT = 4  # fixed-point bits for sub-pixel drawing
 ONE = 1 << SHIFT
-LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT = 0, 1, 2
 
 # finger geometry in palm units (x right, y down; palm centre at the origin; thumb on the left)
 _FINGERS = {  # base (x, y), base angle (deg, 0 = up, + = clockwise), segment lengths (proximal, middle, distal)

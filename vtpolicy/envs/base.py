@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from vtdata.labels import LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT
 from vtdata.layout import load_layout
 from vtdata.tasks import task_info, task_names
 from vtpolicy.envs.assets import asset_path
@@ -34,8 +35,8 @@ from vtpolicy.envs.randomization import RandomizationConfig
 
 TASK_ORDER: tuple[str, ...] = tuple(task_names())
 """Task names from ``schemas/tasks.json``; a task's index is its ``task_id`` (the unified policy's one-hot position)."""
-SEG_BACKGROUND, SEG_HAND, SEG_OBJECT = 0, 1, 2
-"""Segmentation labels: what :meth:`DexTaskEnv.render_segmentation` returns per pixel."""
+SEG_BACKGROUND, SEG_HAND, SEG_OBJECT = LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT
+"""Segmentation labels (``schemas/segmentation.json``): what :meth:`DexTaskEnv.render_segmentation` returns per pixel."""
 OBJECT_ROOT = "object"
 """Every scene's object (fixture and moving part) is the world child body of this name."""
 OBJECT_PART = "object/part"

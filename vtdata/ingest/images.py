@@ -1,9 +1,9 @@
 """A frame's image work -- decode, fit to the store resolution, re-encode -- here or in worker processes.
 
-This is most of an ingest's CPU time (a glove frame: ~1.3 ms of ~1.6 ms), and each frame's is
-independent of every other's: ``--workers N`` spreads it over N processes while one process reads,
-aligns and writes, so a single long session is as parallel as many short ones, the store is written by
-the same code whatever N is, and its bytes do not depend on N.
+This is most of an ingest's CPU time, and each frame's is independent of every other's: ``--workers N``
+spreads it over N processes while one process reads, aligns and writes, so a single long session is as
+parallel as many short ones, the store is written by the same code whatever N is, and its bytes do not
+depend on N.
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ def _ping() -> None:
 class ImagePool(LocalImages):
     """The image work in ``workers`` processes, in batches, results in order; a bounded number of
     batches in flight (a long session never queues up in memory). Until the processes are up (the fork
-    server imports OpenCV first: ~0.3 s), this process does the work itself."""
+    server imports OpenCV first), this process does the work itself."""
 
     BATCH = 32
     BATCHES_PER_WORKER = 3

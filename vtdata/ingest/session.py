@@ -1,4 +1,5 @@
-"""Ingest one recording: two streaming passes (stamps and small streams, then images) into frames."""
+"""Ingest one recording's two streaming passes: pass 1 (stamps and the small streams) plans its frames,
+pass 2 reads its camera frames in that plan's order (:func:`planned_camera`; the samples: :mod:`vtdata.ingest.frames`)."""
 
 from __future__ import annotations
 

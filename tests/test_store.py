@@ -6,6 +6,7 @@ import hashlib
 import io
 import json
 import tarfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -240,3 +241,82 @@ def test_npy_bytes_equal_numpy_save(array):
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
     assert npy_bytes(array) == buf.getvalue() and npy_bytes(array) == buf.getvalue()  # cached header too
+
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(tmp_path):
+    import shutil
+
+    import vtdata
+
+    old = FIXTURES / "store_v1"
+    assert json.loads((old / "manifest.json").read_text())["schema_version"] == 1
+    assert validate_store(old) == []
+    ds = vtdata.open(old)
+    f = ds.frames(pandas=True)
+    assert len(f) == 30 and f.h_ipl.isna().all() and f.state.isna().all()  # columns added in v2 read as null
+    assert ds.sessions["seed"].isna().all() and ds.image(ds.sessions.session_id.iloc[0], 3).shape == (24, 24, 3)
+    assert next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=5)))["image"].shape == (5, 3, 24, 24)
+    ds.close()
+    # appending writes v2 parts next to the v1 ones; the store is v2 and still validates
+    store = tmp_path / "old"
+    shutil.copytree(old, store)
+    with Writer(store, shard_bytes=10**6) as w:
+        w.add_session(dict(_session(_ids(9)[-1]), seed=5, success=True), _frames(4, 1))
+    doc = json.loads((store / "manifest.json").read_text())
+    assert doc["schema_version"] == 2 and validate_store(store) == []
+    s = vtdata.open(store).sessions
+    assert len(s) == 3 and s["seed"].notna().sum() == 1
+
+
+def test_a_store_of_a_newer_version_is_refused_by_name(tmp_path):
+    import shutil
+
+    import vtdata
+    from vtdata.store.manifest import ManifestError
+
+    store = tmp_path / "new"
+    shutil.copytree(FIXTURES / "store_v1", store)
+    doc = json.loads((store / "manifest.json").read_text())
+    doc["schema_version"] = 99
+    (store / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(ManifestError, match="schema version 99 is newer"):
+        vtdata.open(store)
+    assert "newer than this vtdex" in validate_store(store)[0]
+
+
+def test_unknown_row_keys_are_an_error_not_dropped(tmp_path):
+    bad_frames = (Frame(dict(f.row, tactlie=[0] * 20), f.members) for f in _frames(3, 0))
+    with Writer(tmp_path / "s") as w:
+        with pytest.raises(ValueError, match=r"frame 0: unknown frames field\(s\) \['tactlie'\]"):
+            w.add_session(_session(_ids(1)[0]), bad_frames)
+        with pytest.raises(ValueError, match=r"unknown sessions field\(s\) \['sucess'\]"):
+            w.add_session(dict(_session(_ids(2)[1]), sucess=True), _frames(2, 0))
+        w.add_session(_session(_ids(3)[2]), _frames(2, 0))  # the writer goes on after refusing
+    assert validate_store(tmp_path / "s") == []
+
+
+def test_samples_without_an_image_store_and_read(tmp_path):
+    import vtdata
+
+    def frames():
+        for i in range(6):
+            tac = np.full(20, i % 2, np.uint8)
+            yield Frame({"timestamp_ns": i, "tactile": tac.tolist(), "tactile_raw": [0.0] * 20, "state": [float(i)] * 14},
+                        {"tactile.npy": npy_bytes(tac)})
+
+    with Writer(tmp_path / "s") as w:
+        w.add_session(dict(_session(_ids(1)[0]), image_height=0, image_width=0), frames())
+    assert validate_store(tmp_path / "s") == []
+    ds = vtdata.open(tmp_path / "s")
+    b = next(iter(ds.torch("train", fields=("state", "tactile"), batch_size=6, shuffle_buffer=0)))
+    assert b["state"][:, 0].tolist() == [0, 1, 2, 3, 4, 5] and b["tactile"][:, 0].tolist() == [0, 1, 0, 1, 0, 1]
+    sid = ds.sessions.session_id.iloc[0]
+    with pytest.raises(KeyError, match="stored without an image"):
+        ds.image(sid, 0)
+    with pytest.raises(ValueError, match="stored without an image"):
+        next(iter(ds.torch("train", fields=("image",), batch_size=2)))
+    with Writer(tmp_path / "e") as w, pytest.raises(ValueError, match="at least one member"):
+        w.add_session(_session(_ids(2)[1]), [Frame({"timestamp_ns": 0, "tactile": [0] * 20, "tactile_raw": [0.0] * 20}, {})])

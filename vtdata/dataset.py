@@ -159,6 +159,8 @@ class Dataset:
         """The stored JPEG of frame ``index`` of ``session``."""
         loc = self._locations(session)
         loc.check(session, index)
+        if loc.size[index] == 0:
+            raise KeyError(f"session {session} frame {index} was stored without an image (a store without camera)")
         return self._shards.read(loc.paths[loc.shard[index]], loc.offset[index], loc.size[index])
 
     def member_bytes(self, session: str, index: int, ext: str) -> bytes | None:

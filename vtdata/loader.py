@@ -209,7 +209,10 @@ class BatchDecoder:
     def images(self, refs: list[tuple[OpenShard, int]]):
         """Decode straight into a (B, H, W, 3) buffer: a ring slot when one is free (sent as a ticket)."""
         size, augment = self.cfg.image_size, self.cfg.augment
-        first = refs[0][0].jpeg(refs[0][1])
+        s0, r0 = refs[0]
+        if s0.size[r0] == 0:
+            _no_image(s0, r0)
+        first = s0.jpeg(r0)
         shape = (len(refs), size, size, 3) if size else (len(refs), *jpeg_size(first), 3)
         final = np.uint8 if self.cfg.image_format == "uint8" else np.float32
         claimed = self.ring.claim(self.worker, self.epoch, shape, final) if self.ring is not None else None
@@ -220,6 +223,8 @@ class BatchDecoder:
             if (direct or (augment is None and jpeg_size(data) == (size, size))) and decode_into(data, buf[i]):
                 continue  # not decodable, or another size: decode_rgb below says so, naming the sample
             where = f"{s.src.path} sample {s.keys[r]}"
+            if s.size[r] == 0:
+                _no_image(s, r)
             if augment is None and (not size or jpeg_size(data) == (size, size)):
                 decode_rgb(data, where, out=buf[i])
                 continue
@@ -237,6 +242,11 @@ class BatchDecoder:
             x -= IMAGENET_MEAN / IMAGENET_STD
             buf = x
         return claimed[1] if claimed is not None else buf
+
+
+def _no_image(s: OpenShard, r: int):
+    raise ValueError(f"{s.src.path} sample {s.keys[r]}: stored without an image (a store without camera); "
+                     "leave 'image' out of fields")
 
 
 # -- the dataset ---------------------------------------------------------------------------------------------------

@@ -30,17 +30,34 @@ def arrow_type(spec: str) -> pa.DataType:
 
 
 @functools.cache
-def table_schema(name: str) -> pa.Schema:
+def table_schema(name: str, version: int | None = None) -> pa.Schema:
+    """The Arrow schema of table ``name`` as of store schema ``version`` (default: the current one).
+
+    A field added in a later version carries ``"since": N`` in ``schemas/tables``; the schema of an
+    earlier version is the current one without the fields added after it (fields are only ever added,
+    nullable, so a store of an earlier version reads as the current schema with those columns null)."""
     if name not in TABLES:
         raise KeyError(f"unknown table {name!r}; expected one of {', '.join(TABLES)}")
     doc = load_json("tables", f"{name}.json")
+    current = int(doc["schema_version"])
+    version = current if version is None else int(version)
+    if not 1 <= version <= current:
+        raise ValueError(f"table {name!r}: schema version {version} is not one of 1..{current} (a newer vtdex wrote it?)")
     fields = [pa.field(f["name"], arrow_type(f["type"]), nullable=f["nullable"], metadata={"doc": f["doc"]})
-              for f in doc["fields"]]
-    return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(doc["schema_version"])})
+              for f in doc["fields"] if int(f.get("since", 1)) <= version]
+    return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(version)})
 
 
 def schema_version(name: str) -> int:
     return int(load_json("tables", f"{name}.json")["schema_version"])
+
+
+def store_schema_version() -> int:
+    """The store schema version this vtdex writes: every table's ``schema_version`` (they move together)."""
+    versions = {schema_version(t) for t in TABLES}
+    if len(versions) != 1:
+        raise ValueError(f"schemas/tables disagree on schema_version: {sorted(versions)}; bump all tables together")
+    return versions.pop()
 
 
 # pyarrow imports pandas on its first conversion of Python or numpy values (``pa.array``, ``pa.repeat``):

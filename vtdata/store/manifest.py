@@ -9,9 +9,11 @@ from pathlib import Path
 import jsonschema
 
 from vtdata.contract import load_json
+from vtdata.tables import store_schema_version
 
 MANIFEST = "manifest.json"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = store_schema_version()
+"""The version this vtdex writes (``schemas/tables``); stores of every earlier version stay readable."""
 
 
 class ManifestError(ValueError):
@@ -35,6 +37,9 @@ def load_manifest(root: str | Path) -> dict | None:
     with open(path, encoding="utf-8") as fh:
         doc = json.load(fh)
     validate_manifest(doc, source=str(path))
+    if doc["schema_version"] > SCHEMA_VERSION:
+        raise ManifestError(f"{path}: store schema version {doc['schema_version']} is newer than this vtdex reads "
+                            f"({SCHEMA_VERSION}); upgrade vtdex to read it")
     return doc
 
 

@@ -154,6 +154,8 @@ class ShardSource:
         """(height, width) of the shard's first stored frame, from its JPEG header."""
         f, rgs = self.row_groups[0]
         t = pq.ParquetFile(f).read_row_group(rgs[0], columns=["image_offset", "image_bytes"]).slice(0, 1).to_pylist()[0]
+        if t["image_bytes"] == 0:
+            raise ValueError(f"{self.path}: stored without an image (a store without camera); leave 'image' out of fields")
         with open(self.path, "rb") as fh:
             fh.seek(t["image_offset"])
             return jpeg_size(fh.read(t["image_bytes"]))

@@ -106,18 +106,41 @@ def member_bytes(size: int) -> int:
     return BLOCK + -(-size // BLOCK) * BLOCK
 
 
-def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame) -> dict:
+BOOKKEEPING = ("session_id", "frame_index", "key", "image_offset", "image_bytes", "split", "shard")
+"""Frames columns the writer fills in; a frame's own row holds the others."""
+_KNOWN_ROWS: set[frozenset] = set()
+
+
+def check_row(row: dict, allowed: frozenset, where: str, table: str) -> None:
+    """Refuse keys the table has no column for (pyarrow would drop them silently). Cached per key set."""
+    keys = frozenset(row)
+    if keys in _KNOWN_ROWS:
+        return
+    unknown = sorted(keys - allowed)
+    if unknown:
+        raise ValueError(f"{where}: unknown {table} field(s) {unknown}; schemas/tables/{table}.json has "
+                         f"{', '.join(sorted(allowed))}")
+    if len(_KNOWN_ROWS) < 1024:
+        _KNOWN_ROWS.add(keys)
+
+
+def write_sample(tar: SampleTar, pos: int, sid: str, index: int, frame: Frame, allowed: frozenset | None = None) -> dict:
     """Write frame ``index`` of session ``sid`` at byte ``pos`` of ``tar``; its frames row (without split
-    and shard), with ``_bytes``: how far the tar advanced."""
+    and shard), with ``_bytes``: how far the tar advanced.
+
+    A sample without a ``jpg`` member (a store without camera) records ``image_bytes`` 0 and, as
+    ``image_offset``, where its first member's data starts (the stored order stays the offsets' order)."""
     members = frame.members
-    if "jpg" not in members:
-        raise ValueError(f"session {sid} frame {index}: a sample needs a 'jpg' member, got {sorted(members)}")
+    if not members:
+        raise ValueError(f"session {sid} frame {index}: a sample needs at least one member ('jpg', 'tactile.npy', ...)")
+    if allowed is not None:
+        check_row(frame.row, allowed, f"session {sid} frame {index}", "frames")
     key = f"{sid}_{index:06d}"
-    image_offset, size = 0, 0
+    image_offset, size = pos + BLOCK, 0
     for name in sorted(members):  # members in sorted order: header, then data
         if name == "jpg":
             image_offset = pos + size + BLOCK
         size += member_bytes(len(members[name]))
     tar.write(key, members)
     return {**frame.row, "session_id": sid, "frame_index": index, "key": key, "image_offset": image_offset,
-            "image_bytes": len(members["jpg"]), "_bytes": size}
+            "image_bytes": len(members.get("jpg", b"")), "_bytes": size}

@@ -12,7 +12,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from vtdata.store.files import sha256_file
-from vtdata.store.manifest import MANIFEST, ManifestError, validate_manifest
+from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, ManifestError, validate_manifest
 from vtdata.store.reader import ShardFiles, member_index
 from vtdata.tables import table_schema
 
@@ -28,6 +28,8 @@ def validate_store(root: str | Path, check_images: bool = True) -> list[str]:
         return [f"{path}: missing (not a vtdex store?)"]
     except (json.JSONDecodeError, ManifestError) as exc:
         return [f"{path}: {exc}"]
+    if doc["schema_version"] > SCHEMA_VERSION:
+        return [f"{path}: store schema version {doc['schema_version']} is newer than this vtdex ({SCHEMA_VERSION})"]
     problems: list[str] = []
     for entry in doc["tables"] + doc["shards"]:
         f = root / entry["name"]
@@ -61,9 +63,10 @@ def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, 
     for entry in doc["tables"]:
         kind, name = entry["kind"], entry["name"]
         pf = pq.ParquetFile(root / name)
-        expected = table_schema(kind)
-        if not pf.schema_arrow.remove_metadata().equals(expected.remove_metadata()):
-            problems.append(f"{name}: schema differs from schemas/tables/{kind}.json")
+        actual = pf.schema_arrow.remove_metadata()
+        versions = range(1, doc["schema_version"] + 1)  # a store appended to after an upgrade holds parts of several
+        if not any(actual.equals(table_schema(kind, v).remove_metadata()) for v in versions):
+            problems.append(f"{name}: schema differs from schemas/tables/{kind}.json (versions 1..{doc['schema_version']})")
             continue
         if pf.metadata.num_rows != entry.get("rows", pf.metadata.num_rows):
             problems.append(f"{name}: {pf.metadata.num_rows} rows, manifest says {entry['rows']}")
@@ -102,7 +105,7 @@ def _check_shards(root: Path, doc: dict, frames: list[dict], listed: set[str], p
             files = ShardFiles()
             try:
                 for r in by_shard.get(entry["name"], []):
-                    if files.read(str(f), r["image_offset"], 2) != b"\xff\xd8":
+                    if r["image_bytes"] and files.read(str(f), r["image_offset"], 2) != b"\xff\xd8":
                         problems.append(f"{entry['name']}: frame {r['key']}: no JPEG at byte {r['image_offset']}")
                         break
             finally:

@@ -16,6 +16,7 @@ their part staged on disk (``stage_streams``): the same bytes, less memory.
 
 from __future__ import annotations
 
+import functools
 import io
 import itertools
 import os
@@ -28,8 +29,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
-from vtdata.store.manifest import MANIFEST, empty_manifest, load_manifest, validate_manifest
-from vtdata.store.shard import Frame, SampleTar, npy_bytes, write_sample  # noqa: F401 (npy_bytes: until ingest imports it from shard)
+from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
+from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, npy_bytes, write_sample  # noqa: F401 (npy_bytes: until ingest imports it from shard)
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 
@@ -75,6 +76,11 @@ class _Pending:
     session: dict
     frames: pa.Table
     streams: pa.Table | StagedTable | None
+
+
+@functools.cache
+def _frame_fields() -> frozenset:
+    return frozenset(n for n in table_schema("frames").names if n not in BOOKKEEPING)
 
 
 def _field(session, name: str):
@@ -134,6 +140,8 @@ class Writer:
         discarded if it fails.
         """
         sid, split = _field(session, "session_id"), _field(session, "split")
+        if not isinstance(sid, str) or not sid:
+            raise ValueError(f"a session needs a session_id (a non-empty string), got {sid!r}")
         if sid in self._known:
             raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
         shard = self._shard(split)
@@ -143,15 +151,16 @@ class Writer:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
             table = rows.table()  # inside: a Ctrl-C here must not leave the samples in a shard to publish
+            row = dict(session.row() if hasattr(session, "row") else session, n_frames=table.num_rows)
+            check_row(row, frozenset(table_schema("sessions").names), f"session {sid}", "sessions")
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             if isinstance(streams, StagedTable):
                 self.discard_staged(streams)
             raise
-        return self._session_written(session, shard, split, table, streams)
+        return self._session_written(row, shard, split, table, streams)
 
-    def _session_written(self, session, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
-        row = dict(session.row() if hasattr(session, "row") else session, n_frames=frames.num_rows)
+    def _session_written(self, row: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
         sid = row["session_id"]
         shard.sessions.append(sid)
         self._known.add(sid)
@@ -197,7 +206,7 @@ class Writer:
 
     # -- samples --------------------------------------------------------------------------------------
     def _write_sample(self, shard: _OpenShard, sid: str, split: str, index: int, frame: Frame) -> dict:
-        row = write_sample(shard.tar, shard.pos, sid, index, frame)
+        row = write_sample(shard.tar, shard.pos, sid, index, frame, _frame_fields())
         shard.pos += row.pop("_bytes")
         shard.samples += 1
         return {**row, "split": split, "shard": shard.name}
@@ -267,6 +276,7 @@ class Writer:
         counts = self.manifest.setdefault("counts", {})
         counts["sessions"] = len(self.manifest["sessions"])
         counts["frames"] = counts.get("frames", 0) + sum(p.frames.num_rows for p in pending)
+        self.manifest["schema_version"] = SCHEMA_VERSION  # parts of earlier versions stay readable as they are
         validate_manifest(self.manifest, source=str(self.root / MANIFEST))
         atomic_write_json(self.root / MANIFEST, self.manifest)
         for p in pending:

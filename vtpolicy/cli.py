@@ -35,14 +35,16 @@ def _demos(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vtpolicy.distill import command as distill_command
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.experts import command as expert_command
 
     p = argparse.ArgumentParser(prog="vtpolicy", description="vtdex simulation: Shadow Hand tasks with camera and "
-                                "touch, per-task PPO experts, evaluation.")
+                                "touch, per-task PPO experts, distillation into one student, evaluation.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _register_demos(sub)
     expert_command.register(sub)
+    distill_command.register(sub)
     eval_command.register(sub)
     return p
 

@@ -155,9 +155,10 @@ class Policy:
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Episode starts (``mask``: which batch entries); MLP policies keep no state."""
 
-    def inputs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """The normalised network input (B, in_dim) of a batch of observations."""
-        x = self.features(obs)
+    def inputs(self, obs: dict[str, np.ndarray], features: np.ndarray | None = None) -> np.ndarray:
+        """The normalised network input (B, in_dim) of a batch of observations; ``features`` (B, dim), when
+        given, are this policy's features of ``obs`` computed already (one encoder pass shared by policies)."""
+        x = self.features(obs) if features is None else np.asarray(features, np.float32)
         if self._one_hot:
             ids = np.asarray(obs["task_id"], np.int64).reshape(-1)
             x = np.concatenate([x, np.eye(len(task_names()), dtype=np.float32)[ids]], axis=1)
@@ -165,11 +166,14 @@ class Policy:
             x = np.clip((x - self._mean) / self._std, -self._clip, self._clip)
         return x.astype(np.float32)
 
-    def act(self, observation: dict[str, Any]) -> np.ndarray:
+    def act(self, observation: dict[str, Any], features: np.ndarray | None = None) -> np.ndarray:
+        """Actions of one observation or a batch (``features``: see :meth:`inputs`)."""
         single = np.asarray(observation["proprio"]).ndim == 1
         obs = {k: np.asarray(v)[None] for k, v in observation.items()} if single else observation
+        if single and features is not None:
+            features = np.asarray(features)[None]
         with torch.inference_mode():
-            out = self.net(torch.from_numpy(self.inputs(obs))).numpy()
+            out = self.net(torch.from_numpy(self.inputs(obs, features))).numpy()
         out = np.clip(out, self._low, self._high).astype(np.float32)
         return out[0] if single else out
 

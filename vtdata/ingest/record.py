@@ -59,6 +59,8 @@ class SessionRecord:
     image_height: int
     image_width: int
     options: str
+    seed: int | None = None
+    success: bool | None = None
 
     def row(self) -> dict:
         """The ``sessions`` row, without the writer's columns."""

@@ -13,8 +13,8 @@ from hypothesis.extra.numpy import arrays
 
 from vtdata.contract import schemas_dir
 from vtdata.layout import load_layout
-from vtdata.store.manifest import ManifestError, validate_manifest
 from vtdata.profiles import ProfileMismatch, detect, load_profile
+from vtdata.store.manifest import ManifestError, validate_manifest
 from vtdata.tables import arrow_type, table_schema
 from vtdata.tasks import task_names
 

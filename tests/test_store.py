@@ -15,8 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from vtdata.store import Frame, Writer
-from vtdata.store.validate import validate_store
 from vtdata.store.shard import npy_bytes, ustar_header
+from vtdata.store.validate import validate_store
 from vtdata.store.writer import STREAM_ROWS
 from vtdata.tables import table_schema
 

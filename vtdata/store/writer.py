@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
-from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, npy_bytes, write_sample  # noqa: F401 (npy_bytes: until ingest imports it from shard)
+from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 

@@ -13,6 +13,9 @@ runs the same encoder on every token (no masking) and returns ``h_IPL``, the rep
 
 Modalities ``V`` (image only) and ``T`` (tactile only) are the paper's ablations; the module then simply
 has no parameters for the missing modality. Everything comes from timm's ``PatchEmbed`` and ``Block``.
+
+One file a little over 400 lines on purpose, like MAE's ``models_mae.py``: the config, the model and its
+presets read together.
 """
 
 from __future__ import annotations

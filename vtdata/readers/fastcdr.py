@@ -1,8 +1,8 @@
 """Decoders for the two high-rate message types, tactile (200 Hz) and joint states (100 Hz), straight
 from little-endian CDR bytes.
 
-rosbags' generated deserialisers cost ~6 us (Tactile) and ~26 us (JointState: its 24 names decoded
-again in every message) a message: most of an ingest's first pass. These read the fixed layout with
+rosbags' generated deserialisers were most of an ingest's first pass on these messages (JointState
+decodes its 24 names again in every message; figures in the README). These read the fixed layout with
 ``struct`` and ``numpy.frombuffer`` and reuse the names when their bytes repeat. They are used only
 when the channel's schema declares exactly the expected fields, and the first message of every
 channel is checked against rosbags (any difference, and rosbags decodes that channel).

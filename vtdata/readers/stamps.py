@@ -1,7 +1,7 @@
 """Header stamps read straight from serialised bytes, without decoding the message.
 
 Pass 1 of an ingest needs only the camera's times; decoding a 50 KB CompressedImage (and copying
-its data) to read 8 bytes cost ~100 us a frame. Only for types whose first field is a
+its data) to read 8 bytes cost more than the rest of pass 1's work on a frame (figures in the README). Only for types whose first field is a
 ``std_msgs/Header`` (the stamp is then at a fixed place); anything else is decoded as usual.
 """
 

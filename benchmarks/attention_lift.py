@@ -11,12 +11,16 @@ every frame of the store (``--split val`` for the held-out sessions only), with 
 * the same for the untrained models (same seed, step 0) as the architecture's baseline;
 * the share of frames where VT's lift beats V's on the same frame (paired).
 
-The paper's claim, in numbers: VT lift > V lift. Prints a table and writes JSON (``--out``).
+The paper's claim, in numbers: VT lift > V lift. With ``--seeds 0,1,2`` each seed trains its own pair
+of models (same budget) and the paired differences of every (seed, held-out session) are pooled: the
+mean and a 95 % Student-t interval of VT − V, for the last block and for the rollout
+(``vtmae.analysis.paired_interval``). Prints a table per seed and the pooled intervals, writes JSON.
 
     python benchmarks/attention_lift.py                   # ~2-3 CPU minutes per model
     python benchmarks/attention_lift.py --steps 2000 --sessions 32
     python benchmarks/attention_lift.py --data STORE --work /tmp/lift
     python benchmarks/attention_lift.py --work /tmp/lift --reuse --split val   # same models, held-out frames
+    python benchmarks/attention_lift.py --sessions 24 --split val --seeds 0,1,2 --work /tmp/lift3
 """
 
 from __future__ import annotations
@@ -32,7 +36,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vtmae.analysis import HAND_OBJECT, LABEL_HAND, LABEL_OBJECT, contact_frames, frame_lifts, lift_report
+from vtmae.analysis import (
+    HAND_OBJECT,
+    LABEL_HAND,
+    LABEL_OBJECT,
+    contact_frames,
+    frame_lifts,
+    lift_report,
+    paired_interval,
+)
 from vtmae.attention import store_attention
 from vtmae.checkpoint import load_model
 from vtmae.model import FusionMAE, make_config
@@ -93,49 +105,15 @@ def last_train_loss(run: Path) -> float | None:
     return float(rows[-1]["loss"]) if rows else None
 
 
-def fmt(x) -> str:
-    return "   -  " if x is None else f"{x:6.3f}"
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=None, help="a store with masks (default: synthesise one under --work)")
-    ap.add_argument("--work", default=None, help="work directory (default: a temporary one)")
-    ap.add_argument("--sessions", type=int, default=16, help="synthetic sessions")
-    ap.add_argument("--seconds", type=float, default=4.0, help="seconds per synthetic session")
-    ap.add_argument("--steps", type=int, default=800, help="optimizer steps per model: the budget (same for both)")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--split", default="all",
-                    help="frames to measure on: all (default: where the trained models look, on every session), "
-                         "val (held-out sessions only; few with the default store) or train")
-    ap.add_argument("--reuse", action="store_true",
-                    help="reuse WORK/run_VT and WORK/run_V when they finished the same number of steps")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    ap.add_argument("--workers", type=int, default=0,
-                    help="loader processes (0: load in the training process; on 2 cores a worker next to 2 "
-                         "torch threads slows steps several-fold)")
-    ap.add_argument("--out", default=None, help="JSON results (default: WORK/attention_lift.json)")
-    args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-
-    work = Path(args.work or tempfile.mkdtemp(prefix="vtdex_lift_"))
-    work.mkdir(parents=True, exist_ok=True)
-    cfg = make_config(args.preset)
-    t0 = time.perf_counter()
-    store = Path(args.data) if args.data else build_store(work, args.sessions, args.seconds, cfg.image_size, args.seed)
-    print(f"store {store} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-
+def one_seed(args, seed: int, store: Path, work: Path) -> dict:
+    """Train the VT and V pair of one seed and measure them; the per-seed results."""
     results = {"store": str(store), "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
-               "preset": args.preset, "seed": args.seed, "split": args.split, "models": {}}
+               "preset": args.preset, "seed": seed, "split": args.split, "models": {}}
     for mod in ("VT", "V"):
-        torch.manual_seed(args.seed)  # the same initial weights train() starts from
+        torch.manual_seed(seed)  # the same initial weights train() starts from
         init = FusionMAE(make_config(args.preset, modalities=mod)).eval()
         res = {"init": measure(init, store, args.split)}
-        run = work / f"run_{mod}"
+        run = work / (f"run_{mod}" if seed == args.seed and args.seeds is None else f"run_{mod}_s{seed}")
         t = time.perf_counter()
         done = run / "summary.json"
         if args.reuse and done.is_file() and json.loads(done.read_text())["steps"] == args.steps:
@@ -146,7 +124,7 @@ def main(argv=None) -> int:
             summary = train(TrainConfig(data=[str(store)], out=str(run), preset=args.preset,
                                         model={"modalities": mod}, max_steps=args.steps, batch_size=args.batch_size,
                                         lr=args.lr, warmup_steps=max(1, args.steps // 20), num_workers=args.workers,
-                                        progress=False, seed=args.seed, val=False, keep=1))
+                                        progress=False, seed=seed, val=False, keep=1))
             res["train_s"] = time.perf_counter() - t
         res["train_loss_last"] = last_train_loss(run)
         model, _ = load_model(run)
@@ -192,10 +170,66 @@ def main(argv=None) -> int:
               f"per session: {ps}")
     verdict = paired["trained/last"]["vt_minus_v_mean"] > 0
     results["claim_vt_lift_gt_v_lift"] = bool(verdict)
-    print(f"\nclaim 'VT lift > V lift' (trained, last block): {'holds' if verdict else 'does NOT hold'} on this run")
+    print(f"\nclaim 'VT lift > V lift' (trained, last block): {'holds' if verdict else 'does NOT hold'} on this run (seed {seed})")
+    return results
+
+
+def fmt(x) -> str:
+    return "   -  " if x is None else f"{x:6.3f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=None, help="a store with masks (default: synthesise one under --work)")
+    ap.add_argument("--work", default=None, help="work directory (default: a temporary one)")
+    ap.add_argument("--sessions", type=int, default=16, help="synthetic sessions")
+    ap.add_argument("--seconds", type=float, default=4.0, help="seconds per synthetic session")
+    ap.add_argument("--steps", type=int, default=800, help="optimizer steps per model: the budget (same for both)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--seed", type=int, default=0, help="store synthesis seed (and the model seed without --seeds)")
+    ap.add_argument("--seeds", default=None, help="model seeds, comma-separated (default: --seed): a model pair each")
+    ap.add_argument("--split", default="all",
+                    help="frames to measure on: all (default: where the trained models look, on every session), "
+                         "val (held-out sessions only; few with the default store) or train")
+    ap.add_argument("--reuse", action="store_true",
+                    help="reuse WORK/run_VT and WORK/run_V when they finished the same number of steps")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="loader processes (0: load in the training process; on 2 cores a worker next to 2 "
+                         "torch threads slows steps several-fold)")
+    ap.add_argument("--out", default=None, help="JSON results (default: WORK/attention_lift.json)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    work = Path(args.work or tempfile.mkdtemp(prefix="vtdex_lift_"))
+    work.mkdir(parents=True, exist_ok=True)
+    cfg = make_config(args.preset)
+    t0 = time.perf_counter()
+    store = Path(args.data) if args.data else build_store(work, args.sessions, args.seconds, cfg.image_size, args.seed)
+    print(f"store {store} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [args.seed]
+    per_seed = [one_seed(args, seed, store, work) for seed in seeds]
+    results = dict(per_seed[0], seeds=seeds, per_seed=per_seed)
+    pooled = {}
+    for kind in ("last", "rollout"):
+        diffs = [d for r in per_seed for d in r["paired"][f"trained/{kind}"]["vt_minus_v_per_session"]]
+        pooled[kind] = dict(paired_interval(diffs), unit="(seed, session) pairs",
+                            per_seed_mean=[r["paired"][f"trained/{kind}"]["vt_minus_v_mean"] for r in per_seed])
+    results["pooled"] = pooled
+    sessions = len(set(per_seed[0]["models"]["VT"]["trained"]["session_id"]))
+    print(f"\npooled over {len(seeds)} seed(s) x {sessions} session(s) of the {args.split} split: VT lift − V lift")
+    for kind, r in pooled.items():
+        ci = "n/a" if r["low"] is None else f"[{r['low']:+.3f}, {r['high']:+.3f}]"
+        print(f"  {kind:8s} mean {r['mean']:+.3f}, 95 % interval {ci} (n = {r['n']}); per seed "
+              + ", ".join(f"{x:+.3f}" for x in r["per_seed_mean"]))
 
     out = Path(args.out) if args.out else work / "attention_lift.json"
-    slim = json.loads(json.dumps(results))
+    slim = json.loads(json.dumps({k: v for k, v in results.items() if k != "per_seed"}))
+    slim["per_seed"] = [{"seed": r["seed"], "paired": r["paired"]} for r in results["per_seed"]]
     for mod in slim["models"].values():
         for stage in ("init", "trained"):
             for kind in ("last", "rollout"):

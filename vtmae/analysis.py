@@ -153,3 +153,19 @@ def lift_report(lifts: np.ndarray, contact: np.ndarray, tactile_share: np.ndarra
         ts = np.asarray(tactile_share, np.float64).reshape(len(lifts))
         out["tactile_share"] = {"all": _stats(ts), "contact": _stats(ts[contact]), "no_contact": _stats(ts[~contact])}
     return out
+
+
+def paired_interval(diffs, confidence: float = 0.95) -> dict:
+    """Mean of paired differences (e.g. VT lift − V lift per held-out session and seed) with a Student-t
+    interval: ``{"n", "mean", "std", "low", "high", "confidence"}`` (interval None when n < 2)."""
+    from scipy import stats
+
+    d = np.asarray(diffs, np.float64)
+    d = d[np.isfinite(d)]
+    n = len(d)
+    out = {"n": n, "mean": float(d.mean()) if n else None, "std": float(d.std(ddof=1)) if n > 1 else None,
+           "low": None, "high": None, "confidence": confidence}
+    if n > 1:
+        half = stats.t.ppf(0.5 + confidence / 2, n - 1) * d.std(ddof=1) / np.sqrt(n)
+        out["low"], out["high"] = float(d.mean() - half), float(d.mean() + half)
+    return out

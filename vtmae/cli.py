@@ -156,6 +156,54 @@ def _run_attention(args) -> int:
     return 0
 
 
+PROBE_HELP = """\
+Linear probes on frozen h_IPL: does the representation encode contact (when and where) and the task?
+One logistic regression per pad (h_IPL -> that pad's binary contact) and one for the task id, fitted on
+the train split's sessions and scored on the val split's: AUROC and F1 per pad and their mean, task
+accuracy and macro F1. Writes OUT/probe.json, OUT/probe_pads.csv and OUT/probe.png.
+
+Probing contact from a model fed the tactile is trivial. The comparison that counts: a VT model with
+--drop tactile (its tactile tokens left out: the image alone through the fusion encoder) against a V
+model of equal budget -- did visual-tactile pretraining make the image representation contact-aware?
+"""
+
+
+def _probe_parser(sub) -> None:
+    import argparse as ap
+
+    p = sub.add_parser("probe", help="linear probes of contact per pad and of the task from frozen h_IPL",
+                       description=PROBE_HELP, formatter_class=ap.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="a run directory (its latest checkpoint) or a checkpoint")
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--drop", nargs="*", default=[], choices=("tactile", "image"),
+                   help="modalities whose tokens are left out when encoding (e.g. --drop tactile)")
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--val-split", default="val")
+    p.add_argument("--max-frames", type=int, default=None, help="a seeded subsample of frames per split")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_probe(args) -> int:
+    from vtmae.probe import run_probe
+
+    try:
+        r = run_probe(args.checkpoint, args.data, args.out, tuple(args.drop), args.train_split, args.val_split,
+                      args.max_frames, args.seed, args.device, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"vtmae probe: {e}", file=sys.stderr)
+        return 2
+    c, t = r["contact"], r["task"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    print(f"{r['modalities']}{' --drop ' + ' '.join(r['drop']) if r['drop'] else ''}: contact mean AUROC "
+          f"{fmt(c['mean_auroc'])}, mean F1 {fmt(c['mean_f1'])} over {c['pads_scored']} pads; any-contact AUROC "
+          f"{fmt(c['any_contact']['auroc'])}; task accuracy {fmt(t['accuracy'])} (majority {fmt(t['majority_accuracy'])}) "
+          f"on {r['val_frames']} frames of {r['val_sessions']} val sessions -> {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vtmae", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -183,10 +231,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
 
     _attention_parser(sub)
+    _probe_parser(sub)
 
     args = parser.parse_args(argv)
     if args.command == "attention":
         return _run_attention(args)
+    if args.command == "probe":
+        return _run_probe(args)
     if args.command == "train":
         return _run_train(args)
     if args.command == "encode":

@@ -258,17 +258,22 @@ class FusionMAE(nn.Module):
         return {"encoder": 1 + vis_img + vis_tac, "decoder": 1 + n_img + n_tac}
 
     # ---- encoder / decoder
-    def forward_encoder(self, imgs, tactile, generator=None, masked: bool = True):
+    def forward_encoder(self, imgs, tactile, generator=None, masked: bool = True, drop: tuple[str, ...] = ()):
         """Encoding: (latent (B, 1 + visible, D), masks {modality: (B, L)}, ids_restore {modality: ...}).
 
         ``masked=False`` keeps every token (no randomness; ``masks`` and ``ids_restore`` are empty).
+        ``drop`` leaves a modality's tokens out of the sequence altogether (``("tactile",)``: a VT model
+        sees the image alone), for probing what the other modality's tokens carry.
         """
         parts, masks, restore = [], {}, {}
-        b = (imgs if self.use_image else tactile).shape[0]
+        use_image, use_tactile = self.use_image and "image" not in drop, self.use_tactile and "tactile" not in drop
+        if not (use_image or use_tactile):
+            raise ValueError(f"a {self.cfg.modalities} model with {', '.join(drop)} dropped has no tokens left")
+        b = (imgs if use_image else tactile).shape[0]
         streams = []
-        if self.use_image:
+        if use_image:
             streams.append(("image", self.image_tokens, imgs, self.cfg.mask_ratio_image))
-        if self.use_tactile:
+        if use_tactile:
             streams.append(("tactile", self.tactile_tokens, tactile, self.cfg.mask_ratio_tactile))
         for name, embed, data, ratio in streams:  # image first: the masks consume ``generator`` in this order
             x = embed(data)
@@ -352,13 +357,14 @@ class FusionMAE(nn.Module):
         return torch.sigmoid(pred_tactile) if self.cfg.tactile_loss == "bce" else pred_tactile.clamp(0, 1)
 
     # ---- representation
-    def encode_tokens(self, images=None, tactile=None) -> torch.Tensor:
+    def encode_tokens(self, images=None, tactile=None, drop: tuple[str, ...] = ()) -> torch.Tensor:
         """Encoder output over every token, no masking: (B, 1 + L + T, D); index 0 is the IPL token."""
-        return self.forward_encoder(images, tactile, masked=False)[0]
+        return self.forward_encoder(images, tactile, masked=False, drop=drop)[0]
 
-    def encode(self, images=None, tactile=None) -> torch.Tensor:
-        """``h_IPL`` (B, D): the IPL token's encoder output with every token visible (what policies use)."""
-        return self.encode_tokens(images, tactile)[:, 0]
+    def encode(self, images=None, tactile=None, drop: tuple[str, ...] = ()) -> torch.Tensor:
+        """``h_IPL`` (B, D): the IPL token's encoder output with every token visible (what policies use);
+        ``drop``: see :meth:`forward_encoder`."""
+        return self.encode_tokens(images, tactile, drop)[:, 0]
 
     def token_slices(self) -> dict[str, slice]:
         """Where each modality sits in the unmasked encoder sequence (for reading attention maps)."""

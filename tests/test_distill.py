@@ -230,3 +230,30 @@ def test_a_vt_student_stores_images_and_h_ipl_and_never_re_encodes_in_training(e
     mean, var = feature_stats(ds, "vt")
     fit(new_net(feats, StudentSpec("vt", (16,)), 20, 0), ds, "vt", mean, var, steps=3, batch_size=8, lr=1e-3, seed=0)
     assert calls == []
+
+
+def test_kde_mse_is_zero_for_identical_inputs_and_grows_with_a_shift():
+    from vtpolicy.humanlike import kde_mse
+
+    rng = np.random.default_rng(0)
+    a = rng.gamma(2.0, 0.1, 300)
+    assert kde_mse(a, a.copy()) == 0.0
+    shifts = [kde_mse(a, a + d) for d in (0.02, 0.1, 0.3)]
+    assert 0 < shifts[0] < shifts[1] < shifts[2]
+    assert kde_mse(a, np.full(5, 0.2)) is None  # one distinct value: no density
+
+
+def test_humanlike_compares_rounds_with_a_reference_store(run, tmp_path, capsys):
+    from vtpolicy.cli import main
+
+    reference = str(ROOT / "tests" / "fixtures" / "store_v1")  # synthetic glove sessions: faucet and lever
+    rounds = [str(run / "rounds" / f"round_{r:03d}") for r in range(2)]
+    assert main(["humanlike", "--rollouts", *rounds, "--reference", reference, "--out", str(tmp_path / "h")]) == 0
+    r = json.loads((tmp_path / "h" / "humanlike.json").read_text())
+    assert list(r) == ["lever"] and len(r["lever"]["sensors"]) == 3  # the one task both hold
+    ref = vtdata.open(reference).stats(task="lever")["activation_frequency"].sort_values(ascending=False)
+    assert [s["sensor"] for s in r["lever"]["sensors"]] == list(ref.index[:3])
+    assert (tmp_path / "h" / "humanlike.png").stat().st_size > 1000
+    assert "lever: KDE MSE" in capsys.readouterr().out
+    assert main(["humanlike", "--rollouts", rounds[0], "--reference", rounds[0].replace("round_000", "nothing"),
+                 "--out", str(tmp_path / "x")]) == 2

@@ -174,13 +174,20 @@ class Dataset:
         return decode_rgb(self.image_bytes(session, index), where=f"session {session} frame {index}")
 
     # -- summaries -----------------------------------------------------------------------------------
-    def stats(self) -> dict:
-        """Frames, durations, per-sensor activation frequency and contact-segment durations per sensor."""
+    def stats(self, task: str | int | None = None) -> dict:
+        """Frames, durations, per-sensor activation frequency and contact-segment durations per sensor;
+        over the sessions of one ``task`` (name or id) when given."""
         n_sensors = len(self.layout)
         active = np.zeros(n_sensors)
         total = 0
         segments: list[list[float]] = [[] for _ in range(n_sensors)]
-        for sid in self.sessions.session_id:
+        sessions = self.sessions
+        if task is not None:
+            from vtdata.tasks import task_info
+
+            tid = task_info(task).id if isinstance(task, str) else int(task)
+            sessions = sessions[sessions.task_id.astype("Int64") == tid]
+        for sid in sessions.session_id:
             f = self.frames(columns=["timestamp_ns", "tactile"], filter={"session": [sid]})
             if f.num_rows == 0:
                 continue
@@ -191,9 +198,9 @@ class Dataset:
             dt = np.median(np.diff(t)) / 1e9 if len(t) > 1 else 0.0
             for k in range(n_sensors):
                 segments[k].extend((_runs(tac[:, k]) * dt).tolist())
-        dur = self.sessions.duration_s.astype(float) if len(self.sessions) else pd.Series(dtype=float)
+        dur = sessions.duration_s.astype(float) if len(sessions) else pd.Series(dtype=float)
         return {
-            "sessions": len(self.sessions), "frames": int(total),
+            "sessions": len(sessions), "frames": int(total),
             "duration_s": float(dur.sum()), "session_duration_s": dur.describe().to_dict(),
             "activation_frequency": pd.Series(active / max(total, 1), index=self.layout.names),
             "contact_segments_s": {name: np.asarray(seg) for name, seg in zip(self.layout.names, segments)},

@@ -35,6 +35,7 @@ def _demos(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from vtpolicy import humanlike
     from vtpolicy.distill import command as distill_command
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.experts import command as expert_command
@@ -46,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     expert_command.register(sub)
     distill_command.register(sub)
     eval_command.register(sub)
+    humanlike.register(sub)
     return p
 
 

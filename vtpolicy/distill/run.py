@@ -38,6 +38,7 @@ from vtpolicy.distill.collect import RoundResult, TaskRound, collect_round
 from vtpolicy.distill.student import StudentSpec, feature_stats, fit, new_net, policy_config, student_policy
 from vtpolicy.features import Features, encoder_ref
 from vtpolicy.nets import parse_hidden
+from vtpolicy.runs import pin_encoder, start_run, write_config
 
 CONFIG, METRICS = "distill_config.json", "metrics.csv"
 
@@ -98,11 +99,8 @@ def load_experts(runs: list[str]) -> dict[str, policy_io.Policy]:
 def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
     """Create the run directory, or check that an existing run is the same run (then it is resumed)."""
     out = Path(cfg.out)
-    if cfg.encoder:  # pin the checkpoint: a later checkpoint of the encoder's run must not change this run
-        from vtmae.checkpoint import resolve
-
-        cfg = dataclasses.replace(cfg, encoder=str(resolve(cfg.encoder).resolve()))
-    cfg = dataclasses.replace(cfg, experts=[str(policy_io.resolve(e).resolve()) for e in cfg.experts])
+    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder),
+                              experts=[str(policy_io.resolve(e).resolve()) for e in cfg.experts])
     if (out / CONFIG).is_file() and not overwrite:
         saved = json.loads((out / CONFIG).read_text(encoding="utf-8"))
         mine = dataclasses.asdict(cfg)
@@ -112,14 +110,8 @@ def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
             raise RunMismatch(f"{out} holds a distill run with other settings ({', '.join(diff)}); "
                               "use another --out, or --overwrite to start over")
         return cfg
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise RunMismatch(f"{out} is not empty and holds no distill run ({CONFIG})")
-        if not (out / CONFIG).is_file():
-            raise RunMismatch(f"{out} is not empty and holds no distill run ({CONFIG}): --overwrite only replaces a run")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
+    start_run(out, CONFIG, "distill", overwrite, RunMismatch, f"{out} is not empty and holds no distill run ({CONFIG})")
+    write_config(out, CONFIG, cfg)
     return cfg
 
 

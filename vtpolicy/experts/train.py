@@ -30,6 +30,7 @@ from vtdata.tasks import task_names
 from vtpolicy import policy as policy_io
 from vtpolicy.features import Features, encoder_ref
 from vtpolicy.nets import ACTIVATIONS, MLP, parse_hidden
+from vtpolicy.runs import pin_encoder, start_run, write_config
 
 CONFIG = "expert_config.json"
 
@@ -92,18 +93,10 @@ def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: b
         if steps_given:
             saved.steps = cfg.steps
         return saved
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise RunExists(f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
-        if not (out / CONFIG).is_file():
-            raise RunExists(f"{out} is not empty and holds no expert run ({CONFIG}): --overwrite only replaces a run")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if cfg.encoder:  # pin the checkpoint: a later checkpoint of the encoder's run must not change this run
-        from vtmae.checkpoint import resolve
-
-        cfg = dataclasses.replace(cfg, encoder=str(resolve(cfg.encoder).resolve()))
-    (out / CONFIG).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
+    start_run(out, CONFIG, "expert", overwrite, RunExists,
+              f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
+    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder))
+    write_config(out, CONFIG, cfg)
     return cfg
 
 

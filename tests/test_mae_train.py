@@ -162,6 +162,14 @@ def test_learns_tactile_from_pixels_and_exports(store, tmp_path):
     print("val", first, "->", last)
     assert last["loss"] < 0.7 * first["loss"]
     assert last["tactile_acc"] > last["majority_acc"] + 0.1
+    # the train-prior baseline: each pad predicted by its majority class over the train split
+    import vtdata
+    from vtmae.train import train_prior
+
+    f = vtdata.open(store).frames(columns=["tactile", "split"], pandas=True)
+    prior = np.stack(f[f.split == "train"].tactile.to_numpy()).mean(0)
+    np.testing.assert_allclose(train_prior([str(store)]), prior)
+    assert 0 < last["train_prior_majority_acc"] <= last["per_sensor_majority_acc"]  # val's own majority is the oracle
 
     # encode: one row per frame, equal to the model's own encoding
     out = tmp_path / "h.parquet"

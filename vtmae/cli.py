@@ -94,9 +94,11 @@ def _run_train(args) -> int:
         return 2
     finally:
         cleanup_distributed()
+    from vtmae.engine_pretrain import tactile_summary
+
     first, last = summary["val_first"], summary["val_last"]
     if first and last:
-        print(f"val loss {first['loss']:.4f} -> {last['loss']:.4f}")
+        print(f"val loss {first['loss']:.4f} -> {last['loss']:.4f}{tactile_summary(last)}")
     print(f"{summary['steps']} steps; checkpoint {summary['checkpoint']}")
     return 0
 

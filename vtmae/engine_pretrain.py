@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
@@ -52,6 +53,7 @@ class Run:
     bf16: bool
     metrics: Any  # vtmae.train.Metrics
     t_start: float
+    train_prior: Any = None  # (T,) contact rate of each pad over the train split: the trivial predictor's prior
 
     @property
     def main(self) -> bool:
@@ -173,18 +175,30 @@ def validate(run: Run, progress: Progress, epoch: int) -> dict | None:
     """:func:`evaluate` on the val loader (``None`` without one), logged as a ``val`` row."""
     if run.val_loader is None:
         return None
-    res = evaluate(run.model, run.val_loader, run.device, run.tc.seed, run.rank, run.world, run.autocast)
+    res = evaluate(run.model, run.val_loader, run.device, run.tc.seed, run.rank, run.world, run.autocast,
+                   run.train_prior)
     run.metrics.log("val", progress.step, epoch, wall_s=time.perf_counter() - run.t_start, **res)
     if run.main and run.tc.progress:
-        acc = "" if res["tactile_acc"] is None else (
-            f", masked tactile acc {res['tactile_acc']:.3f} (majority {res['majority_acc']:.3f})")
-        tqdm.write(f"epoch {epoch} step {progress.step}: val loss {res['loss']:.4f}{acc}")
+        tqdm.write(f"epoch {epoch} step {progress.step}: val loss {res['loss']:.4f}{tactile_summary(res)}")
     return res
 
 
+def tactile_summary(res: dict) -> str:
+    """How the masked-tactile accuracy compares with the trivial predictors (empty without tactile)."""
+    if res.get("tactile_acc") is None:
+        return ""
+    base = res.get("train_prior_majority_acc")
+    base_txt = "" if base is None else f", train per-sensor majority {base:.3f} ({res['tactile_acc'] - base:+.3f})"
+    return (f", masked tactile acc {res['tactile_acc']:.3f} vs per-sensor majority {res['per_sensor_majority_acc']:.3f} "
+            f"({res['tactile_acc'] - res['per_sensor_majority_acc']:+.3f}){base_txt}")
+
+
 @torch.no_grad()
-def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int, autocast) -> dict:
-    """Validation loss with fixed masks, and the masked-tactile accuracy against majority baselines."""
+def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int, autocast, train_prior=None) -> dict:
+    """Validation loss with fixed masks, and the masked-tactile accuracy against the trivial predictors:
+    the overall majority and the per-sensor majority of these val frames (an oracle: it knows val's
+    class balance), and, given ``train_prior`` (each pad's contact rate on train), the per-sensor majority
+    a model could have learned from train alone."""
     was_training = model.training
     model.eval()
     loader.set_epoch(0)
@@ -209,11 +223,14 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
     n = max(sums[3].item(), 1.0)
     res = {"loss": sums[0].item() / n, "loss_image": sums[1].item() / n if model.use_image else None,
            "loss_tactile": sums[2].item() / n if model.use_tactile else None,
-           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None}
+           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None, "train_prior_majority_acc": None}
     total = counts[0].sum().item()
     if model.use_tactile and total > 0:
         pos = counts[1]
         res["tactile_acc"] = counts[2].sum().item() / total
         res["majority_acc"] = max(pos.sum().item(), total - pos.sum().item()) / total
         res["per_sensor_majority_acc"] = torch.maximum(pos, counts[0] - pos).sum().item() / total
+        if train_prior is not None:
+            says_contact = torch.as_tensor(np.asarray(train_prior), device=device) > 0.5
+            res["train_prior_majority_acc"] = torch.where(says_contact, pos, counts[0] - pos).sum().item() / total
     return res

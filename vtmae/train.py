@@ -46,7 +46,7 @@ from vtmae.model import PRESETS, FusionMAE, MAEConfig, make_config
 __all__ = ["NonFiniteLoss", "TrainConfig", "CannotResume", "train", "cleanup_distributed"]
 
 CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "lr", "samples_per_s",
-              "tactile_acc", "majority_acc", "per_sensor_majority_acc", "wall_s")
+              "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc", "wall_s")
 
 
 class CannotResume(ValueError):
@@ -282,8 +282,24 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
     run = Run(tc=tc, cfg=cfg, dir=out, rank=rank, world=world, device=device, model=model, net=net,
               optimizer=optimizer, scheduler=scheduler, loader=loader, val_loader=val_loader, accum=accum,
               steps_per_epoch=steps_per_epoch, total=total, warmup=warmup, lr=lr, eff_batch=eff_batch,
-              autocast=autocast, bf16=bf16, metrics=metrics, t_start=time.perf_counter())
+              autocast=autocast, bf16=bf16, metrics=metrics, t_start=time.perf_counter(),
+              train_prior=train_prior(tc.data) if model.use_tactile and val_loader is not None else None)
     return run, progress, resume_meta is not None
+
+
+def train_prior(stores: list[str]) -> np.ndarray:
+    """Each pad's contact rate over the train split's frames (read a record batch at a time)."""
+    import vtdata
+
+    ds = vtdata.open(stores)
+    total, n = 0, None
+    for rb in ds.iter_frames(columns=["tactile"], filter={"split": "train"}):
+        col = rb.column("tactile")
+        width = col.type.list_size
+        x = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float64).reshape(-1, width)
+        n = x.sum(0) if n is None else n + x.sum(0)
+        total += len(x)
+    return n / total if total else None
 
 
 def train(tc: TrainConfig) -> dict:

@@ -111,7 +111,8 @@ def one_seed(args, seed: int, store: Path, work: Path) -> dict:
                "preset": args.preset, "seed": seed, "split": args.split, "models": {}}
     for mod in ("VT", "V"):
         torch.manual_seed(seed)  # the same initial weights train() starts from
-        init = FusionMAE(make_config(args.preset, modalities=mod)).eval()
+        sizes = {"image_size": args.image_size, "patch_size": args.patch_size}
+        init = FusionMAE(make_config(args.preset, modalities=mod, **sizes)).eval()
         res = {"init": measure(init, store, args.split)}
         run = work / (f"run_{mod}" if seed == args.seed and args.seeds is None else f"run_{mod}_s{seed}")
         t = time.perf_counter()
@@ -122,7 +123,8 @@ def one_seed(args, seed: int, store: Path, work: Path) -> dict:
             print(f"{mod}: reusing {run}", file=sys.stderr)
         else:
             summary = train(TrainConfig(data=[str(store)], out=str(run), preset=args.preset,
-                                        model={"modalities": mod}, max_steps=args.steps, batch_size=args.batch_size,
+                                        model={"modalities": mod, **{k: v for k, v in sizes.items() if v}},
+                                        max_steps=args.steps, batch_size=args.batch_size,
                                         lr=args.lr, warmup_steps=max(1, args.steps // 20), num_workers=args.workers,
                                         progress=False, seed=seed, val=False, keep=1))
             res["train_s"] = time.perf_counter() - t
@@ -188,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--image-size", type=int, default=None, help="model input size (default: the preset's)")
+    ap.add_argument("--patch-size", type=int, default=None, help="(default: the preset's)")
     ap.add_argument("--seed", type=int, default=0, help="store synthesis seed (and the model seed without --seeds)")
     ap.add_argument("--seeds", default=None, help="model seeds, comma-separated (default: --seed): a model pair each")
     ap.add_argument("--split", default="all",
@@ -206,7 +210,7 @@ def main(argv=None) -> int:
 
     work = Path(args.work or tempfile.mkdtemp(prefix="vtdex_lift_"))
     work.mkdir(parents=True, exist_ok=True)
-    cfg = make_config(args.preset)
+    cfg = make_config(args.preset, image_size=args.image_size, patch_size=args.patch_size)
     t0 = time.perf_counter()
     store = Path(args.data) if args.data else build_store(work, args.sessions, args.seconds, cfg.image_size, args.seed)
     print(f"store {store} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)

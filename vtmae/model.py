@@ -90,8 +90,9 @@ class MAEConfig:
 
 
 PRESETS: dict[str, dict] = {
-    # small enough for CPU training in minutes
-    "tiny": dict(image_size=112, patch_size=16, embed_dim=192, depth=4, num_heads=3,
+    # the CPU recipe (docs/results.md): 64 px in 8 px patches, learns masked tactile beyond the per-sensor
+    # majority on held-out sessions in ~1500 steps at lr 1e-3 (vtmae.train.PRESET_LR)
+    "tiny": dict(image_size=64, patch_size=8, embed_dim=192, depth=4, num_heads=3,
                  decoder_embed_dim=128, decoder_depth=2, decoder_num_heads=4),
     # the paper: ViT-S/16 encoder at 224 px, decoder dim 192 depth 6
     "vits": dict(image_size=224, patch_size=16, embed_dim=384, depth=12, num_heads=6,

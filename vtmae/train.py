@@ -49,6 +49,11 @@ CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "l
               "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc", "wall_s")
 
 
+PRESET_LR = {"tiny": 1e-3}
+"""Peak lr of a preset when --lr is not given. MAE's base-lr x batch / 256 (1.9e-5 at batch 32) left the
+tiny model below the per-sensor tactile majority on held-out sessions after 1200 steps (docs/results.md)."""
+
+
 class CannotResume(ValueError):
     """A checkpoint this run cannot continue exactly (the message is one line for the command line)."""
 
@@ -74,7 +79,8 @@ class TrainConfig:
     max_steps: int | None = _opt(None, "stop after this many optimizer steps (sets the schedule)")
     batch_size: int = _opt(64, "per process and micro-batch")
     accum_steps: int = _opt(1, "gradient accumulation micro-batches per step")
-    lr: float | None = _opt(None, "absolute peak lr (default: base-lr x effective batch / 256)")
+    lr: float | None = _opt(None, "absolute peak lr (default: the preset's -- tiny 1e-3, the CPU recipe -- else "
+                                  "base-lr x effective batch / 256)")
     base_lr: float = _opt(1.5e-4, "peak lr per 256 samples of effective batch, when --lr is not given")
     min_lr: float = _opt(0.0, "lr at the end of the cosine")
     warmup_epochs: float = _opt(1.0, "linear warm-up length in epochs")
@@ -257,7 +263,7 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
         check_resumable(resume_meta, tc.resume, steps_per_epoch)
     total = tc.max_steps or tc.epochs * steps_per_epoch
     eff_batch = tc.batch_size * accum * world
-    lr = tc.lr if tc.lr is not None else tc.base_lr * eff_batch / 256
+    lr = tc.lr if tc.lr is not None else PRESET_LR.get(tc.preset, tc.base_lr * eff_batch / 256)
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
     groups = param_groups_weight_decay(model, tc.weight_decay, no_weight_decay_list=model.no_weight_decay())
     optimizer = torch.optim.AdamW(groups, lr=lr, betas=tuple(tc.betas))

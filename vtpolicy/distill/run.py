@@ -284,10 +284,11 @@ def _plot(out: Path) -> None:
             a.plot(x, [float(r[k]) for r in rows], marker="o", label=k[len("success_"):])
     a.plot(x, [float(r["success_mean"]) for r in rows], color="k", lw=2, label="mean")
     a.set(xlabel="round (rollouts of the previous round's student)", ylabel="rollout success", ylim=(-0.02, 1.02))
-    a.legend(fontsize=7)
+    a.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))  # lines at 1.0 overlap: keep them visible
     b.plot(x, [float(r["loss_last"]) for r in rows], marker="o")
     b.set(xlabel="round", ylabel="MSE to the experts (end of training)", yscale="log")
     for ax in (a, b):
         ax.grid(alpha=0.3)
+        ax.set_xticks(x)
     fig.tight_layout()
     save_figure(fig, out / "rounds.png")

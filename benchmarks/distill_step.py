@@ -78,7 +78,8 @@ def training_wait(ds, steps: int, workers: int) -> tuple[float, float]:
     net = MLP(EMBED + PROPRIO + TASKS, (1024, 1024, 512), ACT, "elu")
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     loader = ds.torch("train", fields=("h_ipl", "proprio", "task_id", "expert_action"), batch_size=256,
-                      num_workers=workers, seed=0, balance="task_id", shuffle_buffer=1024, epoch_length=256 * (steps + 5))
+                      num_workers=workers, seed=0, balance="task_id", shuffle_buffer=1024,
+                      epoch_length=256 * (steps + 10) * max(workers, 1))
     eye = torch.eye(TASKS)
     it = iter(loader)
     for _ in range(5):  # warm-up

@@ -55,7 +55,8 @@ def experts(tmp_path_factory) -> list[Path]:
 
 def _cfg(out: Path, experts, **kw) -> DistillConfig:
     base = dict(experts=[str(e) for e in experts], out=str(out), rounds=2, steps_per_round=2 * len(TASKS) * STEPS,
-                envs=2, hidden="32,32", train_steps=6, batch_size=8, env={"episode_steps": STEPS}, progress=False)
+                envs=2, hidden="32,32", train_steps=6, batch_size=8, env={"episode_steps": STEPS}, workers=0,
+                progress=False)
     base.update(kw)
     return DistillConfig(**base)
 

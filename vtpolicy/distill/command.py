@@ -55,7 +55,7 @@ def register(sub) -> None:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default: 1e-3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0, help="loader worker processes for training (default: 0)")
+    p.add_argument("--workers", type=int, default=2, help="loader worker processes for training (default: 2)")
     p.add_argument("--no-randomize", action="store_true", help="switch domain randomisation off")
     p.add_argument("--episode-steps", type=int, default=None, help="episode length (default: the task's, 600)")
     p.add_argument("--out", required=True, metavar="RUN", help="run directory")

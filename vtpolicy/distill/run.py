@@ -63,8 +63,9 @@ class DistillConfig:
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0
-    workers: int = 0
-    """Loader worker processes for training."""
+    workers: int = 2
+    """Loader worker processes for training (benchmarks/distill_step.py: the student waits 10 % of its step
+    for data with none, 4 % with two)."""
     randomize: bool = True
     env: dict[str, Any] = field(default_factory=dict)
     progress: bool = True

@@ -149,9 +149,13 @@ class Dataset:
         """The frames row groups of the store at ``root`` by session (from the Parquet statistics)."""
         return StatsIndex(next(s for s in self.stores if s.root == root).files("frames"), "session_id")
 
+    def session_frames(self, session: str) -> SessionFrames:
+        """Where one session's frames are (shards, offsets, keys) and their ``has_mask`` column, in frame
+        order; reads only that session's row group, never the whole table (cached)."""
+        return self._locations(session)
+
     @functools.cache  # noqa: B019
     def _locations(self, session: str) -> SessionFrames:
-        """Where one session's frames are; reads only that session's row group, never the whole table."""
         root = Path(self._session_row(session)["store"])
         return session_locations(root, self._frames_index(root), session, columns=["has_mask"])
 

@@ -31,7 +31,7 @@ class MaskReader:
     session, like ``Dataset.image``), or ``None`` where the frame has no mask.
 
     Masks are shard members read through :meth:`vtdata.Dataset.member_bytes` (each shard's tar headers
-    are indexed once); the frames table's ``has_mask`` is read once per session.
+    are indexed once); ``has_mask`` comes from the same session row group (``Dataset.session_frames``).
     """
 
     def __init__(self, ds):
@@ -42,8 +42,8 @@ class MaskReader:
         if session not in self._has:
             if session not in self.ds.sessions.index:
                 raise KeyError(f"unknown session {session!r}")
-            t = self.ds.frames(columns=["frame_index", "has_mask"], filter={"session": [session]}).sort_by("frame_index")
-            self._has[session] = np.array([bool(h) for h in t["has_mask"].to_pylist()], bool)
+            flags = self.ds.session_frames(session).table["has_mask"].to_pylist()  # the row group the reads use
+            self._has[session] = np.array([bool(h) for h in flags], bool)
         return self._has[session]
 
     def mask_bytes(self, session: str, index: int) -> bytes | None:

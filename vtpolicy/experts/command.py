@@ -19,6 +19,13 @@ observation types (--obs):
 outputs in --out: metrics.csv, tb/ (TensorBoard), learning_curve.png, checkpoints/step_*/ (a loadable
 policy each, plus what --resume needs) and latest.json.
 
+multitask RL (--task all): one policy on every task, the one-hot task id appended to its input; --envs is
+the total (a multiple of 5: env i runs task i mod 5); metrics.csv adds a success column per task.
+IL + RL (--init POLICY): PPO's actor starts from a trained policy with the same inputs, tasks and network
+(e.g. a `vtpolicy distill --beta 1` student: pass --task all --hidden paper --activation elu); its
+observation normalisation is kept and frozen. Start its exploration low (--log-std-init -2) so the first
+rollouts act like the policy; the critic starts untrained.
+
 resume: after a crash or kill -9, run the same command with --resume; training continues from the last
 checkpoint (--checkpoint-every steps). Not bit-exact: the subprocess environments' random state cannot be
 restored, and fresh random streams are derived from the step, so a resumed run differs from an
@@ -35,7 +42,8 @@ def register(sub) -> None:
 
     p = sub.add_parser("train-expert", help="train a per-task PPO expert (state or h_IPL observations)",
                        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True, choices=TASKS)
+    p.add_argument("--task", required=True, choices=[*TASKS, "all"],
+                   help="the task, or all: one multitask policy with the one-hot task id")
     p.add_argument("--obs", default="state", choices=OBS_TYPES, help="observation type (default: state)")
     p.add_argument("--encoder", metavar="MAE_RUN", help="vtmae run or checkpoint (for --obs vt|v|t)")
     p.add_argument("--steps", type=int, default=None,
@@ -53,6 +61,9 @@ def register(sub) -> None:
     p.add_argument("--epochs", type=int, default=5, help="PPO epochs per update (default: 5)")
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--ent-coef", type=float, default=0.0)
+    p.add_argument("--log-std-init", type=float, default=-1.0,
+                   help="initial log std of the Gaussian actions (default: -1; with --init try -2)")
+    p.add_argument("--init", metavar="POLICY", help="start the actor from this policy run or directory (IL + RL)")
     p.add_argument("--no-randomize", action="store_true", help="switch domain randomisation off")
     p.add_argument("--episode-steps", type=int, default=None, help="episode length (default: the task's, 600)")
     p.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS")
@@ -89,7 +100,7 @@ def run(args) -> int:
     cfg = ExpertConfig(task=args.task, out=args.out, obs=args.obs, encoder=args.encoder, steps=args.steps,
                        envs=args.envs, seed=args.seed, hidden=args.hidden, activation=args.activation,
                        n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.epochs, lr=args.lr,
-                       ent_coef=args.ent_coef, randomize=not args.no_randomize, env=env,
+                       ent_coef=args.ent_coef, log_std_init=args.log_std_init, init=args.init, randomize=not args.no_randomize, env=env,
                        checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress)
     try:
         final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]],

@@ -25,14 +25,21 @@ from vtpolicy import policy as policy_io
 METRICS = "metrics.csv"
 COLUMNS = ("step", "episodes", "success_rate", "return_mean", "length_mean", "steps_per_s", "wall_s")
 WINDOW = 100
-"""Success rate and return are over the last WINDOW finished training episodes."""
+"""Success rate and return are over the last WINDOW finished training episodes (per task: of that task)."""
+
+
+def columns(tasks: list[str] | None) -> tuple[str, ...]:
+    """metrics.csv's columns: multitask runs add ``success_<task>`` per task."""
+    return COLUMNS + tuple(f"success_{t}" for t in dict.fromkeys(tasks or []))
 
 
 def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
     """metrics.csv as columns of floats."""
     with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
-    return {c: np.array([float(r[c]) if r[c] not in ("", "nan") else np.nan for r in rows]) for c in COLUMNS}
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        names = reader.fieldnames or COLUMNS
+    return {c: np.array([float(r[c]) if r[c] not in ("", "nan") else np.nan for r in rows]) for c in names}
 
 
 def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") -> None:
@@ -41,7 +48,12 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
     plt = pyplot()
     m = read_metrics(metrics_csv)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
-    a.plot(m["step"], m["success_rate"], color="tab:green")
+    a.plot(m["step"], m["success_rate"], color="tab:green", label="all" if len(m) > len(COLUMNS) else None)
+    for c in m:
+        if c.startswith("success_") and c != "success_rate":
+            a.plot(m["step"], m[c], lw=0.9, label=c.removeprefix("success_"))
+    if len(m) > len(COLUMNS):
+        a.legend(fontsize=7)
     a.set(xlabel="environment steps", ylabel=f"success rate (last {WINDOW} episodes)", ylim=(-0.02, 1.02))
     b.plot(m["step"], m["return_mean"], color="tab:blue")
     b.set(xlabel="environment steps", ylabel="episode return")
@@ -53,12 +65,16 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
 
 
 class ExpertMonitor(BaseCallback):
-    def __init__(self, run: Path, cfg, export: Callable[[Path], None], start_dir: Path | None = None):
+    def __init__(self, run: Path, cfg, export: Callable[[Path], None], start_dir: Path | None = None,
+                 env_tasks: list[str] | None = None):
         super().__init__()
         self.run, self.cfg, self.export = Path(run), cfg, export
+        self.env_tasks = env_tasks
+        self.columns = columns(env_tasks)
         self.returns: deque[float] = deque(maxlen=WINDOW)
         self.lengths: deque[float] = deque(maxlen=WINDOW)
         self.successes: deque[float] = deque(maxlen=WINDOW)
+        self.task_successes = {t: deque(maxlen=WINDOW) for t in dict.fromkeys(env_tasks or [])}
         self.episodes = 0
         self.wall0 = 0.0
         self.last_ckpt = 0
@@ -72,6 +88,8 @@ class ExpertMonitor(BaseCallback):
             self.returns.extend(state["returns"])
             self.lengths.extend(state["lengths"])
             self.successes.extend(state["successes"])
+            for t, values in state.get("task_successes", {}).items():
+                self.task_successes.setdefault(t, deque(maxlen=WINDOW)).extend(values)
             self._cut_metrics(state["step"])
         self._t0 = time.perf_counter()
 
@@ -85,7 +103,7 @@ class ExpertMonitor(BaseCallback):
             rows = [r for r in csv.DictReader(fh) if int(float(r["step"])) <= step]
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "w", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=COLUMNS)
+            w = csv.DictWriter(fh, fieldnames=self.columns)
             w.writeheader()
             w.writerows(rows)
         os.replace(tmp, path)
@@ -94,7 +112,7 @@ class ExpertMonitor(BaseCallback):
         path = self.run / METRICS
         new = not path.is_file() or path.stat().st_size == 0
         with open(path, "w" if new else "a", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=COLUMNS)
+            w = csv.DictWriter(fh, fieldnames=self.columns)
             if new:
                 w.writeheader()
             w.writerows(rows)
@@ -117,12 +135,14 @@ class ExpertMonitor(BaseCallback):
             self.checkpoint()
 
     def _on_step(self) -> bool:
-        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+        for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"])):
             if done and "episode" in info:
                 self.episodes += 1
                 self.returns.append(float(info["episode"]["r"]))
                 self.lengths.append(float(info["episode"]["l"]))
                 self.successes.append(float(bool(info.get("is_success", False))))
+                if self.env_tasks:
+                    self.task_successes[self.env_tasks[i]].append(self.successes[-1])
         if self._bar is not None:
             self._bar.update(self.training_env.num_envs)
         return True
@@ -134,8 +154,9 @@ class ExpertMonitor(BaseCallback):
         row = {"step": self.num_timesteps, "episodes": self.episodes,
                "success_rate": _mean(self.successes), "return_mean": _mean(self.returns),
                "length_mean": _mean(self.lengths), "steps_per_s": round(rate, 1), "wall_s": round(self.wall(), 1)}
+        row.update({f"success_{t}": _mean(v) for t, v in self.task_successes.items()})
         self._write_rows([row])
-        for k in ("success_rate", "return_mean", "length_mean"):
+        for k in ("success_rate", "return_mean", "length_mean", *(f"success_{t}" for t in self.task_successes)):
             if not np.isnan(row[k]):
                 self.logger.record(f"expert/{k}", row[k])
         if self._bar is not None:
@@ -162,7 +183,8 @@ class ExpertMonitor(BaseCallback):
 
         save_norm(self.model.get_env(), tmp / "resume" / "norm.safetensors")
         state = {"step": step, "episodes": self.episodes, "wall_s": self.wall(), "returns": list(self.returns),
-                 "lengths": list(self.lengths), "successes": list(self.successes)}
+                 "lengths": list(self.lengths), "successes": list(self.successes),
+                 "task_successes": {t: list(v) for t, v in self.task_successes.items()}}
         (tmp / "resume" / "state.json").write_text(json.dumps(state), encoding="utf-8")
         if path.exists():
             shutil.rmtree(path)

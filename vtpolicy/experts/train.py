@@ -1,5 +1,10 @@
 """``vtpolicy train-expert``: a per-task PPO expert (stable-baselines3) on state or h_IPL features.
 
+``--task all`` trains one multitask PPO policy on every task with the one-hot task id appended (the
+distillation issue's pure-RL baseline); ``--init POLICY`` starts PPO's actor from a trained policy of the
+same network and inputs (a behaviour-cloned student: the IL + RL baseline) and keeps that policy's
+observation normalisation (frozen), so the first rollouts act as the policy did.
+
 Set-up lives here (config, environments, the PPO object, resume); the per-step bookkeeping (metrics,
 checkpoints, the learning curve, progress) lives in :mod:`vtpolicy.experts.monitor`. A run directory::
 
@@ -33,11 +38,15 @@ from vtpolicy.nets import ACTIVATIONS, MLP, parse_hidden
 from vtpolicy.runs import pin_encoder, start_run, write_config
 
 CONFIG = "expert_config.json"
+ALL = "all"
+FROZEN = 1e12
+"""Sample count given to the initial policy's normalisation statistics: updates no longer move them."""
 
 
 @dataclass
 class ExpertConfig:
     task: str
+    """A task name, or ``all`` (multitask: every task, env ``i`` runs task ``i mod 5``)."""
     out: str
     obs: str = "state"
     encoder: str | None = None
@@ -68,6 +77,16 @@ class ExpertConfig:
     """torch threads of the main process (the MLP is small; more threads contend with the env workers)."""
     progress: bool = True
     subprocess: bool = True
+    init: str | None = None
+    """A policy (run or directory) whose actor PPO starts from (the IL + RL baseline); pinned at creation."""
+
+    @property
+    def tasks(self) -> list[str]:
+        return task_names() if self.task == ALL else [self.task]
+
+    @property
+    def multitask(self) -> bool:
+        return self.task == ALL
 
     def env_kwargs(self, image_size: int) -> dict[str, Any]:
         kw = {"image_size": image_size, "randomization": {"enabled": bool(self.randomize)}}
@@ -95,38 +114,74 @@ def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: b
         return saved
     start_run(out, CONFIG, "expert", overwrite, RunExists,
               f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
-    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder))
+    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder),
+                              init=str(policy_io.resolve(cfg.init).resolve()) if cfg.init else None)
     write_config(out, CONFIG, cfg)
     return cfg
+
+
+def _linears(seq) -> list[nn.Linear]:
+    return [m for m in seq if isinstance(m, nn.Linear)]
 
 
 def actor(ppo, cfg: ExpertConfig, in_dim: int, out_dim: int) -> MLP:
     """PPO's deterministic actor (policy MLP + action head) as our own :class:`MLP`."""
     mlp = MLP(in_dim, parse_hidden(cfg.hidden), out_dim, cfg.activation)
-    src = [m for m in ppo.policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)]
-    dst = [m for m in mlp.net if isinstance(m, nn.Linear)]
-    for d, s in zip(dst, src, strict=True):
+    for d, s in zip(_linears(mlp.net), _linears(ppo.policy.mlp_extractor.policy_net), strict=True):
         d.load_state_dict(s.state_dict())
     mlp.head.load_state_dict(ppo.policy.action_net.state_dict())
     return mlp
 
 
+def load_init(cfg: ExpertConfig, features: Features):
+    """The policy ``--init`` names, checked against this run's inputs and tasks (loaded without unpickling)."""
+    init = policy_io.load(cfg.init)
+    c = init.config
+    if c["obs"]["type"] != cfg.obs or (c["obs"]["encoder"] or {}).get("sha256") != (
+            features.encoder.sha256 if features.encoder else None):
+        raise ValueError(f"--init {cfg.init}: its inputs ({c['obs']['type']}, encoder "
+                         f"{(c['obs']['encoder'] or {}).get('path')}) differ from this run's ({cfg.obs}, {cfg.encoder})")
+    if c["tasks"] != cfg.tasks or c["task_input"] != ("one_hot" if cfg.multitask else "none"):
+        raise ValueError(f"--init {cfg.init}: trained on {', '.join(c['tasks'])} (task input {c['task_input']}); "
+                         f"this run is {cfg.task}")
+    if tuple(c["net"]["hidden"]) != parse_hidden(cfg.hidden) or c["net"]["activation"] != cfg.activation:
+        raise ValueError(f"--init {cfg.init}: network {c['net']['hidden']} {c['net']['activation']} differs from "
+                         f"--hidden {cfg.hidden} --activation {cfg.activation}")
+    return init
+
+
+def start_from(ppo, venv, init) -> None:
+    """Copy the initial policy's MLP into PPO's actor and its normalisation into the env (then frozen)."""
+    with torch.no_grad():
+        for d, s in zip(_linears(ppo.policy.mlp_extractor.policy_net), _linears(init.net.net), strict=True):
+            d.load_state_dict(s.state_dict())
+        ppo.policy.action_net.load_state_dict(init.net.head.state_dict())
+    std = init._std.astype(np.float64)
+    venv.obs_rms.mean = init._mean.astype(np.float64)
+    venv.obs_rms.var = std * std - float(init.config["normalization"]["epsilon"])
+    venv.obs_rms.count = FROZEN
+
+
 def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, norm) -> dict:
     out_dim = int(norm.action_space.shape[0])
     low, high = float(norm.action_space.low.min()), float(norm.action_space.high.max())
+    extra = len(task_names()) if cfg.multitask else 0
     return {
-        "format": "vtpolicy-policy", "schema_version": 1, "kind": "expert",
-        "obs": {"type": cfg.obs, "image_size": features.image_size, "features": features.blocks,
-                "dim": features.dim, "encoder": features.encoder.as_dict() if features.encoder else None},
-        "net": {"in_dim": features.dim, "hidden": list(parse_hidden(cfg.hidden)), "out_dim": out_dim,
+        "format": "vtpolicy-policy", "schema_version": 1, "kind": "multitask" if cfg.multitask else "expert",
+        "obs": {"type": cfg.obs, "image_size": features.image_size,
+                "features": [*features.blocks, *(["task_one_hot"] if extra else [])],
+                "dim": features.dim + extra, "encoder": features.encoder.as_dict() if features.encoder else None},
+        "net": {"in_dim": features.dim + extra, "hidden": list(parse_hidden(cfg.hidden)), "out_dim": out_dim,
                 "activation": cfg.activation},
         "normalization": {"obs": True, "clip": float(norm.clip_obs), "epsilon": float(norm.epsilon)},
         "action": {"mode": env_kwargs.get("action_mode", "absolute"), "low": low, "high": high},
-        "tasks": [cfg.task], "task_ids": [task_names().index(cfg.task)], "task_input": "none", "env": env_kwargs,
+        "tasks": cfg.tasks, "task_ids": [task_names().index(t) for t in cfg.tasks],
+        "task_input": "one_hot" if extra else "none", "env": env_kwargs,
         "training": {"algorithm": "PPO (stable-baselines3)", "steps": cfg.steps, "seed": cfg.seed,
                      "envs": cfg.envs, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
                      "n_epochs": cfg.n_epochs, "lr": cfg.lr, "gamma": cfg.gamma, "gae_lambda": cfg.gae_lambda,
-                     "clip_range": cfg.clip_range, "ent_coef": cfg.ent_coef, "log_std_init": cfg.log_std_init},
+                     "clip_range": cfg.clip_range, "ent_coef": cfg.ent_coef, "log_std_init": cfg.log_std_init,
+                     "init": cfg.init},
     }
 
 
@@ -148,6 +203,10 @@ def encoder_stores(ref) -> list[dict]:
     return out
 
 
+def _features(cfg: ExpertConfig) -> Features:
+    return Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
+
+
 def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = False,
                  command: list[str] | None = None, steps_given: bool = True) -> Path:
     """Train (or resume) an expert; returns the directory of its final policy."""
@@ -157,17 +216,22 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
     from vtpolicy.envs import TASKS
     from vtpolicy.experts import monitor, vecenv
 
-    if cfg.task not in TASKS:
-        raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)}")
+    if cfg.task not in (*TASKS, ALL):
+        raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)} or {ALL}")
+    if cfg.multitask and cfg.envs % len(cfg.tasks):
+        raise ValueError(f"--task all: --envs {cfg.envs} must be a multiple of {len(cfg.tasks)} (as many envs per task)")
+    if cfg.init and not resume:  # a policy that does not fit fails before the run directory is made
+        load_init(cfg, _features(cfg))
     cfg = prepare_run(cfg, resume, overwrite, steps_given)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     np.random.seed(cfg.seed)
-    features = Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
+    features = _features(cfg)
     env_kwargs = cfg.env_kwargs(features.image_size)
-    venv = vecenv.build(cfg.task, features, cfg.envs, env_kwargs, cfg.seed, cfg.subprocess, cfg.gamma)
+    venv = vecenv.build(cfg.tasks if cfg.multitask else cfg.task, features, cfg.envs, env_kwargs, cfg.seed,
+                        cfg.subprocess, cfg.gamma)
     start = None
     try:
         if resume and (out / policy_io.LATEST).is_file():
@@ -190,19 +254,22 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
                       learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
                       ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed, device=cfg.device,
                       verbose=0)
+            if cfg.init:
+                start_from(ppo, venv, load_init(cfg, features))
         ppo.set_logger(configure(str(out / "tb"), ["tensorboard"]))
         prov = policy_io.provenance(command, encoder_stores(features.encoder))
         out_dim = int(venv.action_space.shape[0])
         pconfig = policy_config(cfg, features, env_kwargs, venv)
 
         def export(path: Path) -> None:
-            net = actor(ppo, cfg, features.dim, out_dim)
+            net = actor(ppo, cfg, pconfig["net"]["in_dim"], out_dim)
             policy_io.save_policy(path, pconfig, net, venv.obs_rms.mean, venv.obs_rms.var, prov)
 
         remaining = cfg.steps - ppo.num_timesteps
         if start is not None and remaining <= 0:
             return start  # already trained this far
-        cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start)
+        cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start,
+                                   env_tasks=vecenv.env_tasks(cfg.tasks, cfg.envs) if cfg.multitask else None)
         ppo.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
         cb.checkpoint()  # after learn: includes the last rollout's update
         return policy_io.resolve(out)

@@ -3,7 +3,8 @@
 Workers (stable-baselines3's ``SubprocVecEnv``, started with ``forkserver``: no EGL context or OpenMP pool
 is ever inherited through fork) send only the observation keys the features need; the main process
 turns the batch of all K envs into features in one call (one batched encoder forward for ``vt|v|t``),
-then ``VecNormalize`` normalises observations and rewards. Time-outs reach PPO as truncations
+then ``VecNormalize`` normalises observations and rewards. A multitask vector env (``tasks`` of more than
+one task: env ``i`` runs task ``i mod T``) appends each env's one-hot task id to its features. Time-outs reach PPO as truncations
 (``TimeLimit.truncated``), so it bootstraps them instead of treating them as terminal states.
 """
 
@@ -44,33 +45,57 @@ class KeepKeys(gym.ObservationWrapper):
         return {k: observation[k] for k in self.keys}
 
 
-def make_env(task: str, obs_type: str, env_kwargs: dict[str, Any]) -> gym.Env:
-    """One monitored task env (runs in a worker process)."""
+def make_env(task: str, obs_type: str, env_kwargs: dict[str, Any], task_id: bool = False) -> gym.Env:
+    """One monitored task env (runs in a worker process); ``task_id``: send the task id too."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
     from vtpolicy.envs import make
 
     env = make(task, **env_kwargs)
-    return Monitor(KeepKeys(env, NEEDS[obs_type]), info_keywords=("is_success",))
+    keys = NEEDS[obs_type] + (("task_id",) if task_id else ())
+    return Monitor(KeepKeys(env, keys), info_keywords=("is_success",))
 
 
-def env_fns(task: str, obs_type: str, n: int, env_kwargs: dict[str, Any]) -> list:
-    """``n`` env constructors cycling through the split's objects (unless one object is named)."""
+def env_tasks(tasks: str | list[str], n: int) -> list[str]:
+    """The task of each of ``n`` envs: env ``i`` runs ``tasks[i mod T]``."""
+    tasks = [tasks] if isinstance(tasks, str) else list(tasks)
+    return [tasks[i % len(tasks)] for i in range(n)]
+
+
+def env_fns(tasks: str | list[str], obs_type: str, n: int, env_kwargs: dict[str, Any]) -> list:
+    """``n`` env constructors; each task's envs cycle through the split's objects (unless one is named)."""
     from vtpolicy.envs import objects
 
     kwargs = dict(env_kwargs)
-    names = [kwargs.pop("object")] if kwargs.get("object") else objects(task, kwargs.get("split", "train"))
-    return [functools.partial(make_env, task, obs_type, {**kwargs, "object": names[i % len(names)]})
-            for i in range(n)]
+    named = kwargs.pop("object", None)
+    per_task = env_tasks(tasks, n)
+    multi = len(set(per_task)) > 1 or not isinstance(tasks, str)
+    fns, seen = [], {}
+    for task in per_task:
+        names = [named] if named else objects(task, kwargs.get("split", "train"))
+        k = seen[task] = seen.get(task, -1) + 1
+        fns.append(functools.partial(make_env, task, obs_type, {**kwargs, "object": names[k % len(names)]}, multi))
+    return fns
 
 
 class FeatureVecEnv(VecEnvWrapper):
-    """Dict observations of every env -> one float32 feature matrix (terminal observations too)."""
+    """Dict observations of every env -> one float32 feature matrix (terminal observations too); with
+    ``one_hot`` the observation's task id is appended as a one-hot block (multitask policies)."""
 
-    def __init__(self, venv: VecEnv, features: Features):
-        self.features = features
-        box = spaces.Box(-np.inf, np.inf, (features.dim,), np.float32)
+    def __init__(self, venv: VecEnv, features: Features, one_hot: bool = False):
+        from vtdata.tasks import task_names
+
+        self.n_tasks = len(task_names()) if one_hot else 0
+        self._features = features
+        box = spaces.Box(-np.inf, np.inf, (features.dim + self.n_tasks,), np.float32)
         super().__init__(venv, observation_space=box)
+
+    def features(self, obs: dict) -> np.ndarray:
+        x = self._features(obs)
+        if not self.n_tasks:
+            return x
+        ids = np.asarray(obs["task_id"], np.int64).reshape(-1)
+        return np.concatenate([x, np.eye(self.n_tasks, dtype=np.float32)[ids]], axis=1)
 
     def reset(self) -> np.ndarray:
         return self.features(self.venv.reset())
@@ -86,13 +111,14 @@ class FeatureVecEnv(VecEnvWrapper):
         return self.features(obs), rewards, dones, infos
 
 
-def build(task: str, features: Features, n: int, env_kwargs: dict[str, Any], seed: int,
+def build(tasks: str | list[str], features: Features, n: int, env_kwargs: dict[str, Any], seed: int,
           subprocess: bool = True, gamma: float = 0.99, clip_obs: float = 10.0) -> VecNormalize:
-    fns = env_fns(task, features.obs_type, n, env_kwargs)
+    """``tasks``: one task name, or a list (a multitask env: one-hot task ids appended)."""
+    fns = env_fns(tasks, features.obs_type, n, env_kwargs)
     base = SubprocVecEnv(fns, start_method="forkserver") if subprocess else DummyVecEnv(fns)
     base.seed(seed)
-    return VecNormalize(FeatureVecEnv(base, features), norm_obs=True, norm_reward=True, clip_obs=clip_obs,
-                        gamma=gamma)
+    return VecNormalize(FeatureVecEnv(base, features, one_hot=not isinstance(tasks, str)), norm_obs=True,
+                        norm_reward=True, clip_obs=clip_obs, gamma=gamma)
 
 
 # ---- normalisation statistics <-> safetensors (VecNormalize.save would pickle)

@@ -14,7 +14,9 @@ SAMPLES = ROOT.parent / "shared" / "samples"
 @pytest.fixture(scope="session")
 def samples_dir() -> Path:
     if not SAMPLES.is_dir():
-        pytest.skip(f"external sample recordings not found at {SAMPLES} (see DEVELOPERS.md)")
+        pytest.skip(f"external sample recordings not found at {SAMPLES}: these are the ROS1/rosbag2 test "
+                    "resources of the ros2/rosbag2 repository (rosbag2_tests/resources, rosbag2_py/test/resources, "
+                    "ros2bag/test/resources), copied there with the same relative paths (see DEVELOPERS.md)")
     return SAMPLES
 
 

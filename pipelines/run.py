@@ -1,23 +1,81 @@
 """Run an end-to-end pipeline config: a list of vtdex CLI steps with ``{variables}``.
 
-    python pipelines/run.py pipelines/quickstart.toml [--set out=DIR] [--from STEP] [--dry-run]
+    python pipelines/run.py pipelines/quickstart.toml [--set out=DIR] [--only STEP] [--from STEP]
+                            [--force STEP]... [--dry-run]
 
-Each step is one ``vtdata`` / ``vtmae`` / ``vtpolicy`` command, run in order, each in its own process. The
-run stops at the first failing step, says which, and exits non-zero; what earlier steps wrote stays
-(ingest skips sessions already stored, training resumes with ``--resume``), so ``--from STEP``
-continues a run.
+Each step is one ``vtdata`` / ``vtmae`` / ``vtpolicy`` command (or ``python`` with a script or ``-c``), run
+in order, each in its own process. The run stops at the first failing step, says which, and exits non-zero.
+
+Running a config again is cheap and destroys nothing: steps that are done are skipped, and the log says for
+every step whether it runs or is skipped, and why. A step is done when
+  - this runner recorded that it finished (exit 0) with the same command line (the records: the config's
+    ``state`` path, by default ``{out}/pipeline-NAME.json``, NAME the config's name; a config without an
+    ``out`` variable or a ``state`` keeps none, and its steps always run), and
+  - its outputs are still in place: the step's ``outputs = [...]`` in the config, by default the value of
+    its ``--out``. A store (manifest.json) must hold every file its manifest lists, at the listed size
+    (``vtdata validate`` checks their checksums too); a run folder (latest.json) the checkpoint or policy
+    latest.json names; any other folder must not be empty; a file must exist.
+  A step without outputs (``vtdata validate``, ``vtdata info``: it checks or reports) is done when it
+  finished before and no step with outputs before it ran in this invocation.
+A step that is not done runs as written; if it would continue a started training run (``vtmae train``,
+``vtpolicy train-expert`` into a folder with latest.json, the command having neither --resume nor
+--overwrite), it gets --resume: an interrupted run continues. (``vtdata ingest`` skips the sessions it
+stored, ``vtpolicy distill`` reuses its finished rounds.) A step that runs loses its record until it
+finishes again.
+
+  --only STEP   run just this step (repeatable), even if it is done (then as written).
+  --from STEP   leave out the steps before STEP; run STEP even if it is done, later steps as usual.
+  --force STEP  run this step even if it is done (repeatable), from scratch where its command can:
+                ``vtdata ingest`` gets --force (the store is moved aside to STORE.bak-N first), ``vtmae
+                train``, ``vtpolicy train-expert`` and ``vtpolicy distill`` get --overwrite (each replaces
+                only a run of its own kind). Other commands run as written (they rewrite their outputs).
+  --dry-run     say what would run or be skipped, and the commands; run nothing, record nothing.
+
+The runner does not know which step reads which: a step skipped after an earlier one ran again may hold
+outputs made from the old ones. The log notes it; --force that step as well.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shlex
 import subprocess
 import sys
 import time
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 
-ENTRY = {"vtdata": "vtdata.cli", "vtmae": "vtmae.cli", "vtpolicy": "vtpolicy.cli"}
+ENTRY = {"vtdata": "vtdata.cli", "vtmae": "vtmae.cli", "vtpolicy": "vtpolicy.cli", "python": None}
+REDO = {("vtdata", "ingest"): "--force", ("vtmae", "train"): "--overwrite",
+        ("vtpolicy", "train-expert"): "--overwrite", ("vtpolicy", "distill"): "--overwrite"}
+"""What --force adds to a command so that it starts afresh instead of appending or refusing."""
+RESUME = {("vtmae", "train"): "--resume", ("vtpolicy", "train-expert"): "--resume"}
+"""What continues a started run of these commands (one whose folder has latest.json)."""
+LATEST = "latest.json"  # a vtmae or vtpolicy run folder names its newest complete checkpoint in it
+
+
+@dataclass
+class Step:
+    name: str
+    argv: list[str]
+    outputs: list[Path]
+    about: str = ""
+
+    @property
+    def tool(self) -> tuple[str, str]:
+        return self.argv[0], self.argv[1] if len(self.argv) > 1 else ""
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    for i, a in enumerate(argv):
+        if a == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(flag + "="):
+            return a[len(flag) + 1:]
+    return None
 
 
 def load(path: Path, overrides: list[str]) -> dict:
@@ -29,52 +87,224 @@ def load(path: Path, overrides: list[str]) -> dict:
         if not sep:
             raise SystemExit(f"--set {item!r}: expected NAME=VALUE")
         variables[key] = value
-    steps = []
-    for i, step in enumerate(cfg.get("steps", [])):
-        if "name" not in step or "run" not in step or step["run"][0] not in ENTRY:
-            raise SystemExit(f"{path}: step {i} needs a name and a run list starting with one of {', '.join(ENTRY)}")
+
+    def fill(text: str, what: str) -> str:
         try:
-            argv = [str(a).format(**variables) for a in step["run"]]
+            return str(text).format(**variables)
         except KeyError as exc:
-            raise SystemExit(f"{path}: step {step['name']!r} uses an undefined variable {exc}") from None
-        steps.append({"name": step["name"], "argv": argv, "about": step.get("about", "")})
-    return {"name": cfg.get("name", path.stem), "description": cfg.get("description", ""), "steps": steps}
+            raise SystemExit(f"{path}: {what} uses an undefined variable {exc}") from None
+
+    steps, names = [], set()
+    for i, step in enumerate(cfg.get("steps", [])):
+        if "name" not in step or not step.get("run") or step["run"][0] not in ENTRY:
+            raise SystemExit(f"{path}: step {i} needs a name and a run list starting with one of {', '.join(ENTRY)}")
+        if step["name"] in names:
+            raise SystemExit(f"{path}: two steps are named {step['name']!r}")
+        names.add(step["name"])
+        argv = [fill(a, f"step {step['name']!r}") for a in step["run"]]
+        if "outputs" in step:
+            outputs = [Path(fill(o, f"step {step['name']!r}")) for o in step["outputs"]]
+        else:
+            out = _flag_value(argv, "--out")
+            outputs = [Path(out)] if out else []
+        steps.append(Step(step["name"], argv, outputs, step.get("about", "")))
+    name = cfg.get("name", path.stem)
+    if "state" in cfg:
+        state = Path(fill(cfg["state"], "state"))
+    else:
+        state = Path(variables["out"]) / f"pipeline-{name}.json" if "out" in variables else None
+    return {"name": name, "description": cfg.get("description", ""), "steps": steps, "state": state}
+
+
+# -- what is done ------------------------------------------------------------------------------------------
+class State:
+    """The steps this runner saw finish: ``{"steps": {name: {"argv", "finished", "seconds"}}}`` in one JSON
+    file, replaced atomically after every change."""
+
+    def __init__(self, path: Path | None):
+        self.path, self.steps = path, {}
+        if path is not None and path.is_file():
+            try:
+                self.steps = dict(json.loads(path.read_text(encoding="utf-8"))["steps"])
+            except (ValueError, KeyError, TypeError) as exc:
+                print(f"warning: {path} is unreadable ({exc}); every step counts as not done", file=sys.stderr)
+
+    def get(self, name: str) -> dict | None:
+        return self.steps.get(name)
+
+    def drop(self, name: str) -> None:
+        if self.steps.pop(name, None) is not None:
+            self._save()
+
+    def finished(self, step: Step, seconds: float) -> None:
+        self.steps[step.name] = {"argv": step.argv, "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                 "seconds": round(seconds, 1)}
+        self._save()
+
+    def _save(self) -> None:
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps({"steps": self.steps}, indent=1), encoding="utf-8")
+        os.replace(tmp, self.path)
+
+
+def output_problem(path: Path) -> str | None:
+    """Why ``path`` is not a complete output (None: it is); cheap, reads no data."""
+    if not path.exists():
+        return f"{path} is missing"
+    if not path.is_dir():
+        return None
+    if (path / "manifest.json").is_file():
+        return _store_problem(path)
+    if (path / LATEST).is_file():
+        try:
+            doc = json.loads((path / LATEST).read_text(encoding="utf-8"))
+            named = doc.get("checkpoint") or doc.get("policy")
+        except (ValueError, AttributeError):
+            return f"{path / LATEST} is unreadable"
+        if named and not (path / named).exists():
+            return f"{path / LATEST} names {named}, which is missing"
+        return None
+    if not any(path.iterdir()):
+        return f"{path} is empty"
+    return None
+
+
+def _store_problem(root: Path) -> str | None:
+    from vtdata.store.manifest import load_manifest  # the one reader of manifests (schema, version)
+
+    try:
+        doc = load_manifest(root)
+    except Exception as exc:  # noqa: BLE001 (any reason a manifest does not load makes the store incomplete)
+        return f"{root}: {str(exc).splitlines()[0]}"
+    for entry in doc["tables"] + doc["shards"]:
+        f = root / entry["name"]
+        if not f.is_file():
+            return f"{root}: {entry['name']} is listed in the manifest but missing"
+        if f.stat().st_size != entry["bytes"]:
+            return f"{root}: {entry['name']} has {f.stat().st_size} bytes, the manifest says {entry['bytes']}"
+    return None
+
+
+@dataclass
+class Decision:
+    run: bool
+    why: str
+    argv: list[str] = field(default_factory=list)  # the command to run (the step's, maybe with a flag added)
+
+
+def decide(step: Step, record: dict | None, tracked: bool, ran_before: list[str], forced: bool,
+           chosen: str | None) -> Decision:
+    """Run or skip ``step``, and why. ``ran_before``: the steps with outputs that ran earlier in this
+    invocation; ``chosen``: "--only" or "--from" when the user named this step there."""
+    argv = list(step.argv)
+    if forced:
+        flag = REDO.get(step.tool)
+        if flag and flag not in argv:
+            return Decision(True, f"--force: from scratch ({flag})", [*argv, flag])
+        return Decision(True, "--force", argv)
+    if not tracked:
+        why = "this config keeps no record of finished steps (no `out` variable nor `state`)"
+    elif record is None:
+        why = "no record that it finished"
+    elif record.get("argv") != step.argv:
+        why = "its command changed since it finished"
+    elif problems := [p for o in step.outputs if (p := output_problem(o))]:
+        why = problems[0]
+    elif not step.outputs and ran_before:
+        why = f"it writes nothing and checks what steps before it made; {ran_before[-1]} ran now"
+    elif chosen:
+        return Decision(True, f"{chosen} {step.name} (it was done; it runs as written)", argv)
+    else:
+        when = f"done {record.get('finished', '?')} in {record.get('seconds', '?')} s"
+        where = f"; {', '.join(map(str, step.outputs))} in place" if step.outputs else ""
+        stale = (f" (note: {', '.join(ran_before)} ran now, after it: its outputs may be out of date; "
+                 f"--force {step.name} redoes it)") if ran_before and step.outputs else ""
+        return Decision(False, when + where + stale)
+    if chosen:
+        why = f"{chosen} {step.name}; {why}"
+    flag = RESUME.get(step.tool)
+    out = _flag_value(argv, "--out")
+    if flag and out and (Path(out) / LATEST).is_file() and not {"--resume", "--overwrite"} & set(argv):
+        return Decision(True, f"{why}; continues the run in {out} ({flag})", [*argv, flag])
+    return Decision(True, why, argv)
 
 
 def run_step(argv: list[str]) -> int:
     """One step in its own process: a crash stays in its step, and no OpenGL context or thread pool of
     one step (MuJoCo rendering, OpenCV, torch) is inherited by the next one's data-loader workers."""
-    return subprocess.run([sys.executable, "-m", ENTRY[argv[0]], *argv[1:]]).returncode
+    module = ENTRY[argv[0]]
+    cmd = [sys.executable, *argv[1:]] if module is None else [sys.executable, "-m", module, *argv[1:]]
+    return subprocess.run(cmd).returncode
+
+
+def _names(values: list[str], steps: list[Step], flag: str) -> list[str]:
+    known = [s.name for s in steps]
+    for v in values:
+        if v not in known:
+            raise SystemExit(f"{flag} {v!r}: no such step; steps: {', '.join(known)}")
+    return values
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", type=Path)
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a variable")
-    p.add_argument("--from", dest="start", help="start at this step (earlier outputs are reused)")
-    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--only", action="append", default=[], metavar="STEP",
+                       help="run just this step, even if done (repeatable)")
+    which.add_argument("--from", dest="start", metavar="STEP",
+                       help="leave out the steps before STEP; run STEP even if done")
+    p.add_argument("--force", action="append", default=[], metavar="STEP",
+                   help="run this step even if done, from scratch where its command can (repeatable)")
+    p.add_argument("--dry-run", action="store_true", help="say what would run or be skipped; run nothing")
     args = p.parse_args(argv)
     cfg = load(args.config, args.set)
-    steps = cfg["steps"]
-    if args.start:
-        names = [s["name"] for s in steps]
-        if args.start not in names:
-            raise SystemExit(f"--from {args.start!r}: no such step; steps: {', '.join(names)}")
-        steps = steps[names.index(args.start):]
+    steps: list[Step] = cfg["steps"]
+    only = _names(args.only, steps, "--only")
+    forced = _names(args.force, steps, "--force")
+    names = [s.name for s in steps]
+    first = names.index(_names([args.start], steps, "--from")[0]) if args.start else 0
+    if only and (outside := [f for f in forced if f not in only]):
+        raise SystemExit(f"--force {outside[0]!r}: not among the --only steps ({', '.join(only)})")
+    if args.start and (before := [f for f in forced if names.index(f) < first]):
+        raise SystemExit(f"--force {before[0]!r}: it comes before --from {args.start!r}")
+    state = State(cfg["state"])
     print(f"pipeline {cfg['name']}: {cfg['description']}", flush=True)
-    t0 = time.perf_counter()
+    if cfg["state"] is not None:
+        print(f"finished steps are recorded in {cfg['state']}", flush=True)
+    t0, ran, skipped = time.perf_counter(), [], []
     for k, step in enumerate(steps, 1):
-        print(f"\n[{k}/{len(steps)}] {step['name']}: {' '.join(step['argv'])}", flush=True)
+        head = f"[{k}/{len(steps)}] {step.name}"
+        if (only and step.name not in only) or k - 1 < first:
+            print(f"\n{head}: left out ({'--only ' + ', '.join(only) if only else '--from ' + args.start})", flush=True)
+            continue
+        chosen = "--only" if step.name in only else "--from" if args.start == step.name else None
+        d = decide(step, state.get(step.name), state.path is not None, [r.name for r in ran if r.outputs],
+                   step.name in forced, chosen)
+        verb = ("would run" if d.run else "would be skipped") if args.dry_run else ("runs" if d.run else "skipped")
+        print(f"\n{head}: {verb}: {d.why}", flush=True)
+        if not d.run:
+            skipped.append(step.name)
+            continue
+        print(f"  {shlex.join(d.argv)}", flush=True)
+        ran.append(step)
         if args.dry_run:
             continue
+        state.drop(step.name)  # its old outputs are being replaced: not done until it finishes again
         t = time.perf_counter()
-        rc = run_step(step["argv"])
+        rc = run_step(d.argv)
         if rc != 0:
-            print(f"\npipeline {cfg['name']}: step {step['name']!r} failed (exit {rc}); earlier outputs are kept. "
-                  f"Fix it and continue with --from {step['name']}", file=sys.stderr)
+            print(f"\npipeline {cfg['name']}: step {step.name!r} failed (exit {rc}); the steps done so far are "
+                  f"kept. Fix it and run the same command again: the steps done are skipped", file=sys.stderr)
             return rc
-        print(f"[{k}/{len(steps)}] {step['name']} done in {time.perf_counter() - t:.1f} s", flush=True)
-    print(f"\npipeline {cfg['name']} finished in {time.perf_counter() - t0:.1f} s")
+        state.finished(step, time.perf_counter() - t)
+        print(f"{head} done in {time.perf_counter() - t:.1f} s", flush=True)
+    what = "would run" if args.dry_run else "ran"
+    print(f"\npipeline {cfg['name']}: {len(ran)} step(s) {what}, {len(skipped)} skipped as done"
+          + ("" if args.dry_run else f", in {time.perf_counter() - t0:.1f} s"))
     return 0
 
 

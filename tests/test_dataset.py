@@ -66,6 +66,42 @@ def test_stream_is_full_rate_and_sorted(stores):
         ds.stream("0" * 16, "tactile")
 
 
+def test_an_unknown_stream_is_refused_with_the_sessions_streams(stores):
+    ds = vtdata.open(stores[0])
+    sid = ds.sessions.session_id.iloc[0]
+    with pytest.raises(KeyError, match=r"has no stream 'tactle'; its streams: 'joints', 'tactile'"):
+        ds.stream(sid, "tactle")
+
+
+def test_a_small_store_gets_a_val_session_and_keeps_its_splits_on_append(stores, tmp_path):
+    """4 sessions at --val-fraction 0.25, with a split seed whose hash puts all four in train: the last one
+    goes to val; a fifth session appended later leaves the four as they are."""
+    from vtdata.ingest.session import split_for
+
+    known = vtdata.open(stores[0]).sessions.sort_values("source_path")
+    sources, ids = list(known.source_path), list(known.session_id)
+    seed = next(s for s in range(1000) if all(split_for(i, s, 0.25) == "train" for i in ids[:4]))
+    opts = IngestOptions(image_size=48, shard_bytes=60_000, val_fraction=0.25, split_seed=seed)
+    ingest(sources[:4], tmp_path / "small", opts, progress=False)
+    first = vtdata.open(tmp_path / "small").sessions.split.to_dict()
+    assert sorted(first.values()) == ["train", "train", "train", "val"] and first[ids[3]] == "val"
+    assert vtdata.open(tmp_path / "small").frames(filter={"split": "val"}).num_rows > 0
+    ingest(sources[4:], tmp_path / "small", opts, progress=False)
+    after = vtdata.open(tmp_path / "small").sessions.split.to_dict()
+    assert {k: after[k] for k in first} == first and after[ids[4]] == split_for(ids[4], seed, 0.25)
+
+
+def test_the_val_promotion_needs_another_session_and_a_val_fraction():
+    from vtdata.ingest.session import split_for
+
+    sid = next(f"{k:016x}" for k in range(1000) if split_for(f"{k:016x}", 0, 0.25) == "train")
+    assert split_for(sid, 0, 0.25, [], last=True) == "train"  # a store of one session
+    assert split_for(sid, 0, 0.25, ["train"], last=False) == "train"  # more recordings follow in this run
+    assert split_for(sid, 0, 0.25, ["train", "val"], last=True) == "train"  # the store has a val session
+    assert split_for(sid, 0, 0.0, ["train"], last=True) == "train"  # no val split asked for
+    assert split_for(sid, 0, 0.25, ["train"], last=True) == "val"
+
+
 def test_image_random_access_matches_the_shard_sample(stores):
     ds = vtdata.open(stores[0])
     sid = ds.sessions.session_id.iloc[1]

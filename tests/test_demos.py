@@ -137,3 +137,44 @@ def test_binarizer_follows_a_sessions_threshold_unless_told_otherwise():
     assert told.for_session({"tactile_threshold_n": 0.01}) is told  # --threshold wins
     with pytest.raises(ValueError, match="tactile_threshold_n"):
         b.for_session({"tactile_threshold_n": -1})
+
+
+def test_a_demo_ingested_has_the_commanded_action_per_frame(tmp_path):
+    """The scripted hand's 20 actions go into the recording (one JointState per control step on the actions
+    topic) and ingest stores, per frame, the command in force at the frame's time: the latest one at or
+    before it (the step's action, chosen from that frame's observation; the last frame holds the last
+    step's). A glove recording in the same run keeps ``action`` null."""
+    import vtdata
+    from vtdata.ingest.options import IngestOptions
+    from vtdata.ingest.run import ingest
+    from vtdata.synth import SynthConfig, synth_session
+    from vtpolicy.envs import make
+    from vtpolicy.scripted import ScriptedHand
+
+    steps = 12
+    env = make("lever", image_size=0)
+    hand, commanded = ScriptedHand(env), []  # open loop: the same actions as in the recording's env
+
+    def policy(obs):
+        commanded.append(hand(obs))
+        return commanded[-1]
+
+    s = record_episode("lever", tmp_path / "rec" / "ep", seed=2, size=32, episode_steps=steps, policy=policy)
+    synth_session(tmp_path / "rec" / "glove", "mcap", seed=4, cfg=SynthConfig(seconds=1, width=96, height=72))
+    report = ingest([tmp_path / "rec"], tmp_path / "store", IngestOptions(image_size=32), progress=False)
+    assert report.count("ingested") == 2, [o.message for o in report.outcomes]
+    ds = vtdata.open(tmp_path / "store")
+    topics = {sid: json.loads(t) for sid, t in ds.sessions.topics.items()}
+    (demo,) = [sid for sid, t in topics.items() if "actions" in t]
+    assert topics[demo]["actions"] == "/hand/action"
+    frames = ds.frames(columns=["session_id", "timestamp_ns", "action"], pandas=True)
+    mine = frames[frames.session_id == demo]
+    assert len(mine) == s.frames and mine.action.notna().all()
+    step_ns = int(round(env.control_dt * 1e9))  # the demo's step times
+    t = mine.timestamp_ns.to_numpy() - mine.timestamp_ns.to_numpy()[0]
+    k = np.searchsorted(np.arange(steps) * step_ns, t, side="right") - 1  # the latest command at or before
+    stored = np.stack(mine.action.to_numpy())
+    expected = np.stack(commanded).astype(np.float32)[k]
+    assert stored.shape == (s.frames, 20) and stored.dtype == np.float32
+    np.testing.assert_array_equal(stored, expected)
+    assert frames[frames.session_id != demo].action.isna().all()  # the glove session has no actions

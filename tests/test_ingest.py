@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.options import IngestOptions, OptionError
 from vtdata.ingest.run import ingest
 from vtdata.layout import load_layout
 from vtdata.recording import open_recording
@@ -379,8 +379,9 @@ def test_thresholds_calibration_and_options(one_recording, tmp_path):
     assert json.loads(session["calibration"])["a"] == [0.7216] * 20
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"a": 0.7, "b": 0.5}))
-    report = ingest([path], tmp_path / "badcal", IngestOptions(image_size=32, calibration=str(bad)), progress=False)
-    assert report.failed == 1 and "missing field 'c'" in report.outcomes[0].message and "bad.json" in report.outcomes[0].message
+    with pytest.raises(OptionError, match=r"--calibration: calibration file .*bad\.json: missing field 'c'"):
+        ingest([path], tmp_path / "badcal", IngestOptions(image_size=32, calibration=str(bad)), progress=False)
+    assert not (tmp_path / "badcal").exists()  # refused before any work, once for the whole run
 
 
 def test_keep_original_crop_and_given_clock_offset(one_recording, tmp_path):
@@ -419,3 +420,17 @@ def test_profile_file_maps_other_topic_names(tmp_path):
         assert report.count("ingested") == 1, report.outcomes[0].message
         topics = json.loads(_table(store, "sessions").to_pylist()[0]["topics"])
         assert topics["camera"] == "/rig/cam" and topics["tactile"] == "/rig/touch"
+
+
+def test_the_actions_role_takes_only_a_topic_named_for_commands():
+    """``actions`` shares JointState with ``joints``: a second joint-state topic of a glove recording is not a
+    command stream; a topic named for commands is, and the joints never take it."""
+    from vtdata.profiles import detect
+
+    base = {"/camera/color/image_raw/compressed": "sensor_msgs/msg/CompressedImage", "/glove/tactile": "vtdex_msgs/msg/Tactile"}
+    roles = detect({**base, "/glove/joint_states": "sensor_msgs/msg/JointState", "/hand/action": "sensor_msgs/msg/JointState"})
+    assert roles["actions"] == "/hand/action" and roles["joints"] == "/glove/joint_states"
+    roles = detect({**base, "/robot/joint_states": "sensor_msgs/msg/JointState", "/robot/joint_command": "sensor_msgs/msg/JointState"})
+    assert roles["actions"] == "/robot/joint_command" and roles["joints"] == "/robot/joint_states"
+    roles = detect({**base, "/glove/joint_states": "sensor_msgs/msg/JointState", "/robot/joint_states": "sensor_msgs/msg/JointState"})
+    assert roles["joints"] == "/glove/joint_states" and "actions" not in roles

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import pytest
 
@@ -52,10 +53,12 @@ def test_import_flags_reach_their_fields():
     ("import-vtdexmanip", ["--image-size", "5000"], "vtdata import-vtdexmanip: --image-size must be within 16..4096"),
     ("import-vtdexmanip", ["--threshold", "nan"], "vtdata import-vtdexmanip: --threshold must be a finite number"),
 ])
-def test_bad_values_exit_naming_the_flag(command, flags, message):
+def test_bad_values_exit_naming_the_flag(command, flags, message, capsys):
+    """One line on stderr and exit status 2, as argparse's own usage errors."""
     with pytest.raises(SystemExit) as exc:
         _options(command, *flags)
-    assert str(exc.value) == message
+    assert exc.value.code == 2
+    assert capsys.readouterr().err == message + "\n"
 
 
 def test_help_explains_every_flag_with_its_default(capsys):
@@ -66,3 +69,27 @@ def test_help_explains_every_flag_with_its_default(capsys):
     assert "--shard-mb SHARD_MB target shard size in MB (shards close at session boundaries) (default: 256)" in text
     assert "--tactile-align {window-max,hold} tactile per frame" in text and "(default: window-max)" in text
     assert "--keep-original also store the original JPEG of each frame (default: False)" in text
+
+
+def _help(command: str, capsys) -> str:
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([command, "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_help_states_each_default_once(command, capsys):
+    """A help text that says its default in words gets no second "(default: None)" from the formatter."""
+    text = _help(command, capsys)
+    options = re.split(r" (?=--[a-z])", text.split(" options: ", 1)[1])  # one chunk per flag
+    for chunk in options:
+        assert len(re.findall(r"\bdefault\b", chunk, re.I)) <= 1, chunk
+    if command == "ingest":
+        assert "(default: None)" not in text
+        assert "glove clock minus camera clock, if known (default: estimated) --tolerance-ms" in text
+        assert "task of every session (default: from the recording) --split-seed" in text
+        assert "calibration --calibration" in text  # --threshold: its own words, no formatter default
+    else:
+        assert "task of every session (default: none) --split-seed" in text
+    args = build_parser().parse_args([command, "rec", "--out", "store"])  # the hidden defaults still apply
+    assert args.task is None and args.threshold is None

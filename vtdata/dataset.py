@@ -133,7 +133,9 @@ class Dataset:
                         filter=(pc.field("session_id") == session) & (pc.field("stream") == name))
         if t.num_rows == 0:
             self._session_row(session)
-            raise KeyError(f"session {session} has no stream {name!r}")
+            names = pc.unique(ds.to_table(columns=["stream"], filter=pc.field("session_id") == session)["stream"])
+            valid = ", ".join(repr(n) for n in sorted(names.to_pylist())) or "none"
+            raise KeyError(f"session {session} has no stream {name!r}; its streams: {valid}")
         values = t["values"].combine_chunks()
         width = len(values[0]) if len(values) else 0
         return t["timestamp_ns"].to_numpy(), np.asarray(values.flatten(), np.float32).reshape(-1, width)

@@ -1,8 +1,8 @@
 """``vtdata info STORE [STORE...]``: a dataset's summary in the terminal.
 
 The same numbers as the Jupyter view (``vtdata.display``): stores, sessions, frames, duration, splits
-and tasks; one row per session with flags and dropped counts; per sensor the activation frequency
-(with a bar) and the median / p90 duration of contact segments.
+and tasks; one row per session with flags and dropped counts (and here its clock offset); per sensor the
+activation frequency (with a bar) and the median / p90 duration of contact segments.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "info",
         help="summarise one or more stores (sessions, frames, splits, tasks, sensor activity)",
         description="Print the summary of a dataset made of one or more stores: stores, sessions, frames, "
-        "recorded duration, splits and tasks; a table of sessions (frames, duration, task, split, truncated/"
-        "repaired flags, dropped counts); and per tactile sensor its activation frequency (share of frames in "
+        "recorded duration, splits and tasks; a table of sessions (frames, duration, task, split, clock offset "
+        "(glove minus camera, ms), truncated/repaired flags, dropped counts); and per tactile sensor its activation frequency (share of frames in "
         "contact) and the median and 90th percentile duration of its contact segments.",
     )
     p.add_argument("stores", nargs="+", type=Path, metavar="STORE", help="store directory (made by vtdata ingest)")
@@ -90,7 +90,7 @@ def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
         out.write(f"{k.ljust(width)}  {lines[0]}\n")
         for line in lines[1:]:
             out.write(f"{' ' * width}  {line}\n")
-    rows = session_rows(ds)
+    rows = _with_clock_offsets(session_rows(ds), ds.sessions)
     if rows and max_sessions > 0:
         out.write("\nsessions\n")
         write_table(rows[:max_sessions], out, right="numbers")
@@ -99,6 +99,19 @@ def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
     if sensors and sm["sessions"]:
         out.write("\nsensors (activation = share of frames in contact; segments = contact runs)\n")
         write_table(sensor_rows(ds.stats(), unicode=_can_write(out, "█▏·")), out, right="numbers")
+
+
+def _with_clock_offsets(rows: list[dict], sessions) -> list[dict]:
+    """Each session row with its ``clock_offset_ms`` (glove clock minus camera clock, estimated or given at
+    ingest: ``sessions.clock_offset_ns``) after ``tactile``; ``-`` where a store has none."""
+    offsets = sessions["clock_offset_ns"].tolist() if "clock_offset_ns" in sessions else [None] * len(rows)
+    out = []
+    for row, value in zip(rows, offsets):  # session_rows: one row per sessions row, in order
+        text = "-" if value is None or value != value else f"{value / 1e6:.1f}"
+        items = list(row.items())
+        at = next((i + 1 for i, (k, _) in enumerate(items) if k == "tactile"), len(items))
+        out.append(dict(items[:at] + [("clock_offset_ms", text)] + items[at:]))
+    return out
 
 
 def sensor_rows(stats: dict, unicode: bool = True) -> list[dict]:

@@ -282,6 +282,25 @@ def _init_worker(_worker_id: int) -> None:
         watch(main_pid)
 
 
+GUARD_MESSAGE = ('the loader\'s worker processes import this script to start (forkserver and spawn do), so the '
+                 'loop over the loader must be under `if __name__ == "__main__":`')
+"""Said when a script's top level iterates a loader with workers: each worker re-runs the script."""
+
+
+def _starting_a_child() -> bool:
+    """True while this process is a worker importing its parent's main script (multiprocessing's own test)."""
+    return bool(getattr(multiprocessing.current_process(), "_inheriting", False))
+
+
+def worker_context(mp_context: str | None, num_workers: int) -> str | None:
+    """The ``multiprocessing_context`` of the DataLoader (None without workers)."""
+    if num_workers <= 0:
+        return None
+    if mp_context == "forkserver":  # workers fork from a server that has imported the heavy modules, but started no threads
+        multiprocessing.set_forkserver_preload(_PRELOAD)
+    return mp_context
+
+
 class StoreLoader:
     """Iterate batches; call :meth:`set_epoch` before each epoch for a new, reproducible order.
 
@@ -294,9 +313,8 @@ class StoreLoader:
         self.dataset = dataset
         # forkserver by default: a forked copy of a process whose OpenCV thread pool (or EGL context)
         # is running can deadlock in its first cv2 call
-        ctx = mp_context if num_workers > 0 else None
-        if ctx == "forkserver":  # workers fork from a server that has imported the heavy modules, but started no threads
-            multiprocessing.set_forkserver_preload(_PRELOAD)
+        ctx = worker_context(mp_context, num_workers)
+        self.reruns_main = ctx in ("forkserver", "spawn")  # their workers import a script's top level first
         self.pin = torch.cuda.is_available()
         # workers live across epochs (starting them cost ~0.3 s an epoch); the epoch reaches them in dataset.epoch_box
         self.loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=num_workers,
@@ -311,9 +329,21 @@ class StoreLoader:
         return len(self.dataset)
 
     def __iter__(self) -> Iterator[dict]:
+        if self.loader.num_workers > 0 and _starting_a_child():
+            # a worker importing a script that iterates a loader at its top level: it ends quietly, and the
+            # main process says why (below) instead of multiprocessing's ~150 lines
+            raise SystemExit(1)
         ring = self.dataset.ring
         if self.dataset.epoch_box is not None:
             self.dataset.main_pid = os.getpid()  # read by the workers when they start (first epoch)
+        try:
+            yield from self._batches(ring)
+        except RuntimeError as exc:
+            if self.reruns_main and "exited unexpectedly" in str(exc):
+                raise RuntimeError(f"loader workers exited at start; if this is a script: {GUARD_MESSAGE}") from None
+            raise
+
+    def _batches(self, ring: BatchRing | None) -> Iterator[dict]:
         for batch in self.loader:
             for k, v in batch.items():
                 if k == "image" and isinstance(v, tuple):
@@ -340,7 +370,9 @@ def make_loader(sources: Sequence[ShardSource], fields: Sequence[str] = ("image"
     is read in a seeded random order and a buffer of that many samples mixes across shards.
     ``epoch_length`` in samples over all ranks (default: the split's size). ``augment(img, rng)`` maps
     an RGB uint8 HWC array to another of the same size. ``mp_context`` starts the worker processes
-    ("forkserver", "spawn" or "fork"). ``balance`` (a frames column, e.g. ``task_id``) makes every batch
+    ("forkserver", "spawn" or "fork"); under forkserver and spawn each worker first imports the main script,
+    so a script's loop over the loader must be under ``if __name__ == "__main__":`` (else one line says so).
+    ``balance`` (a frames column, e.g. ``task_id``) makes every batch
     hold each of that column's values equally often (± 1): every worker then samples from all shards in its
     own seeded order (with replacement across workers), rarer values more often."""
     if image_format not in ("uint8", "float"):

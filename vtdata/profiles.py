@@ -1,7 +1,10 @@
 """Recording profiles (``schemas/profiles/*.json``): which topic and message type carries which role.
 
 ``detect`` matches a recording's topics to roles by message type when no profile (or a profile whose
-topic names differ) is given, and fails with the topics found and what was expected.
+topic names differ) is given, and fails with the topics found and what was expected. A role marked
+``hinted_only`` (``actions``: its type, JointState, is also the joints') takes a topic other than the
+profile's only when the topic's name matches its hints, so a second joint-state topic of a glove
+recording is never taken for commands.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ class Role:
     topic: str
     types: tuple[str, ...]
     hints: str
+    hinted_only: bool = False
 
     def accepts(self, msgtype: str) -> bool:
         return normalize_type(msgtype) in {normalize_type(t) for t in self.types}
@@ -49,7 +53,8 @@ def available_profiles() -> list[str]:
 
 def _from_doc(doc: dict) -> Profile:
     roles = {
-        name: Role(name, bool(r["required"]), r["topic"], tuple(r["types"]), r.get("hints", ""))
+        name: Role(name, bool(r["required"]), r["topic"], tuple(r["types"]), r.get("hints", ""),
+                   bool(r.get("hinted_only", False)))
         for name, r in doc["roles"].items()
     }
     return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})))
@@ -93,6 +98,10 @@ def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, s
             continue
         taken = set(chosen.values()) | set(exact.values())
         candidates = [t for t, ty in topics.items() if role.accepts(ty) and t not in taken]
+        if role.hinted_only:
+            candidates = [t for t in candidates if role.hints and re.search(role.hints, t, re.I)]
+        else:  # a topic named for a hinted-only role is its, not this role's (/robot/joint_command)
+            candidates = [t for t in candidates if not _named_for_hinted_only(t, topics[t], role, profile)]
         if len(candidates) > 1:
             candidates = _prefer_hinted(role, candidates, topics, profile) or candidates
         if len(candidates) == 1:
@@ -108,6 +117,11 @@ def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, s
         wanted = "; ".join(f"{r.name}: a topic of type {' or '.join(r.types)} (e.g. {r.topic})" for r in missing)
         raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}")
     return chosen
+
+
+def _named_for_hinted_only(topic: str, msgtype: str, role: Role, profile: Profile) -> bool:
+    return any(o.hinted_only and o.name != role.name and o.accepts(msgtype) and o.hints and re.search(o.hints, topic, re.I)
+               for o in profile.roles.values())
 
 
 def _prefer_hinted(role: Role, candidates: list[str], topics: dict[str, str], profile: Profile) -> list[str]:

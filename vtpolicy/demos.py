@@ -3,7 +3,12 @@
 Each episode becomes one recording, written through ``vtdata.recording`` exactly like a glove session:
 egocentric JPEG frames at 30 Hz, tactile at 200 Hz as glove volts (the contact force in newtons
 through the layout's calibration law, so that ``vtdata ingest`` with its default profile treats them
-like glove data), hand joints at 60 Hz, and per-frame hand/object segmentation masks.
+like glove data), hand joints at 60 Hz, per-frame hand/object segmentation masks, and the hand's commanded
+actions: one ``sensor_msgs/JointState`` per control step on the profile's ``actions`` topic (``/hand/action``;
+names: the actuators, position: the 20 values the policy sent, normalised to each actuator's control range
+as the env's action space), stamped at the step's start -- the time of the observation the action was
+chosen from. ``vtdata ingest`` stores the action in force at each frame (the latest at or before it) in
+the frames' ``action`` column, so a demo store feeds behaviour cloning like a DAgger round's.
 
 The session info names the environment's contact threshold (``tactile_threshold_n``, newtons);
 ``vtdata ingest`` binarises such a session at that force (raw volts above the law at the threshold,
@@ -89,7 +94,9 @@ def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap",
         step = 0
         info = {"is_success": False, "progress": 0.0}
         while True:
-            obs, _, terminated, truncated, info = env.step(act(obs))
+            action = act(obs)
+            rec.actions(START_NS + step * step_ns, env.actuator_names, action)
+            obs, _, terminated, truncated, info = env.step(action)
             t0, step = step * step_ns, step + 1
             forces = env.last_substep_forces  # (substeps, 20) newtons
             # 200 Hz tactile: each tick takes the latest physics substep at or before it (sample and hold).

@@ -63,5 +63,23 @@ def hold_per_frame(frame_t: np.ndarray, t: np.ndarray, v: np.ndarray, tolerance_
     return tactile_per_frame(frame_t, t, v, "hold", tolerance_ns)
 
 
+def latest_per_frame(frame_t: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The latest sample at or before each frame, at any age; a NaN row for a frame before the first
+    sample. ``t`` sorted, on the camera clock.
+
+    For commands (actions): a joint-target command holds until the next one, so the command in force
+    when a frame is taken is the latest one at or before it -- nearest-before, not nearest (a command
+    sent just after a frame was chosen from that frame's observation or a later one, and was not yet
+    acting on the frame's state), not interpolated (targets are step functions) and not given up after
+    a tolerance (the hand holds its last target)."""
+    out = np.full((len(frame_t), v.shape[1] if v.ndim == 2 else 0), np.nan, np.float32)
+    if len(t) == 0:
+        return out
+    last = np.searchsorted(t, frame_t, side="right") - 1
+    ok = last >= 0
+    out[ok] = v[last[ok]]
+    return out
+
+
 def max_gap(t: np.ndarray) -> int:
     return int(np.max(np.diff(t))) if len(t) > 1 else 0

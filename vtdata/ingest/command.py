@@ -7,10 +7,14 @@ import shutil
 import sys
 from pathlib import Path
 
-from vtdata.ingest.flags import add_flags, options_from_args
-from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.flags import add_flags, options_from_args, usage_error
+from vtdata.ingest.options import IngestOptions, OptionError, check_options
 from vtdata.ingest.run import IngestReport, ingest
+from vtdata.layout import load_layout
+from vtdata.readers import SourceError, find_sources
 from vtdata.textable import write_table
+
+PROG = "vtdata ingest"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,11 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Ingest glove recordings into a store: Parquet tables (sessions, frames, full-rate streams; "
         "one row group per session), WebDataset shards of training samples and a manifest with sha256. "
         "SOURCES are files or folders, searched recursively for *.mcap, *.bag and rosbag2 directories. Sessions "
-        "already in the store are skipped; a failing recording is reported and the others go on (exit status 1).",
+        "already in the store are skipped; a failing recording is reported and the others go on (exit status 1). "
+        "A missing path, no recordings or an option wrong for every recording (e.g. --threshold with 2 values) "
+        "is reported once before any work (exit status 2), and a run that stores nothing leaves no new store folder.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("sources", nargs="+", type=Path, help="recording files or folders")
-    p.add_argument("--out", required=True, type=Path, help="store folder (created or appended to)")
+    p.add_argument("--out", required=True, type=Path, default=argparse.SUPPRESS, help="store folder (created or appended to)")
     p.add_argument("--workers", type=int, default=1, help="processes for the image work (decode, resize, encode: most of an ingest's time); "
                    "one process reads, aligns and writes, so the store's bytes do not depend on N")
     add_flags(p, IngestOptions)
@@ -33,22 +39,49 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _move_aside(store: Path) -> Path | None:
+KEEP_BACKUPS = 2
+"""``--force`` keeps this many earlier stores (``STORE.bak-N``, the newest); older backups are removed."""
+
+
+def _move_aside(store: Path) -> tuple[Path | None, list[Path]]:
+    """Move the store to ``STORE.bak-N`` (N one more than any backup's); returns the backup and the older
+    backups removed so that at most KEEP_BACKUPS remain."""
     if not store.exists():
-        return None
-    n = 0
-    while (backup := store.with_name(f"{store.name}.bak-{n}")).exists():
-        n += 1
+        return None, []
+    found = {}
+    for p in store.parent.glob(f"{store.name}.bak-*"):
+        suffix = p.name[len(store.name) + len(".bak-"):]
+        if suffix.isdigit():
+            found[int(suffix)] = p
+    n = max(found, default=-1) + 1
+    backup = store.with_name(f"{store.name}.bak-{n}")
     shutil.move(str(store), str(backup))
-    return backup
+    removed = [found[k] for k in sorted(found)[:max(0, len(found) + 1 - KEEP_BACKUPS)]]
+    for p in removed:
+        shutil.rmtree(p, ignore_errors=True)
+    return backup, removed
 
 
 def run(args: argparse.Namespace) -> int:
-    opts = options_from_args(IngestOptions, args, "vtdata ingest")
-    if args.force and (backup := _move_aside(args.out)):
-        print(f"--force: the previous store is kept at {backup}", file=sys.stderr)
+    """Mistakes that concern the whole run (an option wrong for every recording, a source path that does
+    not exist, no recordings found) are one line on stderr and exit status 2, before any work: no
+    store is created or moved aside."""
+    opts = options_from_args(IngestOptions, args, PROG)
     try:
-        report = ingest(args.sources, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
+        check_options(opts, load_layout())
+        sources = find_sources(args.sources)
+    except (OptionError, SourceError) as exc:
+        usage_error(PROG, str(exc))
+    if not sources:
+        usage_error(PROG, f"no recordings (*.mcap, *.bag, rosbag2 folders) in {', '.join(map(str, args.sources))}")
+    if args.force:
+        backup, removed = _move_aside(args.out)
+        if backup:
+            print(f"--force: the previous store is kept at {backup}", file=sys.stderr)
+        for p in removed:
+            print(f"--force: removed the older backup {p} (the newest {KEEP_BACKUPS} are kept)", file=sys.stderr)
+    try:
+        report = ingest(sources, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
     except KeyboardInterrupt:
         print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
         return 130
@@ -57,19 +90,29 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None:
-    """The per-session table, the totals line, then warnings and errors (on ``err``)."""
-    rows = [dict(source=Path(o.source).name, status=(verb if o.status == "ingested" else o.status)
-                 + (" (repaired)" if o.repaired else "")
-                 + (" (truncated)" if o.truncated else ""), session=o.session_id or "-", frames=o.frames,
-                 dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages, seconds=round(o.duration_s, 1))
-            for o in report.outcomes]
+    """The per-session table, the totals line, then warnings and errors (on ``err``).
+
+    A session's "(repaired)" and "(truncated)" and the totals' counts of each are its ``sessions.repaired``
+    and ``sessions.truncated`` flags (a truncated file is not counted as repaired). ``dropped_frames``:
+    frames read from the recording and not stored; ``clock_offset_ms``: the session's glove clock minus
+    camera clock (``sessions.clock_offset_ns``, estimated or given), shown when any session has one."""
+    offsets = any(o.clock_offset_ms is not None for o in report.outcomes)
+    rows = []
+    for o in report.outcomes:
+        row = dict(source=Path(o.source).name, status=(verb if o.status == "ingested" else o.status)
+                   + (" (repaired)" if o.repaired else "")
+                   + (" (truncated)" if o.truncated else ""), session=o.session_id or "-", frames=o.frames,
+                   dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages)
+        if offsets:
+            row["clock_offset_ms"] = "-" if o.clock_offset_ms is None else f"{o.clock_offset_ms:.1f}"
+        rows.append(dict(row, seconds=round(o.duration_s, 1)))
     write_table(rows, out)
     ingested = [o for o in report.outcomes if o.status == "ingested"]
     out.write(
         f"\n{len(ingested)} {verb}, {report.count('present')} already present, "
-        f"{sum(o.repaired or o.truncated for o in ingested)} repaired, {report.failed} failed; "
-        f"{sum(o.frames for o in ingested)} frames, {sum(o.dropped_frames for o in ingested)} dropped frames, "
-        f"{sum(o.dropped_messages for o in ingested)} dropped messages, "
+        f"{sum(o.repaired for o in ingested)} repaired, {report.failed} failed, {sum(o.truncated for o in ingested)} truncated; "
+        f"{sum(o.frames for o in ingested)} frames stored, {sum(o.dropped_frames for o in ingested)} frames read "
+        f"but not stored (dropped_frames), {sum(o.dropped_messages for o in ingested)} messages dropped or lost, "
         f"{sum(o.duration_s for o in ingested):.1f} s recorded, {report.seconds:.1f} s taken\n")
     for o in report.outcomes:
         for w in o.warnings:

@@ -1,16 +1,16 @@
 """Samples and full-rate streams in the store's form, shared by ingest and the importers.
 
 :func:`frames_of` turns a session's encoded pictures into :class:`~vtdata.store.shard.Frame` samples
-(JPEG, binary and raw tactile, joints, mask, the original JPEG; a JSON of the sample's keys) and returns
-what it counted (:class:`FrameCounts`) when it is done; :func:`streams_table` builds the ``streams``
-table from buffers.
+(JPEG, binary and raw tactile, joints, mask, the original JPEG; a JSON of the sample's keys; the frames
+row's ``action`` when the recording has actions) and returns what it counted (:class:`FrameCounts`)
+when it is done; :func:`streams_table` builds the ``streams`` table from buffers.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Generator, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
 import numpy as np
@@ -31,6 +31,9 @@ class Aligned:
     tactile_raw: np.ndarray  # (n, sensors) float32
     tactile: np.ndarray  # (n, sensors) uint8: contact events
     proprio: np.ndarray | None  # (n, joints) float32, or None without joint states
+    action: np.ndarray | None = field(default=None, kw_only=True)
+    """(n, actions) float32: the command in force at each frame (a NaN row: none yet), or None when the
+    recording has no actions (the frames' ``action`` stays null)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,8 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
     row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": aligned.tactile_raw[r].tolist(),
            "tactile": aligned.tactile[r].tolist(),
            "proprio": None if aligned.proprio is None else aligned.proprio[r].tolist(), "has_mask": png is not None}
+    if aligned.action is not None and not np.isnan(aligned.action[r]).all():
+        row["action"] = aligned.action[r].tolist()
     return Frame(row, members)
 
 

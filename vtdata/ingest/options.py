@@ -70,6 +70,31 @@ class IngestOptions:
         return d
 
 
+class OptionError(ValueError):
+    """An option that applies to every recording is wrong (a malformed ``--threshold``, an unreadable
+    ``--calibration`` file, an unknown ``--profile``): reported once, before any recording is read."""
+
+
+def check_options(opts: IngestOptions, layout: Layout) -> None:
+    """Raise :class:`OptionError` (naming the flag) for an option that would fail every recording alike."""
+    if opts.profile:
+        from vtdata.profiles import load_profile
+
+        given = Path(opts.profile)
+        try:
+            load_profile(opts.profile)
+        except (KeyError, OSError, ValueError, TypeError) as exc:
+            if isinstance(exc, KeyError) and not (given.suffix == ".json" and given.exists()):
+                raise OptionError(f"--profile: {exc.args[0]}") from None  # an unknown name
+            raise OptionError(f"--profile {opts.profile}: not a readable recording profile "
+                              f"({type(exc).__name__}: {exc})") from None
+    try:
+        Binarizer(layout, opts)
+    except ValueError as exc:
+        text = str(exc)
+        raise OptionError(text if text.startswith("--") else f"--calibration: {text}") from None
+
+
 def load_calibration(path: str | Path, n: int) -> dict:
     """A calibration file: the glove law's coefficients, global or per sensor. Fails naming the field."""
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -15,19 +16,26 @@ from tqdm import tqdm
 
 from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
-from vtdata.ingest.options import Binarizer, IngestOptions
+from vtdata.ingest.options import Binarizer, IngestOptions, check_options
 from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.session import Plan, plan_session, planned_camera, session_id_for, split_for, task_of
 from vtdata.layout import load_layout
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
+from vtdata.store.manifest import MANIFEST
 from vtdata.store.staged import StagedTable
 from vtdata.store.writer import Writer
 
 
 @dataclass
 class SessionOutcome:
+    """One recording's line of the ingest report. ``repaired`` and ``truncated`` are the session's
+    ``sessions.repaired`` and ``sessions.truncated`` (one definition each: the readers' recovery, see
+    :func:`finish_session`); the report's totals count exactly these. ``dropped_frames``: frames the
+    recording holds that were read and not stored (undecodable, or no tactile within tolerance), not
+    frames a recorder never wrote. ``clock_offset_ms``: ``sessions.clock_offset_ns`` (estimated or given)."""
+
     source: str
     status: str  # ingested | present | failed
     session_id: str | None = None
@@ -39,6 +47,7 @@ class SessionOutcome:
     truncated: bool = False
     message: str = ""
     warnings: list[str] = field(default_factory=list)
+    clock_offset_ms: float | None = None
 
 
 @dataclass
@@ -135,16 +144,23 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
     return SessionOutcome(
         r.source_path, "ingested", r.session_id, n_frames, r.frames_dropped_decode + r.frames_dropped_sync,
         r.messages_dropped + r.messages_lost, r.duration_s, r.repaired, r.truncated,
-        warnings=prep.plan.warnings + list(prep.source.stats.warnings))
+        warnings=prep.plan.warnings + list(prep.source.stats.warnings), clock_offset_ms=r.clock_offset_ns / 1e6)
 
 
 # -- the run -----------------------------------------------------------------------------------------------
 def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, workers: int = 1,
            progress: bool | None = None) -> IngestReport:
-    """Ingest every recording under ``paths`` into ``store``; failures are reported, never fatal."""
+    """Ingest every recording under ``paths`` into ``store``; a failing recording is reported, never fatal.
+
+    Before any work: an option wrong for every recording alike raises :class:`~vtdata.ingest.options.OptionError`,
+    a path that does not exist :class:`~vtdata.readers.SourceError`. A run that publishes nothing into a
+    store folder it created removes that folder again (and the parents it created), so a failed first
+    ingest leaves no empty store behind."""
     t0 = time.perf_counter()
     report = IngestReport()
+    check_options(opts, load_layout())
     sources = find_sources(paths)
+    created = _first_missing(Path(store))
     disable = None if progress is None else not progress
     images = ImagePool(workers) if workers > 1 and sources else LocalImages()
     try:
@@ -154,8 +170,20 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
             overall.close()
     finally:
         images.close()
+        if created is not None and not (Path(store) / MANIFEST).exists():  # nothing was published
+            shutil.rmtree(created, ignore_errors=True)
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _first_missing(path: Path) -> Path | None:
+    """The outermost of ``path`` and its parents that does not exist yet (None: ``path`` exists)."""
+    if path.exists():
+        return None
+    path = path.absolute()
+    while not path.parent.exists():
+        path = path.parent
+    return path
 
 
 def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: LocalImages, disable, report: IngestReport,
@@ -184,10 +212,16 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
     """``((k, prep, (rank, record)), image, mask)`` for every planned frame of every session, in order;
     each session closed by ``((k, prep, _SessionEnd), None, None)``, also for one that has no frames."""
     upcoming = planner.submit(prepare, sources[0], opts, writer.has_session, writer.stage_streams) if sources else None
+    # the splits in the store and of this run's sessions so far: split_for gives a small store a val session
+    splits = [s["split"] for s in writer.manifest["shards"] for _ in s.get("sessions") or [None]]
     for k in range(len(sources)):
         if not upcoming.done():
             yield FLUSH  # while the next session's first pass runs, this one's last frames are finished
         prep = upcoming.result()
+        if isinstance(prep, Prepared):
+            prep.record.split = split_for(prep.record.session_id, opts.split_seed, opts.val_fraction, splits,
+                                          last=k == len(sources) - 1)
+            splits.append(prep.record.split)
         if k + 1 < len(sources):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
         end = _SessionEnd()

@@ -7,7 +7,7 @@ import copy
 import hashlib
 import json
 from array import array
-from collections.abc import Generator
+from collections.abc import Collection, Generator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,12 +18,14 @@ from vtdata.ingest.align import (
     count_reordered,
     estimate_offset,
     hold_per_frame,
+    latest_per_frame,
     max_gap,
     tactile_per_frame,
 )
 from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.layout import Layout
+from vtdata.readers.payload import PayloadError, get
 from vtdata.store.staged import StagedTable
 from vtdata.tasks import task_info
 
@@ -43,9 +45,9 @@ class Plan(Aligned):
 
     @property
     def messages_invalid(self) -> int:
-        """Tactile and joint messages that pass 1 dropped as invalid (wrong length, NaN/inf)."""
+        """Tactile, joint and action messages that pass 1 dropped as invalid (wrong length, NaN/inf)."""
         c = self.counts
-        return c["tactile_wrong_length"] + c["tactile_nonfinite"] + c["joints_bad"]
+        return c["tactile_wrong_length"] + c["tactile_nonfinite"] + c["joints_bad"] + c.get("actions_bad", 0)
 
 
 class _Rows:
@@ -75,10 +77,23 @@ def session_id_for(source_sha256: str) -> str:
     return source_sha256[:16]
 
 
-def split_for(session_id: str, seed: int, val_fraction: float) -> str:
-    """Seeded hash split: a session is never split, and the same seed gives the same assignment."""
+def split_for(session_id: str, seed: int, val_fraction: float, others: Collection[str] = (), last: bool = False) -> str:
+    """Seeded hash split: a session is never split, and the same seed gives the same assignment.
+
+    A session is val when the hash of ``seed:session_id`` falls below ``val_fraction``. A small store could
+    draw no val session at all (4 sessions at 0.25: about one store in three), so when ``val_fraction > 0``,
+    the run's ``last`` recording goes to val if none of ``others`` (the splits of the sessions already in
+    the store and of those assigned before it in the same run; only whether there is one and whether one
+    is val counts) is val but there is one: a store of two or more sessions then has a val session. A hash
+    split that has a val session is never changed, and deterministic inputs give deterministic splits.
+    A session keeps the split it was stored with on later appends (ingest skips stored sessions, and the
+    split is in its shard and rows); so a promotion only ever adds a val session. If the run's last
+    recording is already stored or fails, the next run that adds a session makes up for it.
+    """
     h = int(hashlib.sha256(f"{seed}:{session_id}".encode()).hexdigest()[:8], 16) / 2**32
-    return "val" if h < val_fraction else "train"
+    if h < val_fraction or (last and val_fraction > 0 and others and "val" not in others):
+        return "val"
+    return "train"
 
 
 def _stamp(rec) -> int:
@@ -87,16 +102,22 @@ def _stamp(rec) -> int:
 
 def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer,
                  session_id: str = "") -> Plan:
-    """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted."""
+    """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted.
+
+    Actions (the ``actions`` role: commanded joint targets, e.g. a demonstration's policy output) are
+    aligned to the frames as the latest command at or before each frame (:func:`latest_per_frame`),
+    on the camera clock through their own estimated offset (like the glove's, from arrival times)."""
     n = len(layout)
     # compact columns: a Python int or small array per message would cost ~10x the bytes on long sessions
     cam_stamp, cam_log, cam_has_header = array("q"), array("q"), True
     tac_stamp, tac_log, tac_vals = array("q"), array("q"), _Rows(n)
     jnt_stamp, jnt_log, jnt_vals, joint_names = array("q"), array("q"), None, None
-    counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0}
+    act_stamp, act_log, act_vals = array("q"), array("q"), None
+    counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0, "actions_bad": 0}
     warnings: list[str] = []
     info, cam_info = {}, None
-    wanted = {r: t for r, t in roles.items() if r in ("camera", "tactile", "joints", "session_info", "camera_info")}
+    wanted = {r: t for r, t in roles.items()
+              if r in ("camera", "tactile", "joints", "actions", "session_info", "camera_info")}
     for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
         if rec.role == "camera":
             cam_stamp.append(_stamp(rec))
@@ -124,6 +145,22 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
             jnt_stamp.append(_stamp(rec))
             jnt_log.append(rec.log_ns)
             jnt_vals.append(pos)
+        elif rec.role == "actions":  # the decoded message: JointState (position) or Float32MultiArray (data)
+            try:
+                a = np.asarray(get(rec.payload, "position", "data"), dtype=np.float32).reshape(-1)
+            except (PayloadError, TypeError, ValueError):
+                a = np.zeros(0, np.float32)
+            if act_vals is None and a.size:
+                act_vals = _Rows(a.size)
+            if act_vals is None or a.shape != (act_vals.width,):
+                if counts["actions_bad"] == 0:
+                    warnings.append(f"{source.path}: topic {rec.topic}: an action of {a.size} values, expected "
+                                    f"{act_vals.width if act_vals else 'at least one'}; such messages are dropped")
+                counts["actions_bad"] += 1
+                continue
+            act_stamp.append(_stamp(rec))
+            act_log.append(rec.log_ns)
+            act_vals.append(a)
         elif rec.role == "session_info":
             try:
                 info = json.loads(rec.payload)
@@ -147,6 +184,12 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         ok = np.isfinite(jnt_v).all(axis=1)
         counts["joints_bad"] += int((~ok).sum())
         jnt_stamp_a, jnt_v = jnt_stamp_a[ok], jnt_v[ok]
+    act_stamp_a, act_log_a = np.asarray(act_stamp, np.int64), np.asarray(act_log, np.int64)
+    act_v = act_vals.array() if act_vals is not None else None
+    if act_v is not None:
+        ok = np.isfinite(act_v).all(axis=1)
+        counts["actions_bad"] += int((~ok).sum())
+        act_stamp_a, act_log_a, act_v = act_stamp_a[ok], act_log_a[ok], act_v[ok]
     sync = SyncStats()
     sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(jnt_stamp_a)
     if opts.clock_offset_ms is not None:
@@ -172,11 +215,16 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
         proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
         proprio = proprio[valid]
+    action = None
+    if act_v is not None and len(act_v):
+        act_off = estimate_offset(cam_log_a, cam_stamp_a, act_log_a, act_stamp_a) if cam_has_header else 0
+        ao = np.argsort(act_stamp_a, kind="stable")
+        action = latest_per_frame(frames, act_stamp_a[ao] - act_off, act_v[ao])[valid]
     streams = streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
     counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
-                  duplicate_frames=len(cam_stamp_a) - len(frames))
+                  actions=len(act_v) if act_v is not None else 0, duplicate_frames=len(cam_stamp_a) - len(frames))
     return Plan(frames[valid], raw[valid], binarize.for_session(info)(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
-                copy.deepcopy(source.stats))
+                copy.deepcopy(source.stats), action=action)
 
 
 # -- pass 2: images ----------------------------------------------------------------------------------------

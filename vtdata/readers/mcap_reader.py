@@ -393,9 +393,12 @@ class McapFile:
         if state.get("end") != "ok":
             stats.truncated = True
             where = "inside a record" if state.get("end") == "cut" else "at a record boundary"
+            # ``recovered`` counts the messages of the topics this read asked for (ingest's camera pass asks
+            # for two of them), not the file's: say which, so it is not mistaken for probe's count of all
+            what = "on all topics" if topics is None else f"on the {len(topics)} topic{'s' if len(topics) != 1 else ''} read ({', '.join(sorted(topics))})"
             stats.warn(
                 f"{self.path}: the recording ends at byte {state.get('at')} {where}, without a footer "
-                f"(truncated, e.g. by a recorder crash); recovered {recovered} complete messages before the cut"
+                f"(truncated, e.g. by a recorder crash); recovered {recovered} complete messages {what} before the cut"
             )
 
 

@@ -78,10 +78,13 @@ def run(args: argparse.Namespace) -> int:
             note = args.damage
         size = sum(f.stat().st_size for f in path.rglob("*")) if path.is_dir() else path.stat().st_size
         rows.append(dict(path=path.name, task=truth.task, object=truth.object, frames=truth.frames_written,
-                         tactile=truth.tactile_written, joints=truth.joints_written, dropped=truth.frames_dropped,
+                         tactile=truth.tactile_written, joints=truth.joints_written, not_recorded=truth.frames_dropped,
                          reordered=truth.tactile_reordered, mb=round(size / 1e6, 2),
                          seconds=round(time.perf_counter() - t0, 2), note=note))
         (args.out / f"{name}.truth.json").write_text(json.dumps(truth.summary(), indent=1, sort_keys=True))
     write_table(rows, sys.stdout)
+    missed = sum(r["not_recorded"] for r in rows)
+    print(f"\n{sum(r['frames'] for r in rows)} frames recorded; {missed} frames not recorded (simulated camera drops: "
+          "they are not in the files, so ingest does not count them among its dropped_frames)")
     return 0
 

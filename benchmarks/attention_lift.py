@@ -126,7 +126,8 @@ def one_seed(args, seed: int, store: Path, work: Path) -> dict:
                                         model={"modalities": mod, **{k: v for k, v in sizes.items() if v}},
                                         max_steps=args.steps, batch_size=args.batch_size,
                                         lr=args.lr, warmup_steps=max(1, args.steps // 20), num_workers=args.workers,
-                                        progress=False, seed=seed, val=False, keep=1))
+                                        progress=False, seed=seed, val=False, keep=1,
+                                        overwrite=(run / "train_config.json").is_file()))
             res["train_s"] = time.perf_counter() - t
         res["train_loss_last"] = last_train_loss(run)
         model, _ = load_model(run)

@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -70,7 +71,13 @@ def test_help_lists_commands(capsys):
     assert "train" in out and "encode" in out and "reconstruct" in out
     with pytest.raises(SystemExit):
         main(["train", "--help"])
-    assert "--resume" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "--resume" in text and "--overwrite" in text and "--data STORE [STORE ...]" in text
+    for command in ("train", "encode", "reconstruct", "attention", "probe"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "(default: None)" not in text and not re.search(r"\(default:[^)]*\) \(default:", text), command
 
 
 def test_resume_after_sigkill_matches_uninterrupted(store, tmp_path):

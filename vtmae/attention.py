@@ -381,7 +381,10 @@ def attention_command(checkpoint, data, out, sessions=None, split=None, layer="l
     import vtdata
     from vtmae.checkpoint import load_model, resolve
 
-    model, _ = load_model(checkpoint, device)
+    model, cfg = load_model(checkpoint, device)
+    if not model.use_image:
+        raise ValueError(f"{resolve(checkpoint)} is a tactile-only model (modalities {cfg.modalities}): it sees no "
+                         "image, so there is no image for the IPL token to attend to; use a VT or V model")
     ds = vtdata.open(data)
     try:
         if not sessions and split and not len(frames_table(ds, split)):

@@ -126,6 +126,9 @@ def mark_latest(run: str | Path, checkpoint: Path) -> None:
 def resolve(path: str | Path) -> Path:
     """A checkpoint directory, or a run directory (its latest checkpoint)."""
     path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path} does not exist (expected a checkpoint folder with model.safetensors or "
+                              f"a run folder with {LATEST})")
     if (path / "model.safetensors").is_file():
         return path
     if (path / LATEST).is_file():

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import types
 import typing
 
 from vtmae.model import MODALITIES, MAEConfig
@@ -38,7 +39,9 @@ def add_config_options(p, cls) -> None:
         if isinstance(f.default, bool):  # a switch that flips the default
             p.add_argument(flag, dest=f.name, action="store_false" if f.default else "store_true", help=text)
             continue
-        typ = next((t for t in typing.get_args(hints[f.name]) if t is not type(None)), hints[f.name])
+        typ = hints[f.name]
+        if typing.get_origin(typ) in (typing.Union, types.UnionType):  # X | None: an X option
+            typ = next(t for t in typing.get_args(typ) if t is not type(None))
         if typing.get_origin(typ) is list:
             cli.setdefault("nargs", "+")
             typ = typing.get_args(typ)[0]
@@ -56,7 +59,9 @@ def _train_parser(sub) -> None:
                        description="Pretrain the fusion MAE on the train split of one or more stores; validation "
                                    "loss on the val split every epoch. Writes RUN/metrics.csv (and TensorBoard "
                                    "events when tensorboard is installed), RUN/checkpoints/step_*/ (safetensors "
-                                   "+ JSON) and RUN/latest.json. Multi-GPU / multi-node: "
+                                   "+ JSON) and RUN/latest.json. A RUN that holds a run is refused: --resume "
+                                   "continues it, --overwrite replaces it. Progress: a bar on a terminal, a line "
+                                   "per epoch otherwise (or with --no-progress). Multi-GPU / multi-node: "
                                    "`torchrun --nproc-per-node N -m vtmae.cli train ...`.")
     add_config_options(p, TrainConfig)
     m = p.add_argument_group("model", "MAEConfig settings over the preset (sizes default to the preset's)")
@@ -72,8 +77,22 @@ def _train_parser(sub) -> None:
     m.add_argument("--no-norm-pix-loss", action="store_true", help="raw pixels as the image target")
 
 
+USER_ERRORS = (ValueError, FileNotFoundError, KeyError)
+"""What encode, reconstruct, attention and probe report in one line (bad paths, stores, sessions, splits)."""
+
+
+def fail(command: str, error: Exception | str) -> int:
+    """One line on stderr, ``vtmae COMMAND: ...``; exit status 2."""
+    msg = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+    print(f"vtmae {command}: {' '.join(str(msg).split())}", file=sys.stderr)
+    return 2
+
+
 def _run_train(args) -> int:
-    from vtmae.train import CannotResume, NonFiniteLoss, TrainConfig, cleanup_distributed, train
+    from vtdata.dataset import StoreError
+    from vtdata.store.manifest import ManifestError
+    from vtmae.checkpoint import CheckpointError
+    from vtmae.train import NonFiniteLoss, SetupError, TrainConfig, cleanup_distributed, train
 
     model = {field: getattr(args, flag[2:].replace("-", "_")) for flag, (field, _, _) in MODEL_FLAGS.items()}
     model.update(modalities=args.modalities, tactile_loss=args.tactile_loss, loss_on=args.loss_on)
@@ -89,16 +108,17 @@ def _run_train(args) -> int:
     except NonFiniteLoss as exc:
         print(f"vtmae train: {exc}", file=sys.stderr)
         return 3
-    except CannotResume as exc:
-        print(f"vtmae train: {exc}", file=sys.stderr)
-        return 2
+    except (SetupError, StoreError, ManifestError, CheckpointError) as exc:
+        return fail("train", exc)
     finally:
         cleanup_distributed()
-    from vtmae.engine_pretrain import tactile_summary
+    from vtmae.engine_pretrain import tactile_summary, tactile_verdict
 
     first, last = summary["val_first"], summary["val_last"]
     if first and last:
         print(f"val loss {first['loss']:.4f} -> {last['loss']:.4f}{tactile_summary(last)}")
+        if verdict := tactile_verdict(last):
+            print(verdict)
     print(f"{summary['steps']} steps; checkpoint {summary['checkpoint']}")
     return 0
 
@@ -128,8 +148,8 @@ def _attention_parser(sub) -> None:
     p.add_argument("--zoom", type=int, default=None, help="integer zoom of the overlays in frame_*.png "
                                                           "(default: to about 192 px)")
     p.add_argument("--no-frame-pngs", action="store_true", help="skip the per-frame PNGs (grid, video, npz only)")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch-size", type=int, default=64, help="frames per forward pass (default: 64)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
 
 
 def _run_attention(args) -> int:
@@ -140,16 +160,18 @@ def _run_attention(args) -> int:
         try:
             layer = int(layer)
         except ValueError:
-            print(f"vtmae attention: --layer {layer!r}: expected last, all or a block index", file=sys.stderr)
-            return 2
+            return fail("attention", f"--layer {layer!r}: expected last, all or a block index")
     if args.rollout and args.heads == "each":
-        print("vtmae attention: --rollout averages the heads; use it with --heads mean", file=sys.stderr)
-        return 2
+        return fail("attention", "--rollout averages the heads; use it with --heads mean")
     split = args.split if args.split or args.session else "val"
-    summary = attention_command(args.checkpoint, args.data, args.out, sessions=args.session, split=split,
-                                layer=layer, heads=args.heads, rollout=args.rollout, video=args.video,
-                                stride=args.stride, grid_frames=args.grid_frames, zoom=args.zoom,
-                                batch_size=args.batch_size, device=args.device, frame_pngs=not args.no_frame_pngs)
+    try:
+        summary = attention_command(args.checkpoint, args.data, args.out, sessions=args.session, split=split,
+                                    layer=layer, heads=args.heads, rollout=args.rollout, video=args.video,
+                                    stride=args.stride, grid_frames=args.grid_frames, zoom=args.zoom,
+                                    batch_size=args.batch_size, device=args.device,
+                                    frame_pngs=not args.no_frame_pngs)
+    except USER_ERRORS as exc:
+        return fail("attention", exc)
     s = summary["summary"]["all"]
     lift = s["all"]["mean"]
     share = s["tactile_share"]["all"]["mean"]
@@ -180,12 +202,13 @@ def _probe_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--drop", nargs="*", default=[], choices=("tactile", "image"),
                    help="modalities whose tokens are left out when encoding (e.g. --drop tactile)")
-    p.add_argument("--train-split", default="train")
-    p.add_argument("--val-split", default="val")
+    p.add_argument("--train-split", default="train", help="the split the probes are fitted on (default: train)")
+    p.add_argument("--val-split", default="val", help="the split they are scored on (default: val)")
     p.add_argument("--max-frames", type=int, default=None, help="a seeded subsample of frames per split")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="subsample and probes (default: 0)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar: a line every ~10 s instead (also when stderr is not a terminal)")
 
 
 def _run_probe(args) -> int:
@@ -194,9 +217,8 @@ def _run_probe(args) -> int:
     try:
         r = run_probe(args.checkpoint, args.data, args.out, tuple(args.drop), args.train_split, args.val_split,
                       args.max_frames, args.seed, args.device, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"vtmae probe: {e}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as exc:
+        return fail("probe", exc)
     c, t = r["contact"], r["task"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
     print(f"{r['modalities']}{' --drop ' + ' '.join(r['drop']) if r['drop'] else ''}: contact mean AUROC "
@@ -218,8 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", nargs="+", required=True, metavar="STORE")
     p.add_argument("--out", required=True, metavar="FILE.parquet")
     p.add_argument("--split", default=None, help="train or val (default: every frame)")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch-size", type=int, default=64, help="frames per forward pass (default: 64)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar: a line every ~10 s instead (also when stderr is not a terminal)")
 
     p = sub.add_parser("reconstruct", help="the MAE figure: original, masked, reconstruction, tactile pads (PNG)",
                        description="Draw original / masked / reconstruction images and the tactile pads observed, "
@@ -227,10 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", required=True, help="a run directory (its latest checkpoint) or a checkpoint")
     p.add_argument("--data", nargs="+", required=True, metavar="STORE")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--frames", type=int, default=6, help="rows in the figure")
-    p.add_argument("--split", default="val", help="split to draw frames from (falls back to all)")
-    p.add_argument("--seed", type=int, default=0, help="frame choice and masks")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--frames", type=int, default=6, help="rows in the figure (default: 6)")
+    p.add_argument("--split", default="val", help="split to draw frames from (default: val, falling back to "
+                                                   "every frame)")
+    p.add_argument("--seed", type=int, default=0, help="frame choice and masks (default: 0)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (default: cpu)")
 
     _attention_parser(sub)
     _probe_parser(sub)
@@ -245,12 +270,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "encode":
         from vtmae.encode import encode_store
 
-        n = encode_store(args.checkpoint, args.data, args.out, args.split, args.batch_size, args.device)
+        try:
+            n = encode_store(args.checkpoint, args.data, args.out, args.split, args.batch_size, args.device,
+                             progress=not args.no_progress)
+        except USER_ERRORS as exc:
+            return fail("encode", exc)
         print(f"{n} frames -> {args.out}")
         return 0
     from vtmae.reconstruct import reconstruct
 
-    print(reconstruct(args.checkpoint, args.data, args.out, args.frames, args.split, args.seed, args.device))
+    try:
+        path = reconstruct(args.checkpoint, args.data, args.out, args.frames, args.split, args.seed, args.device)
+    except USER_ERRORS as exc:
+        return fail("reconstruct", exc)
+    print(path)
     return 0
 
 

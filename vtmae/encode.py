@@ -8,6 +8,8 @@ appear exactly once (:func:`vtmae.data.frames_table`, :func:`vtmae.data.frame_im
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +22,49 @@ from vtmae.checkpoint import load_model, resolve
 from vtmae.data import META_COLUMNS, frame_images, frames_table, normalise, tactile_tensor
 
 
+class LineProgress:
+    """Progress for logs: a line on stderr at most every ``every_s`` seconds (none for work that ends
+    sooner), instead of a bar redrawn on every update. The part of tqdm's interface the commands use."""
+
+    def __init__(self, total: int, desc: str, unit: str = "frame", every_s: float = 10.0, file=None):
+        self.total, self.desc, self.unit, self.every_s = total, desc, unit, every_s
+        self.file = file
+        self.n = 0
+        self.t0 = self.last = time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        now = time.monotonic()
+        if now - self.last >= self.every_s and self.n < self.total:
+            self.last = now
+            rate = self.n / max(now - self.t0, 1e-9)
+            left = (self.total - self.n) / rate if rate > 0 else float("nan")
+            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s ({100 * self.n / max(self.total, 1):.0f} %), "
+                  f"{rate:.1f} {self.unit}s/s, about {left:.0f} s left", file=self.file or sys.stderr, flush=True)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def progress_bar(total: int, desc: str, unit: str = "frame", progress: bool = True, every_s: float = 10.0):
+    """A tqdm bar when ``progress`` and stderr is a terminal, else :class:`LineProgress` (logs, pipes,
+    ``--no-progress``)."""
+    if progress and sys.stderr.isatty():
+        return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True)
+    return LineProgress(total, desc, unit, every_s)
+
+
 def encode_store(checkpoint: str | Path, data: list[str], out: str | Path, split: str | None = None,
                  batch_size: int = 64, device: str = "cpu", progress: bool = True) -> int:
+    """Write h_IPL of every frame (of ``split``) to ``out``; returns the number of frames. Progress: a bar
+    on a terminal, otherwise (or with ``progress=False``) a line every ~10 s. ``out`` is written only at
+    the end (through a temporary file)."""
     import vtdata
 
     model, cfg = load_model(checkpoint, device)
@@ -29,12 +72,13 @@ def encode_store(checkpoint: str | Path, data: list[str], out: str | Path, split
     df = frames_table(ds, split)
     n = len(df)
     embeddings = np.zeros((n, cfg.embed_dim), np.float32)
-    with torch.no_grad():
-        for start in tqdm(range(0, n, batch_size), desc="encode", unit="batch", disable=not progress):
+    with torch.no_grad(), progress_bar(n, "encode", "frame", progress) as bar:
+        for start in range(0, n, batch_size):
             rows = df.iloc[start:start + batch_size]
             images = normalise(frame_images(ds, rows, cfg.image_size), device) if model.use_image else None
             tactile = tactile_tensor(rows, device) if model.use_tactile else None
             embeddings[start:start + len(rows)] = model.encode(images, tactile).float().cpu().numpy()
+            bar.update(len(rows))
     ds.close()
     table = pa.table({c: pa.array(df[c].to_numpy()) for c in META_COLUMNS})
     table = table.append_column("h_ipl", pa.FixedSizeListArray.from_arrays(pa.array(embeddings.reshape(-1)), cfg.embed_dim))

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from vtmae import checkpoint as ckpt_io
 from vtmae.data import prepare_batch
@@ -102,9 +101,10 @@ def _item(x) -> float:
     return 0.0 if x is None else float(x.item())
 
 
-def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> None:
+def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> dict:
     """The optimizer steps of ``epoch`` from ``progress.step`` on (a resumed run skips the batches its
-    checkpoint already consumed), with mid-epoch checkpoints every ``save_every`` steps.
+    checkpoint already consumed), with mid-epoch checkpoints every ``save_every`` steps. Returns the
+    epoch's steps run here, their mean train loss, the last lr and samples/s (for :func:`epoch_line`).
 
     Raises :class:`NonFiniteLoss` before the update of a step whose loss is NaN/inf.
     """
@@ -113,6 +113,7 @@ def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> None:
     it = iter(run.loader)
     for _ in range((progress.step - epoch * run.steps_per_epoch) * accum):  # resume inside an epoch
         next(it)
+    t_epoch, steps, loss_sum, cur_lr = time.perf_counter(), 0, 0.0, None
     while progress.step < min((epoch + 1) * run.steps_per_epoch, run.total):
         step = progress.step
         t0 = time.perf_counter()
@@ -143,6 +144,8 @@ def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> None:
         progress.step = step = step + 1
         dt = time.perf_counter() - t0
         progress.steps_run += 1
+        steps += 1
+        loss_sum += losses[0].item()
         sps = run.eff_batch / dt
         if step % tc.log_every == 0 or step == run.total:
             run.metrics.log("train", step, epoch, loss=losses[0].item(),
@@ -154,6 +157,9 @@ def train_one_epoch(run: Run, epoch: int, progress: Progress, bar) -> None:
         end_of_epoch = step == (epoch + 1) * run.steps_per_epoch or step == run.total
         if tc.save_every and step % tc.save_every == 0 and not end_of_epoch:
             save(run, progress, epoch)
+    elapsed = time.perf_counter() - t_epoch
+    return {"steps": steps, "loss": loss_sum / steps if steps else None, "lr": cur_lr,
+            "samples_per_s": run.eff_batch * steps / elapsed if steps and elapsed > 0 else None}
 
 
 def save(run: Run, progress: Progress, epoch: int) -> Path:
@@ -178,9 +184,36 @@ def validate(run: Run, progress: Progress, epoch: int) -> dict | None:
     res = evaluate(run.model, run.val_loader, run.device, run.tc.seed, run.rank, run.world, run.autocast,
                    run.train_prior)
     run.metrics.log("val", progress.step, epoch, wall_s=time.perf_counter() - run.t_start, **res)
-    if run.main and run.tc.progress:
-        tqdm.write(f"epoch {epoch} step {progress.step}: val loss {res['loss']:.4f}{tactile_summary(res)}")
     return res
+
+
+def epoch_line(run: Run, epoch: int, epochs: int, progress: Progress, stats: dict, val: dict | None) -> str:
+    """One line for the end of an epoch: step, train loss, lr and throughput, val loss and the tactile
+    summary (without validation: the train part), and the time since the run started."""
+    parts = [f"epoch {epoch + 1}/{epochs} step {progress.step}/{run.total}:"]
+    if stats.get("loss") is not None:
+        parts.append(f"train loss {stats['loss']:.4f}, lr {stats['lr']:.2e}, {stats['samples_per_s']:.1f} samples/s;")
+    if val is not None:
+        parts.append(f"val loss {val['loss']:.4f}{tactile_summary(val)};")
+    parts.append(f"{time.perf_counter() - run.t_start:.0f} s")
+    return " ".join(parts)
+
+
+def tactile_verdict(res: dict) -> str:
+    """The masked-tactile accuracy against the majority a model could learn from train, in words (empty
+    without tactile)."""
+    acc = res.get("tactile_acc")
+    base = res.get("train_prior_majority_acc")
+    if base is None:
+        base = res.get("per_sensor_majority_acc")
+    if acc is None or base is None:
+        return ""
+    if acc > base:
+        return (f"touch is learned: masked pads are predicted better ({acc:.3f}) than by each pad's usual state "
+                f"({base:.3f}, the per-sensor majority)")
+    return (f"touch is NOT learned yet: masked pads are predicted no better ({acc:.3f}) than by each pad's usual "
+            f"state ({base:.3f}, the per-sensor majority); more sessions and steps help "
+            "(pipelines/cpu.toml: 96 sessions, 1500 steps beat it, docs/results.md)")
 
 
 def tactile_summary(res: dict) -> str:

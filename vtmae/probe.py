@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from vtmae.checkpoint import load_model, resolve
 from vtmae.data import frame_images, frames_table, normalise, tactile_tensor
+from vtmae.encode import progress_bar
 
 DROPPABLE = ("tactile", "image")
 
@@ -39,12 +39,13 @@ def encode_frames(model, cfg, ds, split: str, drop: tuple[str, ...], batch_size:
     h = np.zeros((len(df), cfg.embed_dim), np.float32)
     use_image = model.use_image and "image" not in drop
     use_tactile = model.use_tactile and "tactile" not in drop
-    with torch.inference_mode():
-        for start in tqdm(range(0, len(df), batch_size), desc=f"encode {split}", unit="batch", disable=not progress):
+    with torch.inference_mode(), progress_bar(len(df), f"encode {split}", "frame", progress) as bar:
+        for start in range(0, len(df), batch_size):
             rows = df.iloc[start:start + batch_size]
             images = normalise(frame_images(ds, rows, cfg.image_size), device) if use_image else None
             tactile = tactile_tensor(rows, device) if use_tactile else None
             h[start:start + len(rows)] = model.encode(images, tactile, drop=drop).float().cpu().numpy()
+            bar.update(len(rows))
     tac = np.stack(df["tactile"].to_numpy()).astype(np.uint8)
     return h, tac, df["task_id"].fillna(-1).to_numpy().astype(np.int64), df["session_id"].to_numpy()
 

@@ -16,12 +16,17 @@ Determinism and exact resume
       batches already consumed in it, so the remaining steps see exactly the data and masks of an
       uninterrupted run. Checkpoints written before the timm scheduler load for encode, attention and
       reconstruct, but are not resumed (:class:`CannotResume`).
+
+Run folders
+    A folder that holds a run (``train_config.json``, ``checkpoints/``, ``latest.json`` or ``metrics.csv``)
+    takes a new run only with ``--resume`` (continue it) or ``--overwrite`` (replace it: the run's own files
+    go, other files stay; a folder without ``train_config.json`` is never replaced). The rules are those of
+    in :mod:`vtmae.rundir`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import hashlib
 import json
 import logging
@@ -40,22 +45,26 @@ from timm.scheduler import CosineLRScheduler
 from tqdm import tqdm
 
 from vtmae import checkpoint as ckpt_io
-from vtmae.engine_pretrain import NonFiniteLoss, Progress, Run, save, train_one_epoch, validate
+from vtmae.engine_pretrain import (
+    NonFiniteLoss,
+    Progress,
+    Run,
+    epoch_line,
+    save,
+    tactile_summary,
+    train_one_epoch,
+    validate,
+)
 from vtmae.model import PRESETS, FusionMAE, MAEConfig, make_config
+from vtmae.rundir import CONFIG, CannotResume, Metrics, RunExists, SetupError, clear_run, run_dir_problem
 
-__all__ = ["NonFiniteLoss", "TrainConfig", "CannotResume", "train", "cleanup_distributed"]
+__all__ = ["NonFiniteLoss", "TrainConfig", "SetupError", "CannotResume", "RunExists", "train", "cleanup_distributed"]
 
-CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "lr", "samples_per_s",
-              "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc", "wall_s")
 
 
 PRESET_LR = {"tiny": 1e-3}
 """Peak lr of a preset when --lr is not given. MAE's base-lr x batch / 256 (1.9e-5 at batch 32) left the
 tiny model below the per-sensor tactile majority on held-out sessions after 1200 steps (docs/results.md)."""
-
-
-class CannotResume(ValueError):
-    """A checkpoint this run cannot continue exactly (the message is one line for the command line)."""
 
 
 def _opt(default=MISSING, help: str = "", **cli):
@@ -95,11 +104,14 @@ class TrainConfig:
     keep: int = _opt(2, "checkpoints to keep")
     resume: str | None = _opt(None, "continue exactly from a checkpoint or run directory (default: RUN's latest)",
                               nargs="?", const="", metavar="CHECKPOINT")
+    overwrite: bool = _opt(False, f"replace the vtmae run in RUN (a folder with {CONFIG}): its checkpoints, "
+                                  "metrics and config are removed, other files are kept")
     amp: str = _opt("auto", "auto: bf16 autocast on CUDA devices that support it, float32 otherwise; bf16; none",
                     choices=("auto", "bf16", "none"))
     device: str = _opt("auto", "auto | cpu | cuda")
     val: bool = _opt(True, "skip validation", flag="--no-val")
-    progress: bool = _opt(True, "no progress bar", flag="--no-progress")
+    progress: bool = _opt(True, "no progress bar, a line per epoch (as when stderr is not a terminal)",
+                          flag="--no-progress")
     log_every: int = _opt(1, "train rows in metrics.csv every N steps")
 
 
@@ -131,52 +143,6 @@ def weights_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-class Metrics:
-    """Rows to ``metrics.csv`` (always) and TensorBoard (when ``torch.utils.tensorboard`` imports)."""
-
-    def __init__(self, run: Path, keep_until_step: int | None, enabled: bool):
-        self.enabled = enabled
-        self.path = run / "metrics.csv"
-        self.tb = None
-        if not enabled:
-            return
-        rows = []
-        if keep_until_step is not None and self.path.exists():  # resume: drop what came after the checkpoint
-            with open(self.path, newline="", encoding="utf-8") as fh:
-                for r in csv.DictReader(fh):
-                    with contextlib.suppress(TypeError, ValueError):
-                        if int(r["step"]) <= keep_until_step and None not in r.values():
-                            rows.append(r)
-        self.fh = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (open for the run)
-        self.writer = csv.DictWriter(self.fh, CSV_FIELDS)
-        self.writer.writeheader()
-        self.writer.writerows(rows)
-        self.fh.flush()
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run / "tb"), purge_step=keep_until_step)
-        except ImportError:
-            self.tb = None
-
-    def log(self, split: str, step: int, epoch: int, **values) -> None:
-        if not self.enabled:
-            return
-        row = {"split": split, "step": step, "epoch": epoch, **{k: ("" if v is None else v) for k, v in values.items()}}
-        self.writer.writerow({k: row.get(k, "") for k in CSV_FIELDS})
-        self.fh.flush()
-        if self.tb is not None:
-            for k, v in values.items():
-                if isinstance(v, (int, float)) and k != "wall_s":
-                    self.tb.add_scalar(f"{split}/{k}", v, step)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.fh.close()
-            if self.tb is not None:
-                self.tb.close()
-
-
 def _split_samples(ds, split: str) -> int:
     return sum(s["samples"] for st in ds.stores for s in st.shards(split))
 
@@ -185,12 +151,34 @@ def dist_rank() -> int:
     return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
 
-def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
+def open_stores(data: list[str]):
+    """``vtdata.open`` of ``--data``, with one-line :class:`SetupError` messages for what a new user gets
+    wrong first: a path that does not exist, a folder of recordings instead of a store, no train split."""
     import vtdata
+    from vtdata.store.manifest import MANIFEST
 
-    ds = vtdata.open(tc.data)
+    data = [data] if isinstance(data, (str, Path)) else list(data)
+    for d in data:
+        p = Path(d)
+        if not p.is_dir():
+            raise SetupError(f"--data {d}: no such store folder" if not p.exists() else
+                             f"--data {d}: not a folder; a store is a folder with a {MANIFEST} (made by `vtdata ingest`)")
+        if not (p / MANIFEST).is_file():
+            raise SetupError(f"--data {d}: not a vtdex store (a store has a {MANIFEST}); if it holds recordings, "
+                             f"make a store from them with `vtdata ingest {d} --out STORE` and train on STORE")
+    ds = vtdata.open(data)
+    if not _split_samples(ds, "train"):
+        splits = sorted(set(ds.sessions["split"].dropna())) if len(ds.sessions) else []
+        raise SetupError(f"--data {' '.join(map(str, data))}: no train split (sessions: "
+                         f"{', '.join(splits) or 'none'}); vtmae train learns from the train split: ingest with a "
+                         "--val-fraction below 1, or add a store with train sessions")
+    return ds
+
+
+def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
+    ds = open_stores(tc.data)
     if len(ds.layout) != cfg.num_tactile:
-        raise ValueError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
+        raise SetupError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
     common = dict(fields=("image", "tactile"), image_size=cfg.image_size, image_format="uint8", tactile="binary",
                   seed=tc.seed)
     train = ds.torch("train", batch_size=tc.batch_size, num_workers=tc.num_workers,
@@ -235,17 +223,33 @@ def check_resumable(meta: dict, path, steps_per_epoch: int | None = None) -> Non
                            f"epoch, this run has {steps_per_epoch} (same data, batch size, workers and ranks?)")
 
 
+def _refused_on_rank0(refused: bool, world: int, device: torch.device) -> bool:
+    """Whether rank 0 refused the run folder, on every rank (only rank 0 looks at it)."""
+    if world == 1:
+        return refused
+    flag = torch.tensor([int(refused)], device=device)
+    dist.broadcast(flag, src=0)
+    return bool(flag.item())
+
+
 def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
     """Build the run: ranks and device, model, loaders, optimizer, schedule, metrics; restore a checkpoint
-    with ``tc.resume``. Returns (run, progress, resumed)."""
+    with ``tc.resume``. Returns (run, progress, resumed).
+
+    Everything that can refuse the run (the run folder, the data, the checkpoint to resume) is checked
+    before anything is written: a :class:`SetupError` leaves ``tc.out`` as it was."""
     rank, world, device = setup_distributed(tc.device)
     out = Path(tc.out)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
+    problem = run_dir_problem(out, bool(tc.resume), tc.overwrite) if rank == 0 else None
+    if _refused_on_rank0(problem is not None, world, device):
+        raise problem or SetupError(f"--out {out}: refused on rank 0 (its message says why)")
 
     resume_meta = None
     if tc.resume:
-        resume_meta, state_tensors, optim_state = ckpt_io.load_training_state(tc.resume)
+        try:
+            resume_meta, state_tensors, optim_state = ckpt_io.load_training_state(tc.resume)
+        except ckpt_io.CheckpointError as exc:
+            raise SetupError(f"--resume: {exc}") from None
         check_resumable(resume_meta, tc.resume)
         cfg = MAEConfig.from_dict(json.loads((ckpt_io.resolve(tc.resume) / "config.json").read_text()))
     else:
@@ -258,9 +262,14 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
     accum = max(1, tc.accum_steps)
     steps_per_epoch = len(loader) // accum
     if steps_per_epoch == 0:
-        raise ValueError(f"{len(loader)} batches an epoch cannot make one step of {accum} accumulated batches")
+        raise SetupError(f"{len(loader)} batches an epoch cannot make one step of {accum} accumulated batches "
+                         "(a smaller --batch-size or --accum-steps?)")
     if resume_meta is not None:
         check_resumable(resume_meta, tc.resume, steps_per_epoch)
+    if rank == 0:  # every check passed: now the run folder
+        if tc.overwrite and (out / CONFIG).is_file():
+            clear_run(out)
+        out.mkdir(parents=True, exist_ok=True)
     total = tc.max_steps or tc.epochs * steps_per_epoch
     eff_batch = tc.batch_size * accum * world
     lr = tc.lr if tc.lr is not None else PRESET_LR.get(tc.preset, tc.base_lr * eff_batch / 256)
@@ -284,7 +293,7 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     metrics = Metrics(out, progress.step if resume_meta is not None else None, rank == 0)
     if rank == 0:
-        (out / "train_config.json").write_text(json.dumps(asdict(tc), indent=1, default=str), encoding="utf-8")
+        (out / CONFIG).write_text(json.dumps(asdict(tc), indent=1, default=str), encoding="utf-8")
     run = Run(tc=tc, cfg=cfg, dir=out, rank=rank, world=world, device=device, model=model, net=net,
               optimizer=optimizer, scheduler=scheduler, loader=loader, val_loader=val_loader, accum=accum,
               steps_per_epoch=steps_per_epoch, total=total, warmup=warmup, lr=lr, eff_batch=eff_batch,
@@ -309,23 +318,34 @@ def train_prior(stores: list[str]) -> np.ndarray:
 
 
 def train(tc: TrainConfig) -> dict:
-    """Run (or resume) a training run; returns a summary. Raises :class:`NonFiniteLoss` on a NaN/inf loss
-    and :class:`CannotResume` for a checkpoint that cannot be continued exactly."""
+    """Run (or resume) a training run; returns a summary. Raises :class:`NonFiniteLoss` on a NaN/inf loss,
+    and :class:`SetupError` before anything is written for a run that cannot start (:class:`RunExists`:
+    ``tc.out`` holds a run and neither ``resume`` nor ``overwrite`` is set; :class:`CannotResume`: a
+    checkpoint that cannot be continued exactly; bad ``--data``).
+
+    Progress: a tqdm bar when ``tc.progress`` and stderr is a terminal; a line per epoch on stdout always."""
     run, progress, resumed = setup(tc)
     n_epochs = math.ceil(run.total / run.steps_per_epoch)
+    bar_on = run.main and tc.progress and sys.stderr.isatty()  # a bar on a terminal; in logs, a line an epoch
+    say = tqdm.write if bar_on else (lambda line: print(line, flush=True))
     first_val = validate(run, progress, -1) if not resumed else None
+    if run.main and first_val is not None:
+        say(f"before training (step {progress.step}): val loss {first_val['loss']:.4f}{tactile_summary(first_val)}")
     last_val = first_val
-    bar = tqdm(total=run.total, initial=progress.step, desc="train", unit="step",
-               disable=not (run.main and tc.progress), dynamic_ncols=True)
+    bar = tqdm(total=run.total, initial=progress.step, desc="train", unit="step", disable=not bar_on,
+               dynamic_ncols=True)
     run.model.train()
     t_steps = time.perf_counter()
     try:
         for epoch in range(progress.step // run.steps_per_epoch, n_epochs):
             if progress.step >= run.total:
                 break
-            train_one_epoch(run, epoch, progress, bar)
-            last_val = validate(run, progress, epoch)
+            stats = train_one_epoch(run, epoch, progress, bar)
+            val = validate(run, progress, epoch)
+            last_val = val if val is not None else last_val
             save(run, progress, epoch)
+            if run.main:
+                say(epoch_line(run, epoch, n_epochs, progress, stats, val))
     finally:
         bar.close()
         run.metrics.close()

@@ -196,6 +196,7 @@ def encoder_stores(ref) -> list[dict]:
         data = json.loads((run / "train_config.json").read_text(encoding="utf-8")).get("data", [])
     except (OSError, ValueError):
         return []
+    data = [data] if isinstance(data, str) else data  # runs before multi-store --data kept one path
     out = []
     for store in data:
         manifest = Path(store) / "manifest.json"

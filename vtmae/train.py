@@ -20,8 +20,7 @@ Determinism and exact resume
 Run folders
     A folder that holds a run (``train_config.json``, ``checkpoints/``, ``latest.json`` or ``metrics.csv``)
     takes a new run only with ``--resume`` (continue it) or ``--overwrite`` (replace it: the run's own files
-    go, other files stay; a folder without ``train_config.json`` is never replaced). The rules are those of
-    in :mod:`vtmae.rundir`.
+    go, other files stay; a folder without ``train_config.json`` is never replaced): :mod:`vtmae.rundir`.
 """
 
 from __future__ import annotations

@@ -31,6 +31,8 @@ finishes again.
                 only a run of its own kind). Other commands run as written (they rewrite their outputs).
   --dry-run     say what would run or be skipped, and the commands; run nothing, record nothing.
 
+A config's ``[[results]]`` (``path``, ``about``) are listed at the end: where its pictures and tables are.
+
 The runner does not know which step reads which: a step skipped after an earlier one ran again may hold
 outputs made from the old ones. The log notes it; --force that step as well.
 """
@@ -113,7 +115,9 @@ def load(path: Path, overrides: list[str]) -> dict:
         state = Path(fill(cfg["state"], "state"))
     else:
         state = Path(variables["out"]) / f"pipeline-{name}.json" if "out" in variables else None
-    return {"name": name, "description": cfg.get("description", ""), "steps": steps, "state": state}
+    results = [(fill(r["path"], "results"), r.get("about", "")) for r in cfg.get("results", [])]
+    return {"name": name, "description": cfg.get("description", ""), "steps": steps, "state": state,
+            "results": results}
 
 
 # -- what is done ------------------------------------------------------------------------------------------
@@ -305,6 +309,10 @@ def main(argv: list[str] | None = None) -> int:
     what = "would run" if args.dry_run else "ran"
     print(f"\npipeline {cfg['name']}: {len(ran)} step(s) {what}, {len(skipped)} skipped as done"
           + ("" if args.dry_run else f", in {time.perf_counter() - t0:.1f} s"))
+    if cfg["results"] and not args.dry_run:
+        print("where to look:")
+        for path, about in cfg["results"]:
+            print(f"  {path}{'' if Path(path).exists() else ' (missing)'}" + (f"  {about}" if about else ""))
     return 0
 
 

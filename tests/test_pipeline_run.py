@@ -192,3 +192,13 @@ def test_output_problems(tmp_path):
     store.mkdir()
     (store / "manifest.json").write_text('{"format": "vtdex-store"}')
     assert runner.output_problem(store).startswith(f"{store}:")
+
+
+def test_the_end_of_a_run_says_where_its_results_are(tmp_path, capfd):
+    cfg = config(tmp_path)
+    cfg.write_text(cfg.read_text() + '\n[[results]]\npath = "{out}/d"\nabout = "the tree"\n\n'
+                   '[[results]]\npath = "{out}/nothing.png"\n', encoding="utf-8")
+    assert runner.main([str(cfg)]) == 0
+    tail = capfd.readouterr().out.split("where to look:")[1].splitlines()
+    assert tail[1].split() == [str(tmp_path / "out" / "d"), "the", "tree"]
+    assert tail[2].split() == [str(tmp_path / "out" / "nothing.png"), "(missing)"]

@@ -10,6 +10,12 @@ A checkpoint is a directory::
 A run directory holds ``checkpoints/step_XXXXXXXX/`` and ``latest.json`` naming the newest complete one.
 Each checkpoint is written to a temporary directory and renamed into place, then ``latest.json`` is
 replaced atomically: a kill at any moment leaves the previous checkpoint usable. Nothing is unpickled.
+
+Loading trusts nothing in the folder: ``config.json`` sizes are bounded (``LIMITS``) before any model is
+built, the weights' shapes are read from the safetensors header and compared with the model the config
+describes (built on the ``meta`` device: nothing allocated) before any tensor is read, non-finite weights
+are refused, ``latest.json`` may only name a checkpoint inside its run, and a resumed optimizer's learning
+rates must be finite and at most ``MAX_LR``. Each problem is a :class:`CheckpointError` naming the file.
 """
 
 from __future__ import annotations
@@ -27,10 +33,72 @@ from safetensors.torch import load_file, save_file
 from vtmae.model import FusionMAE, MAEConfig
 
 LATEST = "latest.json"
+LIMITS = {"image_size": 1024, "patch_size": 64, "in_chans": 4, "embed_dim": 4096, "depth": 64, "num_heads": 64,
+          "decoder_embed_dim": 4096, "decoder_depth": 64, "decoder_num_heads": 64, "num_tactile": 4096,
+          "mlp_ratio": 16}
+"""Upper bounds of a checkpoint's config values (ViT-L is 1024 wide, 24 deep): beyond them it is refused."""
+MAX_LR = 10.0
 
 
 class CheckpointError(FileNotFoundError):
     pass
+
+
+def _read_json(path: Path, what: str = "a JSON object") -> dict:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(f"{path} is missing") from None
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{path}: expected {what}, found {type(doc).__name__}")
+    return doc
+
+
+def read_config(ckpt: Path) -> MAEConfig:
+    """``config.json`` of a checkpoint, its sizes bounded by ``LIMITS``."""
+    path = ckpt / "config.json"
+    doc = _read_json(path)
+    for key, hi in LIMITS.items():
+        v = doc.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= hi):
+            raise CheckpointError(f"{path}: {key} = {v!r}, expected a number in (0, {hi}]")
+    try:
+        return MAEConfig.from_dict(doc)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: {e}") from None
+
+
+def check_weights(ckpt: Path, cfg: MAEConfig) -> None:
+    """The safetensors header's names and shapes against the model ``cfg`` describes, nothing loaded."""
+    from safetensors import safe_open
+
+    path = ckpt / "model.safetensors"
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in FusionMAE(cfg).state_dict().items()}
+    try:
+        with safe_open(str(path), "pt") as f:
+            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (safe_open is no dict)
+    except Exception as e:  # noqa: BLE001 (safetensors raises its own error types for a damaged header)
+        raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
+    if missing := sorted(set(expected) - set(found)):
+        raise CheckpointError(f"{path}: {len(missing)} tensor(s) of the model in config.json missing, e.g. {missing[0]}")
+    if extra := sorted(set(found) - set(expected)):
+        raise CheckpointError(f"{path}: {len(extra)} tensor(s) that the model in config.json lacks, e.g. {extra[0]}")
+    for k in sorted(expected):
+        if found[k] != expected[k]:
+            raise CheckpointError(f"{path}: {k} has shape {list(found[k])}, config.json's model needs {list(expected[k])}")
+
+
+def load_weights(ckpt: Path, cfg: MAEConfig) -> dict[str, torch.Tensor]:
+    """The checked weights of a checkpoint: shapes as the config says, every value finite."""
+    check_weights(ckpt, cfg)
+    sd = load_file(str(ckpt / "model.safetensors"))
+    for k, v in sd.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise CheckpointError(f"{ckpt / 'model.safetensors'}: {k} holds NaN or infinite values")
+    return sd
 
 
 def _write_json(path: Path, doc: dict) -> None:
@@ -132,7 +200,12 @@ def resolve(path: str | Path) -> Path:
     if (path / "model.safetensors").is_file():
         return path
     if (path / LATEST).is_file():
-        ckpt = path / json.loads((path / LATEST).read_text(encoding="utf-8"))["checkpoint"]
+        name = _read_json(path / LATEST).get("checkpoint")
+        if not isinstance(name, str):
+            raise CheckpointError(f"{path}/{LATEST}: expected a 'checkpoint' entry (a path inside the run)")
+        ckpt = (path / name).resolve()
+        if path.resolve() not in ckpt.parents:
+            raise CheckpointError(f"{path}/{LATEST} names {name!r}, which is outside the run folder")
         if (ckpt / "model.safetensors").is_file():
             return ckpt
         raise CheckpointError(f"{path}/{LATEST} names {ckpt}, which has no model.safetensors")
@@ -141,15 +214,17 @@ def resolve(path: str | Path) -> Path:
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[FusionMAE, MAEConfig]:
     ckpt = resolve(path)
-    cfg = MAEConfig.from_dict(json.loads((ckpt / "config.json").read_text(encoding="utf-8")))
+    cfg = read_config(ckpt)
+    sd = load_weights(ckpt, cfg)
     model = FusionMAE(cfg)
-    model.load_state_dict(load_file(str(ckpt / "model.safetensors")))  # plain load: no timm mask_token filter
+    model.load_state_dict(sd)  # plain load: no timm mask_token filter
     return model.to(device).eval(), cfg
 
 
 def load_file_state(path: str | Path) -> dict[str, torch.Tensor]:
-    """The model state dict of a checkpoint (or of a run's latest checkpoint)."""
-    return load_file(str(resolve(path) / "model.safetensors"))
+    """The model state dict of a checkpoint (or of a run's latest checkpoint), checked as in :func:`load_model`."""
+    ckpt = resolve(path)
+    return load_weights(ckpt, read_config(ckpt))
 
 
 def load_training_state(path: str | Path) -> tuple[dict, dict[str, torch.Tensor], dict]:
@@ -157,9 +232,20 @@ def load_training_state(path: str | Path) -> tuple[dict, dict[str, torch.Tensor]
     ckpt = resolve(path)
     if not (ckpt / "state.safetensors").is_file():
         raise CheckpointError(f"{ckpt} has no training state (state.safetensors); it cannot be resumed")
-    meta = json.loads((ckpt / "state.json").read_text(encoding="utf-8"))
-    tensors = load_file(str(ckpt / "state.safetensors"))
-    return meta, tensors, unflatten_optimizer(tensors, meta["optimizer"])
+    meta = _read_json(ckpt / "state.json")
+    try:
+        groups = meta["optimizer"]["param_groups"]
+        lrs = [float(g["lr"]) for g in groups] + [float(g.get("initial_lr", 0.0)) for g in groups]
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError(f"{ckpt / 'state.json'}: optimizer.param_groups with an lr each expected") from None
+    if any(not np.isfinite(lr) or not 0.0 <= lr <= MAX_LR for lr in lrs):
+        raise CheckpointError(f"{ckpt / 'state.json'}: saved learning rate {max(lrs, key=abs)!r} is not in "
+                              f"[0, {MAX_LR}]; refusing to resume")
+    try:
+        tensors = load_file(str(ckpt / "state.safetensors"))
+        return meta, tensors, unflatten_optimizer(tensors, meta["optimizer"])
+    except Exception as e:  # noqa: BLE001 (a damaged file or structure: one line, not a traceback)
+        raise CheckpointError(f"{ckpt}: training state does not load ({type(e).__name__}: {e})") from None
 
 
 def prune(run: str | Path, keep: int) -> None:

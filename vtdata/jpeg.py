@@ -9,11 +9,24 @@ from __future__ import annotations
 import numpy as np
 import simplejpeg
 
+MAX_DECODE_PIXELS = 8192 * 8192
+"""Largest JPEG :func:`decode_rgb` decodes without a buffer: a store's frames are at most 4096 px a side
+(``--image-size``), and a damaged or hostile header must not make a reader allocate what it declares."""
+
 
 def decode_rgb(data, where: str = "image", out: np.ndarray | None = None) -> np.ndarray:
     """A JPEG (any bytes-like object) as RGB uint8 (H, W, 3), decoded into ``out`` when given.
 
-    ``where`` names the sample in the error: one line with the sample and what went wrong."""
+    ``where`` names the sample in the error: one line with the sample and what went wrong (also for a
+    header declaring more than :data:`MAX_DECODE_PIXELS`, checked before anything is allocated)."""
+    if out is None:
+        try:
+            h, w, _, _ = simplejpeg.decode_jpeg_header(data)
+        except ValueError:
+            h = w = 0  # the decode below says what is wrong
+        if h * w > MAX_DECODE_PIXELS:
+            raise ValueError(f"{where}: the JPEG header declares {w}x{h} px, more than {MAX_DECODE_PIXELS} pixels; "
+                             "not decoded (store damaged? `vtdata validate --deep` lists the problems)")
     try:
         img = simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out)
     except ValueError as exc:

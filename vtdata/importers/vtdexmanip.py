@@ -21,7 +21,6 @@ import hashlib
 import json
 import math
 import re
-import struct
 import sys
 import time
 from collections.abc import Iterator
@@ -31,11 +30,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vtdata.importers.pickles import grids_from, restricted_loads
+from vtdata.importers.pickles import MAX_GRIDS, grids_from, restricted_loads
 from vtdata.ingest.command import print_report
 from vtdata.ingest.flags import add_flags, option, options_from_args
 from vtdata.ingest.frames import Aligned, Returning, frames_of, streams_table
-from vtdata.ingest.images import MAX_IMAGE_PIXELS, ImageFitter, decode_image, jpeg_bytes
+from vtdata.ingest.images import ImageFitter, decode_image, jpeg_bytes, refusal
 from vtdata.ingest.options import shard_bytes_of, shard_mb
 from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import IngestReport, SessionOutcome
@@ -47,31 +46,50 @@ from vtdata.tasks import task_info, task_names
 
 SOURCE_FORMAT = "vtdexmanip"
 MAX_PICKLE_BYTES = 256 << 20  # a tactile pickle larger than this is refused unread
+PICKLE_BYTES_PER_GRID = 1 << 10  # a plain 4x5 grid pickles to 200-600 bytes (protocol 5 to 0)
+PICKLE_BYTES_BASE = 64 << 10
+GRIDS_PER_PNG, GRIDS_EXTRA = 2, 100  # a session's pickle may hold up to 2 grids per PNG frame, plus 100
 MAX_INFO_BYTES = 1 << 20
 MAX_PNG_BYTES = 64 << 20
 DEFAULT_FPS = 30.0  # frame i at i * 33_333_333 ns unless the info gives "fps"
 _PNG_NAME = re.compile(r"^(?P<id>.+)_idx=(?P<i>\d{1,9})\.png$")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-.]{0,199}$")  # ids name files: no separators, no '..'
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def load_grids(path: Path, layout: Layout, data: bytes | None = None) -> np.ndarray:
-    """The grids of one tactile pickle, validated against the layout's grid shape."""
+def load_grids(path: Path, layout: Layout, data: bytes | None = None, max_grids: int | None = None) -> np.ndarray:
+    """The grids of one tactile pickle, validated against the layout's grid shape (at most ``max_grids``)."""
     data = read_bounded(path, MAX_PICKLE_BYTES, "pickle") if data is None else data
-    return grids_from(restricted_loads(data, str(path)), str(path), layout.grid_shape)
+    obj = restricted_loads(data, str(path))
+    if max_grids is not None and isinstance(obj, list | tuple) and len(obj) > max_grids:  # before any array is made
+        raise ValueError(f"{path}: {len(obj)} grids, more than the {max_grids} accepted for this session's "
+                         f"PNG frames ({GRIDS_PER_PNG} per frame + {GRIDS_EXTRA})")
+    return grids_from(obj, str(path), layout.grid_shape)
 
 
-def read_bounded(path: Path, limit: int, what: str) -> bytes:
-    """A regular file's bytes, refused (unread past ``limit``) when larger."""
+def pickle_bounds(n_png: int) -> tuple[int, int]:
+    """``(grids, bytes)``: what the tactile pickle of a session with ``n_png`` PNG frames may hold, checked
+    before it is unpickled (bytes: the unpickled lists take up to ~30 times the file's size) and after
+    (grids: before any array is made of them). Generous for any plain list of grids (about 4 times what
+    one needs), tight enough that a pickle cannot cost much more memory than the session's frames."""
+    grids = min(MAX_GRIDS, GRIDS_PER_PNG * n_png + GRIDS_EXTRA)
+    return grids, min(MAX_PICKLE_BYTES, PICKLE_BYTES_BASE + PICKLE_BYTES_PER_GRID * grids)
+
+
+def read_bounded(path: Path, limit: int, what: str, why: str = "") -> bytes:
+    """A regular file's bytes, refused (unread past ``limit``) when larger; ``why`` explains the limit."""
     if not path.is_file():
         raise ValueError(f"{path}: not a regular file")
     if path.stat().st_size > limit:
-        raise ValueError(f"{path}: {path.stat().st_size} bytes, larger than the {limit >> 20} MB limit for a {what}")
+        raise ValueError(f"{path}: {path.stat().st_size} bytes, larger than the {_size(limit)} limit for a {what}{why}")
     with open(path, "rb") as fh:
         data = fh.read(limit + 1)
     if len(data) > limit:  # grew while we looked
-        raise ValueError(f"{path}: larger than the {limit >> 20} MB limit for a {what}")
+        raise ValueError(f"{path}: larger than the {_size(limit)} limit for a {what}{why}")
     return data
+
+
+def _size(n: int) -> str:
+    return f"{n >> 20} MB" if n >= 1 << 20 else f"{n >> 10} KB"
 
 
 # -- discovery ---------------------------------------------------------------------------------------------
@@ -213,28 +231,24 @@ def content_digest(pickle_bytes: bytes, pngs: list[tuple[int, Path]]) -> str:
     return h.hexdigest()
 
 
-def _png_too_large(data: bytes) -> bool:
-    if data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 24:
-        w, h = struct.unpack(">II", data[16:24])
-        return w * h > MAX_IMAGE_PIXELS
-    return False
-
-
-def _encode(path: Path, opts: ImportOptions) -> bytes | None:
+def _encode(path: Path, opts: ImportOptions) -> tuple[bytes | None, str | None]:
+    """The stored JPEG of a PNG frame; None and why not (None: it does not decode)."""
     try:
         data = read_bounded(path, MAX_PNG_BYTES, "PNG frame")
-    except (ValueError, OSError):
-        return None
-    if _png_too_large(data):
-        return None
-    img = decode_image(Image("png", data))
+    except (ValueError, OSError) as exc:
+        return None, str(exc).removeprefix(f"{path}: ")
+    image = Image("png", data)
+    why = refusal(image)  # its header's size, before anything is decoded
+    if why is not None:
+        return None, why
+    img = decode_image(image)
     if img is None:
-        return None
+        return None, None
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
-        return None
-    return jpeg_bytes(ImageFitter(opts.image_size, "center").fit(img), opts.jpeg_quality)
+        return None, None
+    return jpeg_bytes(ImageFitter(opts.image_size, "center").fit(img), opts.jpeg_quality), None
 
 
 def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout: Layout,
@@ -247,12 +261,14 @@ def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout:
         pngs, warnings = list_pngs(cand.video_dir, cand.name)
         if not pngs:
             raise ValueError(f"{cand.video_dir}: no PNG frames named {cand.name}_idx=<i>.png")
-        pickle_bytes = read_bounded(cand.pickle_path, MAX_PICKLE_BYTES, "tactile pickle")
+        max_grids, max_bytes = pickle_bounds(len(pngs))
+        pickle_bytes = read_bounded(cand.pickle_path, max_bytes, "tactile pickle",
+                                    f" of {len(pngs)} PNG frames (at most {max_grids} grids); refused unread")
         digest = content_digest(pickle_bytes, pngs)
         sid = digest[:16]
         if writer.has_session(sid):
             return SessionOutcome(cand.name, "present", sid)
-        grids = load_grids(cand.pickle_path, layout, pickle_bytes)
+        grids = load_grids(cand.pickle_path, layout, pickle_bytes, max_grids)
         del pickle_bytes
     except (ValueError, OSError) as exc:
         return SessionOutcome(cand.name, "failed", message=str(exc), warnings=warnings)
@@ -287,8 +303,10 @@ def import_session(cand: Candidate, writer: Writer, opts: ImportOptions, layout:
     def encoded() -> Iterator[tuple]:
         warned = False
         for i, path in tqdm(frames, desc=cand.name[:30], unit="frame", leave=False, disable=disable):
-            jpg = _encode(path, opts)
-            if jpg is None and not warned:
+            jpg, why = _encode(path, opts)
+            if why is not None:  # each refused frame by name
+                warnings.append(f"{path}: {why}; the frame is dropped")
+            elif jpg is None and not warned:
                 warnings.append(f"{path}: cannot be decoded as an image; such frames are dropped")
                 warned = True
             yield i, jpg, None, None

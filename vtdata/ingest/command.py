@@ -12,6 +12,8 @@ from vtdata.ingest.options import IngestOptions, OptionError, check_options
 from vtdata.ingest.run import IngestReport, ingest
 from vtdata.layout import load_layout
 from vtdata.readers import SourceError, find_sources
+from vtdata.store.lock import StoreLock, StoreLocked
+from vtdata.store.writer import StoreMismatch
 from vtdata.textable import write_table
 
 PROG = "vtdata ingest"
@@ -26,7 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "SOURCES are files or folders, searched recursively for *.mcap, *.bag and rosbag2 directories. Sessions "
         "already in the store are skipped; a failing recording is reported and the others go on (exit status 1). "
         "A missing path, no recordings or an option wrong for every recording (e.g. --threshold with 2 values) "
-        "is reported once before any work (exit status 2), and a run that stores nothing leaves no new store folder.",
+        "is reported once before any work (exit status 2), and a run that stores nothing leaves no new store folder. "
+        "One run writes a store at a time: a store that another run is writing, or one whose images are of another "
+        "--image-size, is refused before any work (exit status 2).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("sources", nargs="+", type=Path, help="recording files or folders")
@@ -45,7 +49,8 @@ KEEP_BACKUPS = 2
 
 def _move_aside(store: Path) -> tuple[Path | None, list[Path]]:
     """Move the store to ``STORE.bak-N`` (N one more than any backup's); returns the backup and the older
-    backups removed so that at most KEEP_BACKUPS remain."""
+    backups removed so that at most KEEP_BACKUPS remain. Holds the store's lock for the move
+    (:class:`~vtdata.store.lock.StoreLocked`: a store that another run is writing is not moved)."""
     if not store.exists():
         return None, []
     found = {}
@@ -55,7 +60,14 @@ def _move_aside(store: Path) -> tuple[Path | None, list[Path]]:
             found[int(suffix)] = p
     n = max(found, default=-1) + 1
     backup = store.with_name(f"{store.name}.bak-{n}")
-    shutil.move(str(store), str(backup))
+    lock = StoreLock(store).acquire() if store.is_dir() else None
+    try:
+        shutil.move(str(store), str(backup))
+        if lock is not None:
+            lock.relocate(backup)  # the lock file moved with the store
+    finally:
+        if lock is not None:
+            lock.release()
     removed = [found[k] for k in sorted(found)[:max(0, len(found) + 1 - KEEP_BACKUPS)]]
     for p in removed:
         shutil.rmtree(p, ignore_errors=True)
@@ -64,8 +76,8 @@ def _move_aside(store: Path) -> tuple[Path | None, list[Path]]:
 
 def run(args: argparse.Namespace) -> int:
     """Mistakes that concern the whole run (an option wrong for every recording, a source path that does
-    not exist, no recordings found) are one line on stderr and exit status 2, before any work: no
-    store is created or moved aside."""
+    not exist, no recordings found, a store that another run is writing or whose images are of another
+    size) are one line on stderr and exit status 2, before any work: no store is created or moved aside."""
     opts = options_from_args(IngestOptions, args, PROG)
     try:
         check_options(opts, load_layout())
@@ -75,13 +87,20 @@ def run(args: argparse.Namespace) -> int:
     if not sources:
         usage_error(PROG, f"no recordings (*.mcap, *.bag, rosbag2 folders) in {', '.join(map(str, args.sources))}")
     if args.force:
-        backup, removed = _move_aside(args.out)
+        try:
+            backup, removed = _move_aside(args.out)
+        except StoreLocked as exc:
+            usage_error(PROG, str(exc))
         if backup:
             print(f"--force: the previous store is kept at {backup}", file=sys.stderr)
         for p in removed:
             print(f"--force: removed the older backup {p} (the newest {KEEP_BACKUPS} are kept)", file=sys.stderr)
     try:
         report = ingest(sources, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
+    except StoreLocked as exc:
+        usage_error(PROG, str(exc))
+    except StoreMismatch as exc:
+        usage_error(PROG, f"{exc}; ingest with the store's --image-size, into another --out, or rebuild it with --force")
     except KeyboardInterrupt:
         print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
         return 130

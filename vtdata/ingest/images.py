@@ -8,8 +8,10 @@ depend on N.
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
+import struct
 import threading
 import warnings
 from collections import deque
@@ -25,16 +27,127 @@ import simplejpeg
 from vtdata.procs import watch
 from vtdata.readers.records import Image
 
-MAX_IMAGE_PIXELS = 64_000_000  # a hostile header must not make us allocate more than this
+MAX_IMAGE_SIDE = 8192
+"""Default bound on the side, in pixels, that a camera frame's header may declare."""
+MAX_IMAGE_PIXELS = 40_000_000
+"""Default bound on the pixels a frame's header may declare: ``--max-image-mp`` (``IngestOptions.max_image_mp``)."""
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT, JPG, DAC)
+_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}
 
 
-def decode_image(payload: Image) -> np.ndarray | None:
-    """BGR (or gray) pixels of a camera payload, or None when it cannot be decoded."""
+def image_bounds(megapixels: float) -> tuple[int, int]:
+    """``(max_side, max_pixels)`` of a ``--max-image-mp`` value: the side bound is :data:`MAX_IMAGE_SIDE`,
+    or the square root of the pixel bound where that is larger (a square frame the pixel bound accepts is
+    never refused for its side)."""
+    pixels = int(megapixels * 1_000_000)
+    return max(MAX_IMAGE_SIDE, math.isqrt(pixels)), pixels
+
+
+def declared_size(data) -> tuple[str, int, int] | None:
+    """``(kind, height, width)`` that a compressed image's header declares, read from the bytes alone
+    (nothing is decoded): a PNG's IHDR, or the JPEG start-of-frame marker that libjpeg would use (the
+    first, found as libjpeg finds markers: bytes between segments are skipped, so junk there does not
+    hide the frame header). None when the bytes hold neither header."""
+    mv = memoryview(data)
+    if mv.ndim != 1 or mv.itemsize != 1:
+        mv = mv.cast("B")
+    n = len(mv)
+    if n >= 24 and mv[:8] == _PNG_SIGNATURE and mv[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", mv[16:24])
+        return "PNG", h, w
+    if n < 4 or mv[0] != 0xFF or mv[1] != 0xD8:
+        return None
+    i = 2
+    while i + 4 <= n:  # the usual layout: marker segments back to back up to the frame header
+        if mv[i] != 0xFF:
+            return _jpeg_sof_tolerant(bytes(mv), i)
+        m = mv[i + 1]
+        if m == 0xFF:  # fill byte
+            i += 1
+        elif 0xD0 <= m <= 0xD8 or m == 0x01:  # markers without a length
+            i += 2
+        elif m in (0xD9, 0xDA):  # the end, or a scan, before any frame header
+            return None
+        elif m in _SOF:
+            return _sof(mv, i + 2)
+        else:
+            length = (mv[i + 2] << 8) | mv[i + 3]
+            if length < 2:
+                return None
+            i += 2 + length
+    return None
+
+
+def _jpeg_sof_tolerant(buf: bytes, i: int) -> tuple[str, int, int] | None:
+    """The frame header as libjpeg's ``next_marker`` finds it from byte ``i``: anything up to an 0xFF
+    is skipped, fill bytes too, and 0xFF00 is not a marker."""
+    n = len(buf)
+    while True:
+        i = buf.find(b"\xff", i)
+        if i < 0:
+            return None
+        while i < n and buf[i] == 0xFF:
+            i += 1
+        if i >= n:
+            return None
+        m = buf[i]
+        i += 1
+        if m == 0x00 or 0xD0 <= m <= 0xD8 or m == 0x01:
+            continue
+        if m in (0xD9, 0xDA):
+            return None
+        if m in _SOF:
+            return _sof(buf, i)
+        if i + 2 > n or (length := (buf[i] << 8) | buf[i + 1]) < 2:
+            return None
+        i += length
+
+
+def _sof(buf, i: int) -> tuple[str, int, int] | None:
+    """Height and width of the SOF segment whose length field starts at byte ``i``."""
+    if i + 7 > len(buf):
+        return None
+    return "JPEG", (buf[i + 3] << 8) | buf[i + 4], (buf[i + 5] << 8) | buf[i + 6]
+
+
+def refusal(payload: Image, max_side: int = MAX_IMAGE_SIDE, max_pixels: int = MAX_IMAGE_PIXELS) -> str | None:
+    """Why a frame must not be decoded -- its header declares more than ``max_side`` pixels a side or
+    ``max_pixels`` pixels (a hostile header makes the decoders allocate and fill what it declares:
+    gigabytes, seconds per frame) -- or None. Frames whose header cannot be read at all are left to the
+    decoder to refuse (None here); compressed frames that are neither JPEG nor PNG are refused too,
+    since their size cannot be read before decoding."""
+    if payload.format == "raw":
+        kind, h, w = "raw image's", payload.height or 0, payload.width or 0
+    else:
+        found = declared_size(payload.data)
+        if found is None:
+            data = payload.data
+            if len(data) >= 2 and (bytes(data[:2]) == b"\xff\xd8" or bytes(data[:8]) == _PNG_SIGNATURE):
+                return None  # a damaged JPEG or PNG: the decoder fails on it as before
+            return "neither a JPEG nor a PNG (no size can be read before decoding); refused"
+        kind, h, w = found[0] + " header", found[1], found[2]
+    if h > max_side or w > max_side or h * w > max_pixels:
+        return (f"its {kind} declares {w}x{h} px, over the bound of {max_side} px a side and "
+                f"{max_pixels / 1e6:g} megapixels (--max-image-mp); refused before decoding")
+    return None
+
+
+def decode_image(payload: Image, max_side: int = MAX_IMAGE_SIDE, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray | None:
+    """BGR (or gray) pixels of a camera payload, or None when it cannot be decoded or its header declares
+    more than the bounds (:func:`refusal`)."""
+    if refusal(payload, max_side, max_pixels) is not None:
+        return None
+    return _decode(payload)
+
+
+def _decode(payload: Image) -> np.ndarray | None:
+    """:func:`decode_image` once the size is known to be within bounds."""
     if payload.format == "raw":
         h, w, enc = payload.height or 0, payload.width or 0, (payload.encoding or "").lower()
-        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
-        if channels is None or h * w == 0 or h * w > MAX_IMAGE_PIXELS or len(payload.data) < h * w * channels:
+        channels = _RAW_CHANNELS.get(enc)
+        if channels is None or h * w == 0 or len(payload.data) < h * w * channels:
             return None
         img = np.frombuffer(payload.data, np.uint8)[: h * w * channels].reshape(h, w, channels)
         conv = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(enc)
@@ -43,7 +156,7 @@ def decode_image(payload: Image) -> np.ndarray | None:
     if buf.size == 0:
         return None
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    if img is None or img.size > MAX_IMAGE_PIXELS * 4:
+    if img is None:
         return None
     return img if img.ndim == 2 or img.shape[2] == 3 else cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
 
@@ -63,12 +176,20 @@ class ImageFitter:
     A JPEG is decoded at 1/2, 1/4 or 1/8 scale in the DCT domain whenever the reduced image still covers
     the target size (read from its header, so the choice depends on the frame alone, not on which
     frames a process saw before): most of the decode and resize work saved, at no visible cost.
+    A frame whose header declares more than ``max_side`` / ``max_pixels`` is not decoded (None).
     """
 
-    def __init__(self, size: int, crop: str):
+    def __init__(self, size: int, crop: str, max_side: int = MAX_IMAGE_SIDE, max_pixels: int = MAX_IMAGE_PIXELS):
         self.size, self.crop = size, crop
+        self.max_side, self.max_pixels = max_side, max_pixels
 
     def __call__(self, payload: Image) -> np.ndarray | None:
+        if refusal(payload, self.max_side, self.max_pixels) is not None:
+            return None
+        return self.decoded(payload)
+
+    def decoded(self, payload: Image) -> np.ndarray | None:
+        """:meth:`__call__` for a payload already known to be within the bounds (:func:`refusal`)."""
         img = None
         factor = self._factor(payload)
         if factor > 1:
@@ -76,7 +197,7 @@ class ImageFitter:
             if img is not None and min(img.shape[:2]) < self.size:
                 img = None
         if img is None:
-            img = decode_image(payload)
+            img = _decode(payload)
             if img is None:
                 return None
         return self.fit(img)
@@ -99,28 +220,58 @@ class ImageFitter:
 
 @dataclass(frozen=True)
 class ImageSpec:
-    """What the store wants of a frame's pictures."""
+    """What the store wants of a frame's pictures, and the largest frame it decodes (see :func:`refusal`)."""
 
     size: int
     crop: str
     jpeg_quality: int
+    max_side: int = MAX_IMAGE_SIDE
+    max_pixels: int = MAX_IMAGE_PIXELS
+
+    @classmethod
+    def of(cls, opts) -> ImageSpec:
+        """The spec of an ingest's options (:class:`~vtdata.ingest.options.IngestOptions`)."""
+        return cls(opts.image_size, opts.crop, opts.jpeg_quality, *image_bounds(opts.max_image_mp))
 
 
 def encode_frame(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | None, bytes | None]:
     """The store's JPEG of a camera payload and PNG of its segmentation mask; None where undecodable
-    (and for no image at all: a marker passing through the pipeline)."""
+    or refused for its declared size (and for no image at all: a marker passing through the pipeline)."""
+    return _encode(spec, image, mask)[:2]
+
+
+def _encode(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | None, bytes | None, str | None]:
+    """:func:`encode_frame` and why the frame (or its mask) was refused, if it was (None otherwise)."""
     if image is None:
-        return None, None
-    out = ImageFitter(spec.size, spec.crop)(image)
+        return None, None, None
+    why = refusal(image, spec.max_side, spec.max_pixels)
+    if why is not None:
+        return None, None, why
+    out = ImageFitter(spec.size, spec.crop).decoded(image)
     jpg = None if out is None else jpeg_bytes(out, spec.jpeg_quality)
     if jpg is None:
-        return None, None
+        return None, None, None
     png = None
-    if mask is not None and (labels := decode_image(mask)) is not None:
-        labels = labels if labels.ndim == 2 else labels[..., 0]
-        ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
-        png = buf.tobytes() if ok else None
-    return jpg, png
+    if mask is not None:
+        why = refusal(mask, spec.max_side, spec.max_pixels)
+        if why is not None:
+            return jpg, None, f"its segmentation mask: {why}; the frame is stored without a mask"
+        if (labels := _decode(mask)) is not None:
+            labels = labels if labels.ndim == 2 else labels[..., 0]
+            ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
+            png = buf.tobytes() if ok else None
+    return jpg, png, None
+
+
+def _report(image: Image, why: str) -> None:
+    """Say which frame was refused and why: in its source's warnings (the session's report) when a
+    reader made it, else as a RuntimeWarning. The frame itself is left out like an undecodable one
+    (``frames_dropped_decode``)."""
+    origin = getattr(image, "origin", None)
+    if origin is not None:
+        origin.note(why)
+    else:
+        warnings.warn(f"camera frame: {why}", RuntimeWarning, stacklevel=3)
 
 
 def jpeg_bytes(pixels: np.ndarray, quality: int) -> bytes | None:
@@ -129,8 +280,8 @@ def jpeg_bytes(pixels: np.ndarray, quality: int) -> bytes | None:
     return jpg.tobytes() if ok else None
 
 
-def _encode_batch(spec: ImageSpec, batch: list[tuple[Image, Image | None]]) -> list[tuple[bytes | None, bytes | None]]:
-    return [encode_frame(spec, image, mask) for image, mask in batch]
+def _encode_batch(spec: ImageSpec, batch: list[tuple[Image, Image | None]]) -> list[tuple[bytes | None, bytes | None, str | None]]:
+    return [_encode(spec, image, mask) for image, mask in batch]
 
 
 def _portable(image: Image | None) -> Image | None:
@@ -154,7 +305,10 @@ class LocalImages:
             if item is FLUSH:
                 continue
             carry, image, mask = item
-            yield (carry, *encode_frame(spec, image, mask))
+            jpg, png, why = _encode(spec, image, mask)
+            if why is not None:
+                _report(image, why)
+            yield carry, jpg, png
 
     def close(self) -> None:
         pass
@@ -231,7 +385,7 @@ class ImagePool(LocalImages):
             yield from _joined(*window.popleft())
 
     def _submit(self, spec: ImageSpec, batch: list) -> tuple[list, Future | list]:
-        carries = [c for c, _, _ in batch]
+        carries = [(c, i) for c, i, _ in batch]  # this process's images: what a refusal is reported on
         if not self._up:  # the pool is still booting (or failed to): no reason to wait for it
             return carries, _encode_batch(spec, [(image, mask) for _, image, mask in batch])
         return carries, self._pool.submit(_encode_batch, spec, [(_portable(i), _portable(m)) for _, i, m in batch])
@@ -247,5 +401,7 @@ def _done(result: Future | list) -> bool:
 
 def _joined(carries: list, result: Future | list) -> Iterator[tuple]:
     encoded = result.result() if isinstance(result, Future) else result
-    for carry, (jpg, png) in zip(carries, encoded, strict=True):
+    for (carry, image), (jpg, png, why) in zip(carries, encoded, strict=True):
+        if why is not None:
+            _report(image, why)
         yield carry, jpg, png

@@ -47,6 +47,10 @@ class IngestOptions:
     crop: str = option("center", "center-crop to square before resizing, or squash", choices=("center", "none"))
     jpeg_quality: int = option(90, "JPEG quality of stored frames", within=(1, 100))
     keep_original: bool = option(False, "also store the original JPEG of each frame")
+    max_image_mp: float = option(40.0, "refuse a camera frame whose JPEG/PNG header declares more megapixels than "
+                                 "this, or a side over 8192 px (or over this bound's square root, if larger): read "
+                                 "before decoding; the frame is counted as dropped and named in a warning",
+                                 within=(0.01, 1024))
     threshold: tuple[float, ...] | None = option(  # one value or one per sensor; newtons with a calibration
         None, "binarisation threshold: one value or 20 comma-separated (normalised volts; newtons with --calibration). "
         "Default 0.2 normalised, 0.5 N with a calibration", type=str, convert=parse_thresholds)

@@ -9,17 +9,28 @@ A producer fills the record in two steps: what the first pass knows when it is m
 frames' pass knows (decode drops, the readers' recovery, for the importer the time span) once the frame
 generator has returned its :class:`~vtdata.ingest.frames.FrameCounts`. :meth:`~vtdata.Writer.add_session`
 calls :meth:`row` after the frames are exhausted, so the second step happens before the row is taken.
+
+A recording's session info (JSON) fills in some of the columns (:data:`SESSION_INFO_COLUMNS`);
+:func:`check_session_info` holds it to their types in the schema when the recording is read, so a
+value of the wrong shape fails that recording with one line instead of the store's publishing.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
+
+import pyarrow as pa
 
 from vtdata.tables import table_schema
 
 WRITER_COLUMNS = ("n_frames",)
 """``sessions`` columns that the writer fills in, not the record."""
+
+SESSION_INFO_COLUMNS = ("kind", "task", "subject", "object")
+"""``sessions`` columns that ingest takes from a recording's session info (its keys of these names);
+their types and nullability are the schema's."""
 
 
 @dataclass(kw_only=True)
@@ -74,3 +85,54 @@ def record_columns() -> list[str]:
 
 def record_fields() -> list[str]:
     return [f.name for f in dataclasses.fields(SessionRecord)]
+
+
+def _json_kind(value) -> str:
+    """What a parsed JSON value is, in JSON's words, with (the start of) the value."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        kind = "a boolean"
+    elif isinstance(value, (int, float)):
+        kind = "a number"
+    elif isinstance(value, str):
+        kind = "a string"
+    else:
+        kind = "an array" if isinstance(value, list) else "an object"
+    text = json.dumps(value)
+    return f"{kind} ({text if len(text) <= 60 else text[:57] + '...'})"
+
+
+def _fits(value, type_: pa.DataType) -> bool:
+    if pa.types.is_string(type_):
+        return isinstance(value, str)
+    if pa.types.is_boolean(type_):
+        return isinstance(value, bool)
+    if pa.types.is_integer(type_):
+        bits = type_.bit_width - (1 if pa.types.is_signed_integer(type_) else 0)
+        return isinstance(value, int) and not isinstance(value, bool) and (
+            -(1 << bits) <= value < (1 << bits) if pa.types.is_signed_integer(type_) else 0 <= value < (1 << bits))
+    if pa.types.is_floating(type_):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return False
+
+
+_TYPE_WORDS = {"string": "a string", "bool": "a boolean", "double": "a number", "float": "a number"}
+
+
+def check_session_info(info, where: str) -> None:
+    """Raise ValueError (one line, starting with ``where``) unless ``info``, a recording's parsed session
+    info, is a JSON object whose keys in :data:`SESSION_INFO_COLUMNS` hold values of their ``sessions``
+    column's type (null only where the column is nullable). Other keys are the recording's own."""
+    if not isinstance(info, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {_json_kind(info)}")
+    schema = table_schema("sessions")
+    for name in SESSION_INFO_COLUMNS:
+        if name not in info:
+            continue
+        f, value = schema.field(name), info[name]
+        if value is None and f.nullable or value is not None and _fits(value, f.type):
+            continue
+        want = _TYPE_WORDS.get(str(f.type), f"an integer ({f.type})" if pa.types.is_integer(f.type) else str(f.type))
+        raise ValueError(f"{where}: {name!r} must be {want}{' or null' if f.nullable else ''} (sessions.{name}), "
+                         f"got {_json_kind(value)}")

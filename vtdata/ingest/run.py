@@ -23,9 +23,10 @@ from vtdata.layout import load_layout
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, find_sources, open_source
+from vtdata.store.lock import StoreLock
 from vtdata.store.manifest import MANIFEST
 from vtdata.store.staged import StagedTable
-from vtdata.store.writer import Writer
+from vtdata.store.writer import RowError, Writer
 
 
 @dataclass
@@ -90,11 +91,21 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
             return SessionOutcome(str(path), "present", sid)
         layout = load_layout()
         binarize = Binarizer(layout, opts)
-        plan = plan_session(source, roles, layout, opts, binarize, sid)
+        plan = plan_session(source, roles, layout, opts, binarize, sid)  # checks the session info (ValueError)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
         return SessionOutcome(str(path), "failed", message=str(exc))
     except Exception as exc:  # noqa: BLE001 (a hostile file can break a decoder in any way; the run goes on)
         return SessionOutcome(str(path), "failed", message=f"{path}: unexpected {type(exc).__name__} while reading: {exc}")
+    try:
+        return _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
+    except Exception as exc:  # noqa: BLE001 (whatever a recording holds fails that recording, not the run;
+        # streams it staged are discarded when the writer closes)
+        return SessionOutcome(str(path), "failed", sid, message=f"{path}: unexpected {type(exc).__name__} while "
+                              f"planning: {exc}")
+
+
+def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan) -> Prepared | SessionOutcome:
+    """:func:`prepare` after pass 1: refuse a plan with no frames, stage its streams, make its record."""
     if len(plan.frame_stamps) == 0:
         why = "no camera frames" if plan.counts.get("camera", 0) == 0 else (
             f"none of {plan.counts['camera']} camera frames has a tactile sample within {opts.tolerance_ms} ms "
@@ -153,25 +164,32 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
     """Ingest every recording under ``paths`` into ``store``; a failing recording is reported, never fatal.
 
     Before any work: an option wrong for every recording alike raises :class:`~vtdata.ingest.options.OptionError`,
-    a path that does not exist :class:`~vtdata.readers.SourceError`. A run that publishes nothing into a
-    store folder it created removes that folder again (and the parents it created), so a failed first
-    ingest leaves no empty store behind."""
+    a path that does not exist :class:`~vtdata.readers.SourceError`, a store that another run is writing
+    :class:`~vtdata.store.lock.StoreLocked` (the store's lock is held for the whole run), a store of
+    another image size :class:`~vtdata.store.writer.StoreMismatch` (nothing is written). A run that
+    publishes nothing into a store folder it created removes that folder again (and the parents it
+    created), still holding the lock, so a failed first ingest leaves no empty store behind."""
     t0 = time.perf_counter()
     report = IngestReport()
     check_options(opts, load_layout())
     sources = find_sources(paths)
     created = _first_missing(Path(store))
     disable = None if progress is None else not progress
-    images = ImagePool(workers) if workers > 1 and sources else LocalImages()
+    lock = StoreLock(store).acquire()
     try:
-        with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size)) as writer:
-            overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
-            _ingest_sessions(sources, writer, opts, images, disable, report, overall)
-            overall.close()
+        with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size),
+                    lock=lock) as writer:
+            images = ImagePool(workers) if workers > 1 and sources else LocalImages()
+            try:
+                overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
+                _ingest_sessions(sources, writer, opts, images, disable, report, overall)
+                overall.close()
+            finally:
+                images.close()
     finally:
-        images.close()
         if created is not None and not (Path(store) / MANIFEST).exists():  # nothing was published
             shutil.rmtree(created, ignore_errors=True)
+        lock.release()
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -191,7 +209,7 @@ def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: Local
     """Sessions in order through one writer, their frames through one image pipeline: the pictures of
     the next session are already being encoded while this one is finished (a pipeline drained at every
     session's end left the image workers idle for a tenth of a run)."""
-    spec = ImageSpec(opts.image_size, opts.crop, opts.jpeg_quality)
+    spec = ImageSpec.of(opts)
     # The next session's first pass (pure Python: tactile and joint messages) runs in a thread while
     # this session's images are encoded (OpenCV releases the GIL; with --workers, other processes do).
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vtdata-plan") as planner:
@@ -270,6 +288,9 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
 
     try:
         n = writer.add_session(record, finished_frames(), prep.plan.streams)
+    except RowError as exc:  # add_session wrote nothing of it; the sessions before and after are stored
+        return SessionOutcome(str(path), "failed", record.session_id, message=f"{path}: {exc}",
+                              warnings=prep.plan.warnings + list(prep.source.stats.warnings))
     except _NothingDecoded:  # add_session wrote nothing (and discarded the staged streams)
         return SessionOutcome(str(path), "failed", record.session_id, dropped_frames=len(prep.plan.frame_stamps),
                               message=f"{path}: nothing to store: none of the {len(prep.plan.frame_stamps)} planned frames "

@@ -24,6 +24,7 @@ from vtdata.ingest.align import (
 )
 from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
+from vtdata.ingest.record import check_session_info
 from vtdata.layout import Layout
 from vtdata.readers.payload import PayloadError, get
 from vtdata.store.staged import StagedTable
@@ -115,7 +116,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     act_stamp, act_log, act_vals = array("q"), array("q"), None
     counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0, "actions_bad": 0}
     warnings: list[str] = []
-    info, cam_info = {}, None
+    info, cam_info, info_topic = {}, None, None
     wanted = {r: t for r, t in roles.items()
               if r in ("camera", "tactile", "joints", "actions", "session_info", "camera_info")}
     for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
@@ -163,11 +164,13 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
             act_vals.append(a)
         elif rec.role == "session_info":
             try:
-                info = json.loads(rec.payload)
+                info, info_topic = json.loads(rec.payload), rec.topic
             except (TypeError, json.JSONDecodeError):
                 warnings.append(f"{source.path}: topic {rec.topic}: session info is not JSON; ignored")
         elif rec.role == "camera_info":
             cam_info = {"width": rec.payload.width, "height": rec.payload.height, "k": list(map(float, rec.payload.k))}
+    if info_topic is not None:  # JSON of the wrong shape fails this recording (ValueError), here, not at publishing
+        check_session_info(info, f"{source.path}: topic {info_topic}: session info")
 
     cam_stamp_a, cam_log_a = np.asarray(cam_stamp, np.int64), np.asarray(cam_log, np.int64)
     tac_stamp_a, tac_log_a = np.asarray(tac_stamp, np.int64), np.asarray(tac_log, np.int64)

@@ -132,6 +132,36 @@ def _qos(text: Any) -> Any:
         return str(text).strip()
 
 
+MAX_METADATA_BYTES = 16 << 20
+"""Largest metadata.yaml read (rosbag2 writes a few KB; thousands of topics stay far below)."""
+
+
+def load_metadata_yaml(path: Path) -> Any:
+    """A rosbag2 ``metadata.yaml``, parsed safely and without YAML aliases: rosbag2 never writes them, and
+    a 400-byte file of nested aliases ("billion laughs") stands for billions of nodes that any walk over
+    the document would visit. Raises ValueError (an alias, a file over :data:`MAX_METADATA_BYTES`) and
+    ruamel's YAML errors; the caller names the file."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.composer import Composer
+    from ruamel.yaml.events import AliasEvent
+
+    class NoAliases(Composer):
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            if self.parser.check_event(AliasEvent):
+                event = self.parser.peek_event()
+                raise ValueError(f"YAML alias *{event.anchor} at line {event.start_mark.line + 1}; aliases are not "
+                                 "accepted in metadata.yaml")
+            return super().compose_node(parent, index)
+
+    with open(path, "rb") as fh:
+        data = fh.read(MAX_METADATA_BYTES + 1)
+    if len(data) > MAX_METADATA_BYTES:
+        raise ValueError(f"larger than {MAX_METADATA_BYTES >> 20} MB, not a rosbag2 metadata file")
+    yaml = YAML(typ="safe", pure=True)  # the pure-Python composer: the C one cannot be told to refuse aliases
+    yaml.Composer = NoAliases
+    return yaml.load(data.decode("utf-8"))
+
+
 class Rosbag2Source(Source):
     """A rosbag2 folder (sqlite3 or mcap storage, split or not, with or without metadata.yaml) or one
     bare .db3 storage file."""
@@ -183,10 +213,8 @@ class Rosbag2Source(Source):
         if not yaml_path.is_file():
             self._note(f"{self.path}: no metadata.yaml; the storage files are read directly", repaired=True)
             return None
-        from ruamel.yaml import YAML
-
         try:
-            doc = YAML(typ="safe").load(yaml_path.read_text(encoding="utf-8"))
+            doc = load_metadata_yaml(yaml_path)
             meta = doc["rosbag2_bagfile_information"]
             if not isinstance(meta, dict):
                 raise TypeError("rosbag2_bagfile_information is not a mapping")

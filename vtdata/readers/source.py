@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from vtdata.readers.payload import PayloadError, extract
-from vtdata.readers.records import Record
+from vtdata.readers.records import Image, Origin, Record
 
 #: Largest single record (message, chunk, row) a reader will allocate; a larger one is refused.
 MAX_RECORD_BYTES = 512 * 2**20
@@ -145,7 +145,9 @@ class Source:
 
     def _read(self, by_topic: dict[str, list[str]], peek: set[str]) -> Iterator[Record]:
         self._restart_stats()
+        index: dict[str, int] = {}  # each message's position on its topic, for naming it later
         for raw in self._messages(set(by_topic)):
+            index[raw.topic] = index.get(raw.topic, -1) + 1
             if raw.stamp is not None and raw.topic in peek:
                 try:
                     stamp = raw.stamp()
@@ -169,6 +171,9 @@ class Source:
                     self.stats.undecodable += 1
                     self.stats.warn(f"{self.path}: {raw.topic}: {exc}; skipped")
                     continue
+                if type(payload) is Image:
+                    payload.origin = Origin(self.path, raw.topic, index[raw.topic],
+                                            int(raw.log_ns) if stamp is None else stamp, self.stats.warn)
                 yield Record(role, raw.topic, int(raw.log_ns), stamp, payload)
 
     def _stop_damaged(self, exc: BaseException, remaining: int, where: Path | None = None) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import jsonschema
 
 from vtdata.contract import load_json
-from vtdata.tables import store_schema_version
+from vtdata.tables import TABLES, store_schema_version
 
 MANIFEST = "manifest.json"
 SCHEMA_VERSION = store_schema_version()
@@ -17,16 +17,60 @@ SCHEMA_VERSION = store_schema_version()
 
 
 class ManifestError(ValueError):
-    pass
+    """A manifest that cannot be used; the message names the file (one line, or one per schema problem)."""
+
+    def lines(self) -> list[str]:
+        """The message as one line per problem, each naming the file."""
+        first, *rest = str(self).splitlines()
+        source = first.split(": ", 1)[0]
+        return [first] + [f"{source}: {line.strip()}" for line in rest]
 
 
 def validate_manifest(doc: dict, source: str = MANIFEST) -> None:
-    """Raise :class:`ManifestError` naming the file, the field and what was expected."""
+    """Raise :class:`ManifestError` naming the file, the field and what was expected. Beyond the JSON
+    Schema: every table's ``kind`` is one of the store's tables (``schemas/tables``)."""
     validator = jsonschema.Draft202012Validator(load_json("manifest.schema.json"))
     errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
     if errors:
         lines = [f"{'/'.join(map(str, e.absolute_path)) or '<top>'}: {e.message}" for e in errors[:20]]
         raise ManifestError(f"{source}: {len(errors)} schema problem(s):\n  " + "\n  ".join(lines))
+    for i, entry in enumerate(doc["tables"]):
+        if entry.get("kind") not in TABLES:
+            what = "no kind" if "kind" not in entry else f"unknown table kind {entry['kind']!r}"[:120]
+            raise ManifestError(f"{source}: tables/{i} ({entry['name']}): {what}; expected one of {', '.join(TABLES)}")
+
+
+def read_manifest(path: str | Path) -> dict:
+    """The JSON document of a manifest file, unvalidated; :class:`ManifestError` in one line naming the
+    file when it is not JSON (``OSError`` when it cannot be read, FileNotFoundError included)."""
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        return json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"{path}: not a JSON manifest ({type(exc).__name__}: {exc}); the store cannot be read "
+                            "(`vtdata validate` lists what else is wrong)") from None
+    except RecursionError:
+        raise ManifestError(f"{path}: not a manifest (JSON nested too deeply)") from None
+
+
+def stale_temporaries(root: str | Path) -> list[Path]:
+    """Temporary manifests (``.manifest.json.tmp-<pid>``, :func:`vtdata.store.files.atomic_write_bytes`)
+    older than the store's manifest: left by a run killed while it replaced the manifest, never read;
+    ``vtdata validate`` reports them (delete them). A newer one may be a live run's and is not listed."""
+    root = Path(root)
+    try:
+        current = (root / MANIFEST).stat().st_mtime_ns
+    except OSError:
+        return []
+    out = []
+    for tmp in sorted(root.glob(f".{MANIFEST}.tmp-*")):
+        try:
+            if tmp.is_file() and tmp.stat().st_mtime_ns < current:
+                out.append(tmp)
+        except OSError:
+            continue  # removed meanwhile
+    return out
 
 
 def load_manifest(root: str | Path) -> dict | None:
@@ -34,8 +78,7 @@ def load_manifest(root: str | Path) -> dict | None:
     path = Path(root) / MANIFEST
     if not path.exists():
         return None
-    with open(path, encoding="utf-8") as fh:
-        doc = json.load(fh)
+    doc = read_manifest(path)
     validate_manifest(doc, source=str(path))
     if doc["schema_version"] > SCHEMA_VERSION:
         raise ManifestError(f"{path}: store schema version {doc['schema_version']} is newer than this vtdex reads "

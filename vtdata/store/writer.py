@@ -12,6 +12,11 @@ holds get their Parquet parts, and the manifest is replaced last: a crash at any
 previous manifest, which lists only complete sessions. Names derive from counters in the manifest,
 so the same inputs in the same order give byte-identical stores. A session's streams may wait for
 their part staged on disk (``stage_streams``): the same bytes, less memory.
+
+One writer at a time: a Writer holds the store's lock (:mod:`vtdata.store.lock`) from its creation to
+the end of its ``with`` block, and its temporary files carry its run, so that the clean-up of a killed
+run's temporaries never touches a live run's. Appending frames of another image size than the
+manifest's, or of another layout, is refused (:class:`StoreMismatch`) before anything is written.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
+from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
 from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
 from vtdata.store.staged import StagedTable, record_batches, stage_table
@@ -71,9 +77,19 @@ class _OpenShard:
     sessions: list[str] = field(default_factory=list)
 
 
+class StoreMismatch(ValueError):
+    """The store holds data of another layout or image size than the writer was asked to append."""
+
+
+class RowError(ValueError):
+    """A session's row does not fit the ``sessions`` schema (a value of the wrong type, a null where
+    the column allows none): that session is not written, the others are."""
+
+
 @dataclass
 class _Pending:
     session: dict
+    row: pa.Table  # ``session`` as the one-row sessions table (checked when the session was added)
     frames: pa.Table
     streams: pa.Table | StagedTable | None
 
@@ -88,19 +104,33 @@ def _field(session, name: str):
 
 
 class Writer:
-    """Append sessions to the store at ``root`` (created if missing). Use as a context manager."""
+    """Append sessions to the store at ``root`` (created if missing). Use as a context manager.
+
+    The store's lock is taken here (:class:`~vtdata.store.lock.StoreLocked` if another run holds it)
+    and released at the end of the ``with`` block (or by :meth:`close` of a writer used without one);
+    a caller that holds the lock already passes it as ``lock`` and releases it itself. ``image_size``
+    other than the manifest's (a store's frames are all of one size), or another ``layout``, raises
+    :class:`StoreMismatch` before anything is written."""
 
     def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
-                 created_by: str = "vtdata", image_size: tuple[int, int] | None = None):
+                 created_by: str = "vtdata", image_size: tuple[int, int] | None = None,
+                 lock: StoreLock | None = None):
         self.root = Path(root)
         self.shard_bytes = int(shard_bytes)
-        (self.root / "shards").mkdir(parents=True, exist_ok=True)
-        for t in ("sessions", "frames", "streams"):
-            (self.root / "tables" / t).mkdir(parents=True, exist_ok=True)
-        self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size)
-        self._remove_stale_temporaries()
-        if self.manifest["layout"] != layout:
-            raise ValueError(f"{self.root}: store layout is {self.manifest['layout']!r}, not {layout!r}")
+        self._own_lock = lock is None
+        self._lock = StoreLock(self.root).acquire() if lock is None else lock
+        self._in_with = False
+        try:
+            self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size)
+            self._check_matches(layout, image_size)
+            (self.root / "shards").mkdir(parents=True, exist_ok=True)
+            for t in ("sessions", "frames", "streams"):
+                (self.root / "tables" / t).mkdir(parents=True, exist_ok=True)
+            self._remove_stale_temporaries()
+        except BaseException:
+            self.release()
+            raise
+        self._temp = self._lock.run.temp_suffix()
         self._known = set(self.manifest["sessions"])
         self._open: dict[str, _OpenShard] = {}
         self._pending: dict[str, list[_Pending]] = {}
@@ -108,11 +138,27 @@ class Writer:
         self._staged_lock = threading.Lock()  # stage_streams runs in the ingest's planner thread
         self._staged_names = itertools.count()
 
+    def _check_matches(self, layout: str, image_size: tuple[int, int] | None) -> None:
+        if self.manifest["layout"] != layout:
+            raise StoreMismatch(f"{self.root}: store layout is {self.manifest['layout']!r}, not {layout!r}")
+        stored = self.manifest.get("image_size")
+        if image_size and stored and list(image_size) != list(stored):
+            h, w = stored
+            raise StoreMismatch(f"{self.root}: the store holds {h}x{w} images, not {image_size[0]}x{image_size[1]}: "
+                                "frames of another size are not appended (a store's images are all of one size)")
+
     def _remove_stale_temporaries(self) -> None:
-        """Temporary files of a killed run: never visible (not in the manifest), safe to delete."""
+        """Temporary files of a killed run: never visible (not in the manifest), safe to delete. Only
+        those whose run is gone (or this lock holder's): see :func:`~vtdata.store.lock.stale_temporary`."""
         for folder in [self.root / "shards", *(self.root / "tables").iterdir()]:
             for tmp in folder.glob(".*.tmp*"):
-                tmp.unlink(missing_ok=True)
+                if stale_temporary(tmp.name, self._lock.run):
+                    tmp.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        """Release the store's lock (if this writer took it); :meth:`close` first, or what is unpublished is lost."""
+        if self._own_lock:
+            self._lock.release()
 
     # -- public -------------------------------------------------------------------------------------
     def has_session(self, session_id: str) -> bool:
@@ -122,7 +168,7 @@ class Writer:
         """Move a session's full-rate streams to a temporary file until they are published (pass the
         result to :meth:`add_session`). Safe to call from another thread."""
         with self._staged_lock:
-            path = self.root / "tables" / "streams" / f".staged-{next(self._staged_names):06d}.arrow.tmp"
+            path = self.root / "tables" / "streams" / f".staged-{next(self._staged_names):06d}.arrow.{self._temp}"
             self._staged.add(path)
         return stage_table(streams, path, STREAM_ROWS)
 
@@ -153,25 +199,28 @@ class Writer:
             table = rows.table()  # inside: a Ctrl-C here must not leave the samples in a shard to publish
             row = dict(session.row() if hasattr(session, "row") else session, n_frames=table.num_rows)
             check_row(row, frozenset(table_schema("sessions").names), f"session {sid}", "sessions")
+            row_table = _session_table(row, sid)  # here, not at publishing: a bad row must fail its session alone
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             if isinstance(streams, StagedTable):
                 self.discard_staged(streams)
             raise
-        return self._session_written(row, shard, split, table, streams)
+        return self._session_written(row, row_table, shard, split, table, streams)
 
-    def _session_written(self, row: dict, shard: _OpenShard, split: str, frames: pa.Table, streams: pa.Table | None) -> int:
+    def _session_written(self, row: dict, row_table: pa.Table, shard: _OpenShard, split: str, frames: pa.Table,
+                         streams: pa.Table | None) -> int:
         sid = row["session_id"]
         shard.sessions.append(sid)
         self._known.add(sid)
-        self._pending.setdefault(split, []).append(_Pending(row, frames, streams))
+        self._pending.setdefault(split, []).append(_Pending(row, row_table, frames, streams))
         if shard.pos >= self.shard_bytes:
             self._close_shard(split)
         return frames.num_rows
 
     def close(self) -> None:
         """Close open shards and publish everything written (if publishing fails, what is left is
-        dropped as in :meth:`abort`: the previous manifest stays valid)."""
+        dropped as in :meth:`abort`: the previous manifest stays valid). Outside a ``with`` block this
+        also releases the lock; inside one, sessions can still be added until the block ends."""
         try:
             for split in sorted(self._open):
                 self._close_shard(split)
@@ -180,6 +229,8 @@ class Writer:
             raise
         finally:
             self._discard_all_staged()  # staged for sessions that were never added
+            if not self._in_with:
+                self.release()
 
     def abort(self) -> None:
         """Drop the open shards' unpublished sessions (they are redone by the next run)."""
@@ -197,11 +248,13 @@ class Writer:
             path.unlink(missing_ok=True)
 
     def __enter__(self) -> Writer:
+        self._in_with = True
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         # Complete sessions are published, also on Ctrl-C or an error in a later session: a failed
         # add_session has already cut its samples off the shard (or given up the shard's sessions).
+        self._in_with = False
         self.close()
 
     # -- samples --------------------------------------------------------------------------------------
@@ -215,7 +268,7 @@ class Writer:
         if split not in self._open:
             n = sum(1 for s in self.manifest["shards"] if s["split"] == split)
             name = f"shards/{split}-{n:06d}.tar"
-            tmp = self.root / "shards" / f".{split}-{n:06d}.tar.tmp"
+            tmp = self.root / "shards" / f".{split}-{n:06d}.tar.{self._temp}"
             fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
             tar = SampleTar(fh)
             self._open[split] = _OpenShard(name, tmp, fh, tar)
@@ -267,7 +320,7 @@ class Writer:
     def _publish(self, pending: list[_Pending]) -> None:
         n = sum(1 for t in self.manifest["tables"] if t["kind"] == "sessions")
         part = f"part-{n:06d}.parquet"
-        self._write_table("sessions", part, [pa.Table.from_pylist([p.session], table_schema("sessions")) for p in pending])
+        self._write_table("sessions", part, [p.row for p in pending])
         self._write_table("frames", part, [p.frames for p in pending])
         streams = [p.streams for p in pending if p.streams is not None and p.streams.num_rows]
         if streams:
@@ -290,7 +343,7 @@ class Writer:
         session's streams in one were the peak of an ingest's memory."""
         schema = table_schema(kind)
         final = self.root / "tables" / kind / part
-        tmp = final.with_name(f".{part}.tmp")
+        tmp = final.with_name(f".{part}.{self._temp}")
         # dictionaries only for strings: on numbers they cost memory, time and bytes (streams 38 -> 31 MB)
         strings = [f.name for f in schema if pa.types.is_string(f.type)]
         with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True, use_dictionary=strings) as w:
@@ -302,3 +355,21 @@ class Writer:
         os.replace(tmp, final)
         self.manifest["tables"].append({"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
                                         "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)})
+
+
+def _session_table(row: dict, sid: str) -> pa.Table:
+    """``row`` as a one-row ``sessions`` table, or :class:`RowError` naming the column that does not fit."""
+    schema = table_schema("sessions")
+    for f in schema:
+        if row.get(f.name) is None and not f.nullable:
+            raise RowError(f"session {sid}: sessions.{f.name} is null; the column needs a {f.type} value")
+    try:
+        return pa.Table.from_pylist([row], schema)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError) as exc:
+        for f in schema:
+            try:
+                pa.array([row.get(f.name)], f.type)
+            except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
+                raise RowError(f"session {sid}: sessions.{f.name} needs a {f.type} value, got {type(row[f.name]).__name__} "
+                               f"{row[f.name]!r:.60}") from None
+        raise RowError(f"session {sid}: its row does not fit the sessions schema: {exc}") from None

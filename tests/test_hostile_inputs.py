@@ -1,0 +1,413 @@
+"""Hostile inputs (issue 17): sizes a header or a file declares are bounded before anything is decoded,
+parsed or unpickled; and ``vtdata validate --deep`` finds the damage that re-synced checksums hide.
+
+Recordings, trees and stores are made here with the real writers (small: a dozen frames).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import vtdata
+from vtdata.cli import main as cli_main
+from vtdata.importers import vtdexmanip
+from vtdata.ingest import images
+from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages, encode_frame
+from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.run import ingest
+from vtdata.readers import open_source, records
+from vtdata.readers.records import Image
+from vtdata.recording import open_recording
+from vtdata.store.manifest import ManifestError
+from vtdata.store.validate import validate_store
+
+SPEC = ImageSpec(size=32, crop="center", jpeg_quality=90)
+FRAME_NS = 33_333_333
+
+
+# -- hostile image headers ---------------------------------------------------------------------------------
+def _jpeg(h: int = 48, w: int = 64, seed: int = 0) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 255, (h, w, 3), np.uint8)
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+def _claiming(data: bytes, h: int, w: int) -> bytes:
+    """``data`` with its JPEG SOF or PNG IHDR rewritten to declare ``h`` x ``w`` (the rest unchanged)."""
+    out = bytearray(data)
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        out[16:24] = struct.pack(">II", w, h)
+        return bytes(out)
+    i = data.index(b"\xff\xc0")
+    out[i + 5 : i + 9] = struct.pack(">HH", h, w)
+    return bytes(out)
+
+
+def _png(h: int = 48, w: int = 64) -> bytes:
+    return cv2.imencode(".png", np.zeros((h, w), np.uint8))[1].tobytes()
+
+
+@pytest.mark.parametrize("h, w", [(20000, 20000), (65500, 65500), (48, 9000)])
+@pytest.mark.parametrize("kind", ["jpeg", "png"])
+def test_a_header_declaring_a_huge_frame_is_refused_before_any_decoding(kind, h, w, monkeypatch):
+    data = _claiming(_jpeg() if kind == "jpeg" else _png(), h, w)
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("a frame over the bounds was handed to a decoder")
+
+    monkeypatch.setattr(images.cv2, "imdecode", no_decoding)
+    monkeypatch.setattr(images.simplejpeg, "decode_jpeg_header", no_decoding)
+    assert encode_frame(SPEC, Image(kind, data), None) == (None, None)
+    assert images.decode_image(Image(kind, data)) is None
+    assert images.declared_size(data) == (kind.upper(), h, w)
+    why = images.refusal(Image(kind, data))
+    assert f"{w}x{h}" in why and "8192" in why and "40 megapixels" in why
+
+
+def test_junk_before_the_frame_header_does_not_hide_its_size(monkeypatch):
+    """libjpeg skips bytes between marker segments (with a warning) and decodes what the SOF declares."""
+    data = _claiming(_jpeg(), 20000, 20000)
+    i = data.index(b"\xff\xc0")
+    data = data[:i] + b"junk\x00\xff\x00" + data[i:]
+    monkeypatch.setattr(images.cv2, "imdecode", lambda *a: pytest.fail("handed to a decoder"))
+    assert encode_frame(SPEC, Image("jpeg", data), None) == (None, None)
+    assert images.declared_size(data) == ("JPEG", 20000, 20000)
+
+
+def test_frames_within_the_bounds_decode_as_before():
+    jpg, png = encode_frame(SPEC, Image("jpeg", _jpeg()), Image("png", _png()))
+    assert jpg is not None and png is not None
+    # the mask alone over the bounds: the frame is kept, without a mask
+    jpg, png = encode_frame(SPEC, Image("jpeg", _jpeg()), Image("png", _claiming(_png(), 30000, 30000)))
+    assert jpg is not None and png is None
+    # a broken header is left to the decoder, which refuses it as before
+    assert encode_frame(SPEC, Image("jpeg", b"\xff\xd8 not a jpeg"), None) == (None, None)
+    assert images.declared_size(_jpeg(48, 64)) == ("JPEG", 48, 64)
+
+
+def test_the_bound_is_an_ingest_option(tmp_path):
+    assert IngestOptions().max_image_mp * 1e6 == images.MAX_IMAGE_PIXELS  # one default, stated twice, held equal
+    small = ImageSpec.of(IngestOptions(image_size=32, max_image_mp=0.002))  # 2000 pixels
+    assert encode_frame(small, Image("jpeg", _jpeg(48, 64)), None) == (None, None)
+    assert encode_frame(ImageSpec.of(IngestOptions(image_size=32)), Image("jpeg", _jpeg(48, 64)), None)[0] is not None
+    big = ImageSpec.of(IngestOptions(max_image_mp=400))
+    assert (big.max_side, big.max_pixels) == (20000, 400_000_000)  # the side bound never refuses a square within it
+    from vtdata.cli import build_parser
+    from vtdata.ingest.flags import options_from_args
+
+    args = build_parser().parse_args(["ingest", "rec", "--out", "store", "--max-image-mp", "2.5"])
+    assert options_from_args(IngestOptions, args, "vtdata ingest").max_image_mp == 2.5
+
+
+def test_a_store_reader_refuses_to_decode_a_huge_jpeg_header():
+    from vtdata.jpeg import decode_rgb
+
+    with pytest.raises(ValueError) as info:
+        decode_rgb(_claiming(_jpeg(), 20000, 20000), where="session s frame 3")
+    assert str(info.value).startswith("session s frame 3: the JPEG header declares 20000x20000 px")
+    assert decode_rgb(_jpeg()).shape == (48, 64, 3)
+
+
+@pytest.mark.parametrize("where", ["local", "pool"])
+def test_a_refused_frame_is_named_where_it_was_read(where):
+    notes: list[str] = []  # what the source's stats.warn would hold
+    origin = records.Origin(Path("rec.mcap"), "/camera/image/compressed", 7, 1234, notes.append)
+    hostile = Image("jpeg", _claiming(_jpeg(), 20000, 20000), origin=origin)
+    items = [(0, Image("jpeg", _jpeg()), None), (1, hostile, None), (2, Image("jpeg", _jpeg()), None)]
+    pool = LocalImages() if where == "local" else ImagePool(2)
+    try:
+        if where == "pool":
+            assert pool.wait_ready(60)
+        out = list(pool.map(SPEC, items))
+    finally:
+        pool.close()
+    assert [c for c, _, _ in out] == [0, 1, 2] and [jpg is None for _, jpg, _ in out] == [False, True, False]
+    assert len(notes) == 1
+    assert notes[0].startswith("rec.mcap: /camera/image/compressed message 7 (stamp 1234 ns): its JPEG header declares "
+                               "20000x20000 px")
+
+
+def _recording(path: Path, frames: list[bytes]) -> Path:
+    """A small MCAP recording: the given camera payloads at 30 Hz, tactile at 200 Hz around them."""
+    t0 = 1_700_000_000 * 10**9
+    raw = np.full(20, 0.3, np.float32)
+    with open_recording(path, "mcap") as rec:
+        for k in range(-2, len(frames) * 7 + 2):
+            rec.tactile(t0 + k * 5_000_000, raw)
+        for i, data in enumerate(frames):
+            rec.image(t0 + i * FRAME_NS, data)
+        return Path(rec.path)
+
+
+def test_ingest_refuses_frames_over_the_bound_names_them_and_goes_on(tmp_path):
+    frames = [_jpeg(seed=i) for i in range(12)]
+    frames[5] = _claiming(frames[5], 20000, 20000)
+    frames[8] = _claiming(_png(), 65500, 65500)  # a PNG where a JPEG was announced
+    path = _recording(tmp_path / "hostile", frames)
+    t = time.perf_counter()
+    report = ingest([path], tmp_path / "store", IngestOptions(image_size=32), progress=False)
+    assert time.perf_counter() - t < 60
+    (o,) = report.outcomes
+    assert o.status == "ingested" and o.frames == 10 and o.dropped_frames == 2, o
+    named = [w for w in o.warnings if "refused before decoding" in w]
+    assert len(named) == 2, o.warnings
+    assert "message 5 (stamp" in named[0] and "20000x20000" in named[0] and str(path) in named[0]
+    assert "message 8 (stamp" in named[1] and "PNG header declares 65500x65500" in named[1]
+    sessions = pq.read_table(tmp_path / "store" / "tables" / "sessions").to_pylist()
+    assert sessions[0]["frames_dropped_decode"] == 2
+    assert validate_store(tmp_path / "store", deep=True) == []
+
+
+# -- metadata.yaml with aliases ------------------------------------------------------------------------------
+LAUGHS = """rosbag2_bagfile_information:
+  version: 5
+  a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]
+  b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]
+  c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]
+  d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]
+  e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d]
+  f: &f [*e,*e,*e,*e,*e,*e,*e,*e,*e]
+  g: &g [*f,*f,*f,*f,*f,*f,*f,*f,*f]
+  relative_file_paths: [*g,*g,*g,*g,*g,*g,*g,*g,*g]
+"""
+
+
+def test_a_billion_laughs_metadata_yaml_is_refused_by_name(tmp_path):
+    bag = tmp_path / "bag"
+    with open_recording(bag, "ros2-sqlite3") as rec:
+        rec.tactile(1, np.zeros(20, np.float32))
+        bag = Path(rec.path)
+    meta = bag / "metadata.yaml"
+    assert meta.is_file()
+    meta.write_text(LAUGHS)
+    code = ("import sys; from vtdata.readers import open_source; s = open_source(sys.argv[1]); "
+            "print(sum(s.counts.values())); print('\\n'.join(s.stats.warnings))")
+    try:  # in another process: the unfixed reader expands the aliases for minutes
+        done = subprocess.run([sys.executable, "-c", code, str(bag)], capture_output=True, text=True, timeout=60,
+                              cwd=Path(__file__).parents[1])
+    except subprocess.TimeoutExpired:
+        pytest.fail("a metadata.yaml of nested aliases hangs the reader")
+    assert done.returncode == 0, done.stderr
+    count, *warnings = done.stdout.splitlines()
+    assert count == "1"  # the storage is read directly
+    assert any(w.startswith(f"{meta}: unreadable") and "alias" in w for w in warnings), warnings
+
+
+def test_metadata_yaml_anchors_without_aliases_still_read(tmp_path):
+    bag = tmp_path / "bag"
+    with open_recording(bag, "ros2-sqlite3") as rec:
+        rec.tactile(1, np.zeros(20, np.float32))
+        bag = Path(rec.path)
+    meta = bag / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("rosbag2_bagfile_information:", "rosbag2_bagfile_information: &info", 1))
+    src = open_source(bag)
+    assert not any("unreadable" in w for w in src.stats.warnings), src.stats.warnings
+
+
+# -- VTDexManip pickles -----------------------------------------------------------------------------------------
+def _tree(root: Path, n_png: int, pickle_bytes: bytes) -> Path:
+    sid = "s_01"
+    (root / "videos" / sid).mkdir(parents=True)
+    for i in range(n_png):
+        cv2.imwrite(str(root / "videos" / sid / f"{sid}_idx={i}.png"), np.full((40, 40, 3), 20 * i, np.uint8))
+    (root / "tactile").mkdir()
+    (root / "tactile" / f"{sid}.pkl").write_bytes(pickle_bytes)
+    (root / "info").mkdir()
+    (root / "info" / f"{sid}.json").write_text(json.dumps({"id": sid, "class_id": 1}))
+    return root / "tactile" / f"{sid}.pkl"
+
+
+def _grid(v: float = 0.1) -> list:
+    return [[v] * 5 for _ in range(4)]
+
+
+def test_a_pickle_too_large_for_its_frames_is_refused_unread(tmp_path, monkeypatch):
+    # 5 frames' grids and 2 MB of padding: far below the absolute limit, far above what 5 grids take
+    data = pickle.dumps([_grid() for _ in range(5)] + [[float(i) for i in range(200_000)]])
+    pkl = _tree(tmp_path / "tree", 5, data)
+
+    def never(*args, **kwargs):
+        raise AssertionError("the pickle was unpickled")
+
+    monkeypatch.setattr(vtdexmanip, "restricted_loads", never)
+    report = vtdexmanip.import_vtdexmanip(tmp_path / "tree", tmp_path / "store", progress=False)
+    (o,) = report.outcomes
+    assert o.status == "failed" and str(pkl) in o.message and "refused unread" in o.message, o.message
+    assert "5 PNG frames" in o.message and "\n" not in o.message
+
+
+def test_a_pickle_declaring_far_more_grids_than_frames_is_refused_before_any_array(tmp_path, monkeypatch):
+    shared = _grid()
+    data = pickle.dumps([shared] * 20_000)  # one grid referenced 20 000 times: a small file
+    assert len(data) < 64 << 10  # within the bound of a session's bytes (64 KB + 1 KB per accepted grid)
+    pkl = _tree(tmp_path / "tree", 5, data)
+
+    def never(*args, **kwargs):
+        raise AssertionError("an array was made of the grids")
+
+    monkeypatch.setattr(vtdexmanip, "grids_from", never)
+    report = vtdexmanip.import_vtdexmanip(tmp_path / "tree", tmp_path / "store", progress=False)
+    (o,) = report.outcomes
+    assert o.status == "failed" and str(pkl) in o.message and "20000 grids" in o.message, o.message
+
+
+def test_a_png_frame_declaring_a_huge_size_is_named(tmp_path):
+    pkl = _tree(tmp_path / "tree", 4, pickle.dumps([_grid() for _ in range(4)]))
+    frame = pkl.parents[1] / "videos" / "s_01" / "s_01_idx=2.png"
+    frame.write_bytes(_claiming(frame.read_bytes(), 30000, 30000))
+    report = vtdexmanip.import_vtdexmanip(tmp_path / "tree", tmp_path / "store", progress=False)
+    (o,) = report.outcomes
+    assert o.status == "ingested" and o.frames == 3
+    assert any(str(frame) in w and "30000x30000" in w for w in o.warnings), o.warnings
+
+
+# -- vtdata validate ----------------------------------------------------------------------------------------------
+@pytest.fixture()
+def store(tmp_path):
+    frames = [_jpeg(seed=i) for i in range(10)]
+    paths = [_recording(tmp_path / f"rec{k}", frames[k:]) for k in range(3)]
+    root = tmp_path / "store"
+    report = ingest(paths, root, IngestOptions(image_size=32, val_fraction=0.4), progress=False)
+    assert report.count("ingested") == 3
+    assert validate_store(root) == []
+    return root
+
+
+def test_deep_passes_a_sound_store(store):
+    assert validate_store(store, deep=True) == []
+
+
+def _resync(root: Path, name: str) -> None:
+    """Write the manifest's size and sha256 of ``name`` again (as a careless repair would)."""
+    doc = json.loads((root / "manifest.json").read_text())
+    data = (root / name).read_bytes()
+    for entry in doc["tables"] + doc["shards"]:
+        if entry["name"] == name:
+            entry["bytes"], entry["sha256"] = len(data), hashlib.sha256(data).hexdigest()
+    (root / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+
+
+def _frames_part(root: Path) -> str:
+    doc = json.loads((root / "manifest.json").read_text())
+    return next(t["name"] for t in doc["tables"] if t["kind"] == "frames")
+
+
+def test_deep_finds_a_changed_value_in_a_non_key_column(store):
+    name = _frames_part(store)
+    pf = pq.ParquetFile(store / name)
+    groups = [pf.read_row_group(g) for g in range(pf.num_row_groups)]
+    raw = groups[0]["tactile_raw"].to_pylist()
+    raw[3] = [v + 1.0 for v in raw[3]]
+    i = pf.schema_arrow.get_field_index("tactile_raw")
+    groups[0] = groups[0].set_column(i, pf.schema_arrow.field(i), pa.array(raw, pf.schema_arrow.field(i).type))
+    with pq.ParquetWriter(store / name, pf.schema_arrow, compression="zstd") as w:
+        for g in groups:  # one row group per session, as written
+            w.write_table(g)
+    _resync(store, name)
+    assert not any("tactile_raw" in p for p in validate_store(store))
+    deep = validate_store(store, deep=True)
+    assert any(p.startswith("shards/") and "tactile_raw.npy: differs from the frames table's tactile_raw" in p
+               for p in deep), deep
+
+
+def test_deep_finds_damaged_column_pages(store):
+    name = _frames_part(store)
+    meta = pq.ParquetFile(store / name).metadata
+    col = meta.row_group(0).column(meta.schema.to_arrow_schema().get_field_index("tactile_raw"))
+    data = bytearray((store / name).read_bytes())
+    start = col.data_page_offset + (col.total_compressed_size // 2)
+    data[start : start + 16] = bytes(16)  # inside tactile_raw's data page, not a key column
+    (store / name).write_bytes(bytes(data))
+    _resync(store, name)
+    assert validate_store(store) == []
+    deep = validate_store(store, deep=True)
+    assert deep and all("\n" not in p for p in deep)
+    assert any(p.startswith(name) or "tactile_raw" in p for p in deep), deep
+
+
+def test_deep_finds_a_damaged_jpeg_body(store):
+    doc = json.loads((store / "manifest.json").read_text())
+    name = doc["shards"][0]["name"]
+    rows = [r for r in pq.read_table(store / "tables" / "frames").to_pylist() if r["shard"] == name]
+    r = rows[len(rows) // 2]
+    data = bytearray((store / name).read_bytes())
+    mid = r["image_offset"] + r["image_bytes"] * 2 // 3
+    data[mid : mid + 24] = np.random.default_rng(0).integers(0, 256, 24, np.uint8).tobytes()
+    (store / name).write_bytes(bytes(data))
+    _resync(store, name)
+    assert validate_store(store) == []
+    deep = validate_store(store, deep=True)
+    assert any(p.startswith(f"{name}: sample {r['key']}: jpg: ") for p in deep), deep
+
+
+def test_a_shard_whose_split_is_swapped_in_the_manifest(store):
+    doc = json.loads((store / "manifest.json").read_text())
+    shard = doc["shards"][0]
+    shard["split"] = "val" if shard["split"] == "train" else "train"
+    (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+    problems = validate_store(store)
+    assert any(p.startswith(shard["name"]) and "split" in p for p in problems), problems
+    assert any(shard["name"] in p for p in validate_store(store, deep=True))
+
+
+def test_an_unknown_table_kind_is_one_line(store):
+    doc = json.loads((store / "manifest.json").read_text())
+    doc["tables"][0]["kind"] = "gossip"
+    (store / "manifest.json").write_text(json.dumps(doc))
+    (problem,) = validate_store(store)
+    assert "unknown table kind 'gossip'" in problem and str(store / "manifest.json") in problem
+    with pytest.raises(ManifestError) as info:
+        vtdata.open(store)
+    assert "\n" not in str(info.value) and "gossip" in str(info.value)
+
+
+@pytest.mark.parametrize("content", [b"{not json", b"\x89\xff\x00binary"])
+def test_a_manifest_that_is_not_json_is_named_in_one_line(store, content):
+    (store / "manifest.json").write_bytes(content)
+    with pytest.raises(ValueError) as info:
+        vtdata.open(store)
+    assert str(store / "manifest.json") in str(info.value) and "\n" not in str(info.value)
+    (problem,) = validate_store(store)
+    assert str(store / "manifest.json") in problem and "not a JSON manifest" in problem
+
+
+def test_a_stale_temporary_manifest_is_reported(store):
+    manifest = store / "manifest.json"
+    stale, live = store / ".manifest.json.tmp-999999", store / ".manifest.json.tmp-999998"
+    stale.write_text("{}")
+    live.write_text("{}")
+    t = manifest.stat().st_mtime_ns
+    os.utime(stale, ns=(t - 10**9, t - 10**9))
+    os.utime(live, ns=(t + 10**9, t + 10**9))  # a run replacing the manifest now
+    (problem,) = validate_store(store)
+    assert problem.startswith(stale.name) and "stale" in problem
+
+
+def test_validate_deep_on_the_command_line(store, capsys):
+    assert cli_main(["validate", "--deep", str(store)]) == 0
+    assert "deep" in capsys.readouterr().out
+    doc = json.loads((store / "manifest.json").read_text())
+    name = doc["shards"][0]["name"]
+    data = bytearray((store / name).read_bytes())
+    r = next(r for r in pq.read_table(store / "tables" / "frames").to_pylist() if r["shard"] == name)
+    mid = r["image_offset"] + r["image_bytes"] // 2
+    data[mid : mid + 40] = b"\xff" * 40
+    (store / name).write_bytes(bytes(data))
+    _resync(store, name)
+    assert cli_main(["validate", str(store)]) == 0
+    assert cli_main(["validate", "--deep", str(store)]) == 1
+    err = capsys.readouterr().err
+    assert f"{name}: sample" in err and "jpg" in err

@@ -381,7 +381,7 @@ def test_a_manifest_that_is_not_json_is_named_in_one_line(store, content):
         vtdata.open(store)
     assert str(store / "manifest.json") in str(info.value) and "\n" not in str(info.value)
     (problem,) = validate_store(store)
-    assert str(store / "manifest.json") in problem and "not a JSON manifest" in problem
+    assert str(store / "manifest.json") in problem and "not valid JSON" in problem
 
 
 def test_a_stale_temporary_manifest_is_reported(store):

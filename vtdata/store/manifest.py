@@ -48,7 +48,7 @@ def read_manifest(path: str | Path) -> dict:
     try:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ManifestError(f"{path}: not a JSON manifest ({type(exc).__name__}: {exc}); the store cannot be read "
+        raise ManifestError(f"{path}: not valid JSON, so not a manifest ({type(exc).__name__}: {exc}); the store cannot be read "
                             "(`vtdata validate` lists what else is wrong)") from None
     except RecursionError:
         raise ManifestError(f"{path}: not a manifest (JSON nested too deeply)") from None

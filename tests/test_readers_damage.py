@@ -64,6 +64,8 @@ def test_corrupt_chunk_is_skipped_and_counted(sessions, tmp_path):
     assert src.stats.chunks_skipped == 1 and src.stats.messages_lost == lost_in_chunk > 0
     assert len(recs) + src.stats.messages_lost == total
     assert src.stats.undecodable == 0 and any("damaged" in w for w in src.stats.warnings)
+    assert src.stats.repaired and not src.stats.truncated  # a lost chunk flags the session (issue 17, class 5)
+    assert any(f"held {lost_in_chunk} messages" in w and "lost" in w for w in src.stats.warnings), src.stats.warnings
     recs2 = list(src.read(detect(src.topics)))  # a second read does not double the counts
     assert len(recs2) == len(recs) and src.stats.chunks_skipped == 1
 

@@ -1,4 +1,4 @@
-"""Align multi-rate streams on camera frames: clock offset, tactile per frame, sync statistics."""
+"""Align multi-rate streams on camera frames: camera frame times, clock offset, tactile per frame, sync statistics."""
 
 from __future__ import annotations
 
@@ -13,6 +13,75 @@ class SyncStats:
     tactile_gap_max_ns: int = 0
     frames_dropped_sync: int = 0
     messages_reordered: int = 0
+
+
+STAMP_TRUSTED, STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED = 0, 1, 2, 3
+"""Why a camera frame has the time it has (:func:`camera_times`): its header stamp, or its log time
+because the header stamp is 0 (unset), went backwards, or jumped ahead of the recorder's clock."""
+
+STAMP_JUMP_NS = 1_000_000_000
+"""A header stamp that runs ahead of the recorder's log time by more than this from one frame to the
+next is a clock step, not a frame (a stall delays frames, so it makes stamps run ahead by at most the
+frame intervals of the burst, one interval per frame)."""
+
+
+def camera_times(stamp: np.ndarray, log: np.ndarray, header: np.ndarray | None = None,
+                 jump_ns: int = STAMP_JUMP_NS) -> tuple[np.ndarray, np.ndarray]:
+    """Each camera frame's time (int64, arrival order) and why it is that (``STAMP_*``, int8).
+
+    ``stamp``: the header stamps (the log time where a message has no header: ``header`` False there,
+    all True when None); ``log``: the recorder's times. A frame takes its header stamp, unless
+
+    - the stamp is 0 or below (unset: a driver that never fills it in),
+    - the stamp went backwards from the frame before it (arrival order) while the log time went forward
+      (a camera clock stepping back, e.g. a driver restart), or
+    - the stamp ran ahead of the frame before it by more than ``jump_ns`` beyond what the log time did
+      (a clock stepping forward; without this one glitch would make every later stamp "go backwards").
+
+    Those frames take their log time, moved onto the camera clock by the latency (log - stamp) of the
+    latest frame that kept its stamp (the first one for frames before it; 0 when none did). Where the
+    log time did not go forward (the file is not in time order, or one log time for several messages),
+    the recorder's clock cannot judge the stamps: they are kept, and the frames are put in stamp order
+    later (the sort of the plan). The common case (every stamp kept) is one vectorised check."""
+    s, g = np.asarray(stamp, np.int64), np.asarray(log, np.int64)
+    why = np.zeros(len(s), np.int8)
+    unset = s <= 0 if header is None else np.asarray(header, bool) & (s <= 0)
+    if len(s) == 0:
+        return s.copy(), why
+    ds, dg = np.diff(s), np.diff(g)
+    if not unset.any() and not ((dg > 0) & ((ds < 0) | (ds - dg > jump_ns))).any():
+        return s.copy(), why  # compared with the stamp before: exact while every stamp is kept
+    t = s.copy()
+    lat = None  # log - stamp of the latest frame that kept its stamp
+    for i in range(len(s)):
+        if unset[i]:
+            why[i] = STAMP_UNSET
+        elif lat is not None and g[i] > g[i - 1]:  # a clock to compare with, and the recorder's went forward
+            d = int(s[i]) - int(t[i - 1])
+            if d < 0:
+                why[i] = STAMP_BACKWARDS
+            elif d - int(g[i] - g[i - 1]) > jump_ns:
+                why[i] = STAMP_JUMPED
+        if why[i]:
+            t[i] = g[i] - (lat or 0)
+        else:
+            lat = int(g[i] - s[i])
+    kept = np.flatnonzero(why == STAMP_TRUSTED)
+    if len(kept) and kept[0] > 0:  # the frames before the first kept stamp: onto its clock
+        t[: kept[0]] = g[: kept[0]] - int(g[kept[0]] - s[kept[0]])
+    return t, why
+
+
+def strictly_increasing(t_sorted: np.ndarray) -> tuple[np.ndarray, int]:
+    """Sorted times made strictly increasing: a time equal to (or, after a nudge, below) the one
+    before it becomes that one + 1 ns, so frames of one time keep their order (the sort's: arrival)
+    and none merges with another. Returns the times and how many were moved."""
+    t = np.asarray(t_sorted, np.int64)
+    if len(t) < 2 or (np.diff(t) > 0).all():
+        return t, 0
+    k = np.arange(len(t), dtype=np.int64)
+    out = np.maximum.accumulate(t - k) + k
+    return out, int((out != t).sum())
 
 
 def count_reordered(stamps_in_arrival_order: np.ndarray) -> int:

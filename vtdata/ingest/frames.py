@@ -27,7 +27,7 @@ R = TypeVar("R")
 class Aligned:
     """The candidate frames of a session, by rank: camera stamps and what was aligned to them."""
 
-    frame_stamps: np.ndarray  # int64, sorted
+    frame_stamps: np.ndarray  # int64, strictly increasing (ingest moves equal camera times 1 ns apart)
     tactile_raw: np.ndarray  # (n, sensors) float32
     tactile: np.ndarray  # (n, sensors) uint8: contact events
     proprio: np.ndarray | None  # (n, joints) float32, or None without joint states

@@ -2,8 +2,11 @@
 
 Why not ``make_reader``: on a file cut by a recorder crash it fails or reads garbage, and the stream
 reader turns a short read into a short record instead of an error. We frame records ourselves
-against the file size, parse them with ``mcap.records``, decompress each chunk and check its
-uncompressed CRC, and skip (and count) what is damaged. Decoding: mcap_ros2 for cdr/ros2msg channels,
+against the file size (:mod:`.mcap_recover`: resynchronised by an intact summary's chunk index), parse
+them with ``mcap.records``, decompress each chunk and check its uncompressed CRC, and skip (and count)
+what is damaged; a summary that fails its CRC is not used, and a summary's Schema or Channel record
+that differs from the CRC-checked copy inside a chunk gives way to it. Damage worked around sets
+``stats.repaired``, a file without a footer ``stats.truncated``. Decoding: mcap_ros2 for cdr/ros2msg channels,
 mcap_ros1 for ros1 channels, ``json`` for JSON channels.
 """
 
@@ -15,37 +18,33 @@ import functools
 import io
 import json
 import struct
-import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
+from mcap.records import Channel, ChunkIndex, Message, MessageIndex, Schema
 
 from vtdata.readers.fastcdr import fast_decoder, same_message
-from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
+from vtdata.readers.mcap_recover import (
+    GARBLED,
+    MAGIC,
+    SKIP,
+    WANTED,
+    Damage,
+    Frame,
+    chunk_index,
+    disagreements,
+    footer,
+    message,
+    stream,
+    summary_crc_mismatch,
+    walk,
+)
+from vtdata.readers.source import RawMessage, ReadStats, Source, SourceError
 from vtdata.readers.stamps import first_field_is_header, stamp_reader
 from vtdata.rosmsg import normalize_type
-
-MAGIC = b"\x89MCAP0\r\n"
-_HEAD = struct.Struct("<BQ")
-_WANTED = {Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX}
-
-
-class _BadChunk(Exception):
-    pass
-
-
-def _stream(body: bytes | memoryview) -> ReadDataStream:
-    return ReadDataStream(io.BytesIO(body))
-
-
-def _too_big(path: Path, what: str, size: int) -> SourceError:
-    return SourceError(f"{path}: {what} of {size} bytes exceeds the reader's limit of {MAX_RECORD_BYTES} bytes; refusing to allocate it")
 
 
 @dataclass
@@ -88,19 +87,6 @@ def _bytes_first(fn: Callable[[bytes], Any]) -> Callable[[Any], Any]:
     return lambda data: fn(bytes(data))
 
 
-_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time; then the data
-
-
-def _message(body: memoryview) -> Message:
-    """A Message record (mcap's own ``Message.read`` reads field by field through a stream object: a
-    fifth of pass 1 on a 200 Hz tactile recording)."""
-    if len(body) < _MESSAGE_HEAD.size:
-        raise ValueError(f"message record of {len(body)} bytes, expected at least {_MESSAGE_HEAD.size}")
-    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body, 0)
-    return Message(channel_id=channel_id, log_time=log_time, data=body[_MESSAGE_HEAD.size :],
-                   publish_time=publish_time, sequence=sequence)
-
-
 @functools.lru_cache(maxsize=256)
 def _cdr_typestore(name: str, schema: bytes) -> Any:
     """A rosbags typestore for one schema text, shared by every file that carries the same text: building
@@ -127,6 +113,11 @@ class McapFile:
         self._decoders: dict[int, Callable[[bytes], Any] | None] = {}
         self._peeks: dict[int, Callable[[bytes], int] | None] = {}
         self._factories: list[Any] | None = None
+        self.chunk_index: dict[int, ChunkIndex] = {}  # {start: entry} of the chunks an intact summary lists
+        self.data_limit: int | None = None  # where an intact summary starts
+        self.damage = Damage(self.path, stats)
+        self._summary_ids: set[tuple[str, int]] = set()  # ("schema" | "channel", id) still the summary's copy
+        self._suspect: Any = None  # a summary that fails its CRC, compared with the chunks' records by a scan
         with open(self.path, "rb") as fh:
             head = fh.read(8)
         if head != MAGIC:
@@ -134,23 +125,43 @@ class McapFile:
 
     # -- summary ------------------------------------------------------------------------------------
     def summary_info(self) -> McapInfo | None:
-        """Counts from the summary section, or None when the file has no usable footer/statistics."""
+        """Counts from the summary section, or None when the file has no usable footer/statistics or its
+        summary fails its CRC (then a scan compares the summary's schemas and channels with the chunks')."""
         if self.size < 2 * len(MAGIC) + 9:
             return None
         with open(self.path, "rb") as fh:
             fh.seek(-len(MAGIC), io.SEEK_END)
             if fh.read(len(MAGIC)) != MAGIC:
                 return None
+            foot = footer(fh, self.size)
+            bad = None if foot is None else summary_crc_mismatch(fh, self.size, foot)
+            fails = "" if bad is None else f"fails its CRC (stored {bad[0]:#010x}, computed {bad[1]:#010x})"
             try:
                 from mcap.reader import make_reader
 
                 fh.seek(0)
                 summary = make_reader(fh).get_summary()
             except Exception as exc:  # noqa: BLE001 (a damaged summary fails in many ways)
-                self.stats.warn(f"{self.path}: the MCAP summary is unreadable ({type(exc).__name__}: {exc}); counts come from a scan")
+                if bad is None:
+                    self.stats.warn(f"{self.path}: the MCAP summary is unreadable ({type(exc).__name__}: {exc}); counts come from a scan")
+                else:
+                    self.damage.repair(f"{self.path}: the MCAP summary section {fails} and is unreadable ({type(exc).__name__}: "
+                                       f"{exc}); topics, schemas and counts come from a scan of the chunks")
                 return None
-        if summary is None or summary.statistics is None:
+        if summary is None or foot is None:
             return None
+        if bad is not None:
+            self._suspect = summary
+            self.damage.repair(f"{self.path}: the MCAP summary section {fails}; it is not used: topics, schemas and counts "
+                               "come from a scan of the chunks")
+            return None
+        self.data_limit = foot.summary_start
+        self.chunk_index, why = chunk_index(summary.chunk_indexes, foot.summary_start)
+        if why:
+            self.stats.warn(f"{self.path}: the MCAP summary's {why}; it is not used to resynchronise after damage")
+        if summary.statistics is None:
+            return None
+        self._summary_ids = {("schema", i) for i in summary.schemas} | {("channel", i) for i in summary.channels}
         info = McapInfo(from_summary=True)
         self.schemas.update(summary.schemas)
         for cid, ch in summary.channels.items():
@@ -178,6 +189,10 @@ class McapFile:
             info.topics[ch.topic] = self.type_of(ch)
             info.encodings[ch.topic] = ch.message_encoding
             info.counts.setdefault(ch.topic, 0)
+        if self._suspect is not None:
+            for text in disagreements(self._suspect, self.schemas, self.channels):
+                self.damage.repair(f"{self.path}: in the MCAP summary that fails its CRC, {text}; the chunks' records are used")
+            self._suspect = None
         return info
 
     def type_of(self, ch: Channel) -> str:
@@ -262,119 +277,62 @@ class McapFile:
         return self._peeks[ch.id]
 
     # -- the walk -----------------------------------------------------------------------------------
-    def _frames(self, fh: io.BufferedReader, state: dict) -> Iterator[tuple[int, int, bytes]]:
-        """(offset, opcode, body) of the top-level records we use; sets state['end'] on how it ended."""
-        pos = len(MAGIC)
-        fh.seek(pos)
-        while True:
-            head = fh.read(_HEAD.size)
-            if len(head) < _HEAD.size:
-                state.update(end="cut" if head else "eof", at=pos)
-                return
-            opcode, length = _HEAD.unpack(head)
-            if pos + _HEAD.size + length > self.size:
-                state.update(end="cut", at=pos)
-                return
-            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                state.update(end="ok", at=pos)
-                return
-            if opcode in _WANTED:
-                if length > MAX_RECORD_BYTES:
-                    raise _too_big(self.path, f"record at byte {pos} ({Opcode(opcode).name})", length)
-                body = fh.read(length)
-                yield pos, opcode, body
-            else:
-                fh.seek(length, io.SEEK_CUR)
-            pos += _HEAD.size + length
-
-    def _chunk_records(self, chunk: Chunk, at: int, topics: set[str] | None = None) -> list[Schema | Channel | Message]:
-        """Records of a CRC-checked chunk. Messages of known channels outside ``topics`` are skipped by their
-        channel id before any parsing (most of a chunk is the other streams' messages)."""
-        if chunk.uncompressed_size > MAX_RECORD_BYTES:
-            raise _too_big(self.path, f"chunk at byte {at} (uncompressed)", chunk.uncompressed_size)
-        try:
-            if chunk.compression == "zstd":
-                import zstandard
-
-                data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-            elif chunk.compression == "lz4":
-                import lz4.frame
-
-                data = lz4.frame.decompress(chunk.data)
-            elif chunk.compression == "":
-                data = chunk.data
-            else:
-                raise _BadChunk(f"unsupported chunk compression {chunk.compression!r}")
-        except _BadChunk:
-            raise
-        except Exception as exc:  # noqa: BLE001 (zstd/lz4 errors on corrupt data)
-            raise _BadChunk(f"decompression failed ({type(exc).__name__}: {exc})") from exc
-        if len(data) != chunk.uncompressed_size:
-            raise _BadChunk(f"decompressed to {len(data)} bytes, expected {chunk.uncompressed_size}")
-        if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-            raise _BadChunk(f"CRC mismatch (stored {chunk.uncompressed_crc:#010x}, computed {zlib.crc32(data):#010x})")
-        out: list[Schema | Channel | Message] = []
-        view, pos = memoryview(data), 0
-        try:
-            while pos < len(view):
-                opcode, length = _HEAD.unpack_from(view, pos)
-                body = view[pos + _HEAD.size : pos + _HEAD.size + length]
-                if len(body) != length:
-                    raise _BadChunk(f"record at chunk offset {pos} runs past the chunk end")
-                if opcode == Opcode.MESSAGE:
-                    if topics is not None and length >= 2:
-                        ch = self.channels.get(body[0] | body[1] << 8)
-                        if ch is not None and ch.topic not in topics:
-                            pos += _HEAD.size + length
-                            continue
-                    out.append(_message(body))
-                elif opcode == Opcode.CHANNEL:
-                    out.append(Channel.read(_stream(body)))
-                elif opcode == Opcode.SCHEMA:
-                    out.append(Schema.read(_stream(body)))
-                pos += _HEAD.size + length
-        except (struct.error, UnicodeDecodeError, ValueError, McapError) as exc:
-            raise _BadChunk(f"records inside the chunk are garbled ({exc})") from exc
-        return out
+    def _learn(self, rec: Schema | Channel, at: int, verified: bool) -> None:
+        """A Schema or Channel record met in the walk; a replaced copy's decoders are dropped."""
+        if self.damage.learn(rec, at, verified, self.schemas, self.channels, self._summary_ids):
+            for cid, ch in self.channels.items():
+                if cid == rec.id if isinstance(rec, Channel) else ch.schema_id == rec.id:
+                    self._decoders.pop(cid, None)
+                    self._peeks.pop(cid, None)
 
     def messages(self, topics: set[str] | None) -> Iterator[RawMessage]:
         """Every complete, intact message of ``topics`` (None: all) in file order."""
-        stats = self.stats
+        stats, damage = self.stats, self.damage
+        damage.replay()
         state: dict = {}
         recovered = 0
-        lost_pending: int | None = None  # counting the message index records after a skipped chunk
+        lost: list[int] | None = None  # [offset, messages] of a skipped chunk, its message index records following
+        unknown: Frame | None = None  # a record of unknown opcode: a chunk with a damaged opcode if message indexes follow
         with open(self.path, "rb") as fh:
-            for at, opcode, body in self._frames(fh, state):
-                if opcode == Opcode.MESSAGE_INDEX:
-                    if lost_pending is not None:
+            for fr in walk(fh, self.size, self.path, self.chunk_index, self.data_limit, state):
+                got, at = None, fr.at
+                if fr.opcode == Opcode.MESSAGE_INDEX:
+                    if unknown is not None:
+                        at = unknown.at
+                        got = damage.chunk(unknown._replace(opcode=Opcode.CHUNK, note=(
+                            f"its opcode byte is {unknown.opcode:#04x}, not a chunk's {int(Opcode.CHUNK):#04x}, and message "
+                            "index records follow it; read as a chunk")), self.channels, topics)
+                        lost, unknown = (None if got else [unknown.at, 0]), None
+                    if lost is not None:
                         try:
-                            n = len(MessageIndex.read(_stream(body)).records)
-                        except (struct.error, ValueError, McapError):
+                            n = len(MessageIndex.read(stream(fr.body)).records)
+                        except GARBLED:
                             n = 0
                         stats.messages_lost += n
-                        lost_pending += n
-                    continue
-                if lost_pending == 0:
-                    stats.warn(f"{self.path}: the skipped chunk has no message index; how many messages it held is unknown")
-                lost_pending = None
-                try:
-                    if opcode == Opcode.CHUNK:
-                        try:
-                            records = self._chunk_records(Chunk.read(_stream(body)), at, topics)
-                        except _BadChunk as exc:
-                            stats.chunks_skipped += 1
-                            stats.warn(f"{self.path}: chunk at byte {at} is damaged: {exc}; skipped")
-                            lost_pending = 0
+                        lost[1] += n
+                    if got is None:
+                        continue
+                else:
+                    damage.lost(lost)
+                    lost, unknown = None, None
+                    if fr.opcode == SKIP:
+                        damage.skipped(fr)
+                        continue
+                    if fr.opcode not in WANTED:
+                        unknown = fr
+                        continue
+                    if fr.opcode == Opcode.CHUNK:
+                        if (got := damage.chunk(fr, self.channels, topics, self.chunk_index.get(fr.at))) is None:
+                            lost = [fr.at, 0]
                             continue
-                    elif opcode == Opcode.MESSAGE:
-                        records = [_message(body)]
-                    elif opcode == Opcode.CHANNEL:
-                        records = [Channel.read(_stream(body))]
                     else:
-                        records = [Schema.read(_stream(body))]
-                except (struct.error, UnicodeDecodeError, ValueError, McapError) as exc:
-                    stats.warn(f"{self.path}: record at byte {at} is garbled ({exc}); skipped")
-                    continue
+                        try:
+                            got = ([message(fr.body)] if fr.opcode == Opcode.MESSAGE else
+                                   [(Channel if fr.opcode == Opcode.CHANNEL else Schema).read(stream(fr.body))]), False
+                        except GARBLED as exc:
+                            stats.warn(f"{self.path}: record at byte {fr.at} is garbled ({exc}); skipped")
+                            continue
+                records, verified = got
                 for rec in records:
                     if isinstance(rec, Message):
                         ch = self.channels.get(rec.channel_id)
@@ -384,22 +342,10 @@ class McapFile:
                         if raw is not None:
                             recovered += 1
                             yield raw
-                    elif isinstance(rec, Channel):
-                        self.channels[rec.id] = rec
                     else:
-                        self.schemas[rec.id] = rec
-        if lost_pending == 0:
-            stats.warn(f"{self.path}: the skipped chunk has no message index; how many messages it held is unknown")
-        if state.get("end") != "ok":
-            stats.truncated = True
-            where = "inside a record" if state.get("end") == "cut" else "at a record boundary"
-            # ``recovered`` counts the messages of the topics this read asked for (ingest's camera pass asks
-            # for two of them), not the file's: say which, so it is not mistaken for probe's count of all
-            what = "on all topics" if topics is None else f"on the {len(topics)} topic{'s' if len(topics) != 1 else ''} read ({', '.join(sorted(topics))})"
-            stats.warn(
-                f"{self.path}: the recording ends at byte {state.get('at')} {where}, without a footer "
-                f"(truncated, e.g. by a recorder crash); recovered {recovered} complete messages {what} before the cut"
-            )
+                        self._learn(rec, at, verified)
+        damage.lost(lost)
+        damage.ended(state, recovered, topics)
 
 
 class McapSource(Source):
@@ -413,7 +359,8 @@ class McapSource(Source):
         info = self._file.summary_info()
         base = None
         if info is None:
-            self.stats.warn(f"{self.path}: no summary section; topics and counts come from a scan of the file")
+            if not self._file.damage.repairs:  # (else: the summary fails its CRC, and says so)
+                self.stats.warn(f"{self.path}: no summary section; topics and counts come from a scan of the file")
             base = copy.deepcopy(self.stats)  # what a read re-derives (truncation, skipped chunks) stays out
             info = self._file.scan_info()
             if self.stats.truncated and not sum(info.counts.values()):

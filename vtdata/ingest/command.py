@@ -11,7 +11,8 @@ from vtdata.ingest.flags import add_flags, options_from_args, usage_error
 from vtdata.ingest.options import IngestOptions, OptionError, check_options
 from vtdata.ingest.run import IngestReport, ingest
 from vtdata.layout import load_layout
-from vtdata.readers import SourceError, find_sources
+from vtdata.readers import SourceError
+from vtdata.readers.discover import survey
 from vtdata.store.lock import StoreLock, StoreLocked
 from vtdata.store.writer import StoreMismatch
 from vtdata.textable import write_table
@@ -25,10 +26,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="ingest recordings into a training-ready store",
         description="Ingest glove recordings into a store: Parquet tables (sessions, frames, full-rate streams; "
         "one row group per session), WebDataset shards of training samples and a manifest with sha256. "
-        "SOURCES are files or folders, searched recursively for *.mcap, *.bag and rosbag2 directories. Sessions "
-        "already in the store are skipped; a failing recording is reported and the others go on (exit status 1). "
-        "A missing path, no recordings or an option wrong for every recording (e.g. --threshold with 2 values) "
-        "is reported once before any work (exit status 2), and a run that stores nothing leaves no new store folder. "
+        "SOURCES are files or folders, searched recursively for *.mcap, *.bag and rosbag2 directories; only regular "
+        "files and folders are read (a FIFO, socket or device is refused by name without being opened). Sessions "
+        "already in the store are skipped; a failing recording (also a missing path, a dangling symbolic link or a "
+        "FIFO among the sources) is reported in one line and the others go on (exit status 1). Nothing to read at "
+        "all (every path missing, folders without recordings) or an option wrong for every recording (e.g. "
+        "--threshold with 2 values) is reported once before any work (exit status 2), and a run that stores nothing "
+        "leaves no new store folder. If writing the store fails (a full disk), the recording being stored fails, "
+        "the run stops with its report, and what was stored stays (exit status 1). "
         "One run writes a store at a time: a store that another run is writing, or one whose images are of another "
         "--image-size, is refused before any work (exit status 2).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -75,17 +80,21 @@ def _move_aside(store: Path) -> tuple[Path | None, list[Path]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Mistakes that concern the whole run (an option wrong for every recording, a source path that does
-    not exist, no recordings found, a store that another run is writing or whose images are of another
-    size) are one line on stderr and exit status 2, before any work: no store is created or moved aside."""
+    """Mistakes that concern the whole run (an option wrong for every recording, nothing to read at all:
+    every source path missing or not a file or folder, no recordings found; a store that another run is
+    writing, whose images are of another size or that cannot be created) are one line each on stderr and
+    exit status 2, before any work: no store is created or moved aside. A source path that cannot be read
+    among others that can is a failed recording (exit status 1)."""
     opts = options_from_args(IngestOptions, args, PROG)
     try:
         check_options(opts, load_layout())
-        sources = find_sources(args.sources)
-    except (OptionError, SourceError) as exc:
+    except OptionError as exc:
         usage_error(PROG, str(exc))
-    if not sources:
-        usage_error(PROG, f"no recordings (*.mcap, *.bag, rosbag2 folders) in {', '.join(map(str, args.sources))}")
+    found = survey(args.sources)  # never opens a path: a FIFO cannot block here
+    if mistakes := found.mistakes():
+        for line in mistakes[:-1]:
+            print(f"{PROG}: {line}", file=sys.stderr)
+        usage_error(PROG, mistakes[-1])
     if args.force:
         try:
             backup, removed = _move_aside(args.out)
@@ -96,11 +105,16 @@ def run(args: argparse.Namespace) -> int:
         for p in removed:
             print(f"--force: removed the older backup {p} (the newest {KEEP_BACKUPS} are kept)", file=sys.stderr)
     try:
-        report = ingest(sources, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
+        report = ingest(found, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
     except StoreLocked as exc:
         usage_error(PROG, str(exc))
     except StoreMismatch as exc:
         usage_error(PROG, f"{exc}; ingest with the store's --image-size, into another --out, or rebuild it with --force")
+    except SourceError as exc:
+        usage_error(PROG, str(exc))
+    except OSError as exc:  # before any work (ingest reports a store that fails later in its report)
+        usage_error(PROG, f"{args.out}: the store cannot be written ({exc.strerror or exc}"
+                          f"{': ' + str(exc.filename) if exc.filename else ''})")
     except KeyboardInterrupt:
         print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
         return 130
@@ -133,6 +147,8 @@ def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None
         f"{sum(o.frames for o in ingested)} frames stored, {sum(o.dropped_frames for o in ingested)} frames read "
         f"but not stored (dropped_frames), {sum(o.dropped_messages for o in ingested)} messages dropped or lost, "
         f"{sum(o.duration_s for o in ingested):.1f} s recorded, {report.seconds:.1f} s taken\n")
+    for w in report.warnings:
+        err.write(f"warning: {w}\n")
     for o in report.outcomes:
         for w in o.warnings:
             err.write(f"warning: {w}\n")

@@ -17,6 +17,7 @@ import warnings
 from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -266,7 +267,7 @@ def _encode(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | 
 def _report(image: Image, why: str) -> None:
     """Say which frame was refused and why: in its source's warnings (the session's report) when a
     reader made it, else as a RuntimeWarning. The frame itself is left out like an undecodable one
-    (``frames_dropped_decode``)."""
+    (``frames_dropped_decode``). Also what the pool says about a batch from this frame on (its worker died)."""
     origin = getattr(image, "origin", None)
     if origin is not None:
         origin.note(why)
@@ -327,25 +328,39 @@ def _ping() -> None:
     """A task that starts a worker and returns."""
 
 
+DIED = "killed, e.g. by the out-of-memory killer, or crashed"
+"""How a dead image worker is described (nothing tells the pool why a process ended)."""
+
+
 class ImagePool(LocalImages):
     """The image work in ``workers`` processes, in batches, results in order; a bounded number of
     batches in flight (a long session never queues up in memory). Until the processes are up (the fork
-    server imports OpenCV first), this process does the work itself."""
+    server imports OpenCV first), this process does the work itself.
+
+    A worker that dies (killed by the out-of-memory killer, a crash in a decoder) breaks the pool: the
+    pool is started again and the batches it had are redone, in order, so the results are the same. A
+    batch that kills its workers MAX_REDO times is redone one frame at a time, and a frame that kills
+    a worker on its own is left out (reported on the frame, like an undecodable one)."""
 
     BATCH = 32
     BATCHES_PER_WORKER = 3
+    MAX_REDO = 2
 
     def __init__(self, workers: int):
         # forkserver: a forked copy of a parent that already runs threads (OpenCV, torch, EGL) can deadlock
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(WORKER_PRELOAD)
+        self._ctx = multiprocessing.get_context("forkserver")
+        self._ctx.set_forkserver_preload(WORKER_PRELOAD)
         self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(os.getpid(),))
+        self.restarts = 0  # times the pool was started again after a worker died
+        self._pool = self._new_pool()
         self._ready = threading.Event()
         self._up = False
         self._boot = threading.Thread(target=self._start, daemon=True, name="vtdata-image-pool")
         self._boot.start()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
+                                   initargs=(os.getpid(),))
 
     def _start(self) -> None:
         try:  # submitting starts every worker process (and waits for the fork server to be up)
@@ -363,7 +378,7 @@ class ImagePool(LocalImages):
         return self._ready.wait(timeout)
 
     def map(self, spec, items):
-        window: deque[tuple[list, Future | list]] = deque()
+        window: deque[_Batch] = deque()
         batch: list = []
         for item in items:
             if item is FLUSH:
@@ -371,37 +386,99 @@ class ImagePool(LocalImages):
                     window.append(self._submit(spec, batch))
                     batch = []
                 while window:
-                    yield from _joined(*window.popleft())
+                    yield from self._joined(spec, window.popleft())
                 continue
             batch.append(item)
             if len(batch) == self.BATCH:
                 window.append(self._submit(spec, batch))
                 batch = []
-                while len(window) >= self.workers * self.BATCHES_PER_WORKER or (window and _done(window[0][1])):
-                    yield from _joined(*window.popleft())
+                while len(window) >= self.workers * self.BATCHES_PER_WORKER or (window and window[0].done()):
+                    yield from self._joined(spec, window.popleft())
         if batch:
             window.append(self._submit(spec, batch))
         while window:
-            yield from _joined(*window.popleft())
+            yield from self._joined(spec, window.popleft())
 
-    def _submit(self, spec: ImageSpec, batch: list) -> tuple[list, Future | list]:
-        carries = [(c, i) for c, i, _ in batch]  # this process's images: what a refusal is reported on
+    def _submit(self, spec: ImageSpec, batch: list) -> _Batch:
+        # this process's images (what a refusal is reported on) and masks: what a redo sends again
+        b = _Batch([(c, i) for c, i, _ in batch], [m for _, _, m in batch])
         if not self._up:  # the pool is still booting (or failed to): no reason to wait for it
-            return carries, _encode_batch(spec, [(image, mask) for _, image, mask in batch])
-        return carries, self._pool.submit(_encode_batch, spec, [(_portable(i), _portable(m)) for _, i, m in batch])
+            b.result = _encode_batch(spec, b.items())
+        else:
+            self._send(spec, b)
+        return b
+
+    def _send(self, spec: ImageSpec, b: _Batch) -> None:
+        items = [(_portable(i), _portable(m)) for i, m in b.items()]
+        for _ in range(2):  # a pool found broken (a worker died while idle) is started again once
+            pool = self._pool
+            try:
+                b.result, b.pool = pool.submit(_encode_batch, spec, items), pool
+                return
+            except BrokenProcessPool:
+                self._restart(pool)
+                _report(b.first(), f"an image worker died ({DIED}) before the {len(b.carries)} frames from here on "
+                                   "were sent; fresh workers encode them")
+        b.result = _encode_batch(spec, b.items())  # workers that die as they start: this process does it
+
+    def _restart(self, broken: ProcessPoolExecutor) -> None:
+        """Start the pool again if ``broken`` is still the current one (its other batches fail alike)."""
+        if broken is self._pool:
+            broken.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            self.restarts += 1
+
+    def _joined(self, spec: ImageSpec, b: _Batch) -> Iterator[tuple]:
+        while isinstance(b.result, Future):
+            try:
+                b.result = b.result.result()
+            except BrokenProcessPool:
+                self._restart(b.pool)
+                b.tries += 1
+                if b.tries > self.MAX_REDO:
+                    _report(b.first(), f"an image worker died {b.tries} times encoding the {len(b.carries)} frames "
+                                       "from here on; encoding them one at a time")
+                    b.result = [self._alone(spec, image, mask) for image, mask in b.items()]
+                else:
+                    _report(b.first(), f"an image worker died ({DIED}) while encoding the {len(b.carries)} frames from "
+                                       "here on; fresh workers encoded them again")
+                    self._send(spec, b)
+        for (carry, image), (jpg, png, why) in zip(b.carries, b.result, strict=True):
+            if why is not None:
+                _report(image, why)
+            yield carry, jpg, png
+
+    def _alone(self, spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | None, bytes | None, str | None]:
+        pool = self._pool
+        try:
+            return pool.submit(_encode_batch, spec, [(_portable(image), _portable(mask))]).result()[0]
+        except BrokenProcessPool:
+            self._restart(pool)
+            return None, None, "its image worker died encoding it alone; the frame is left out"
 
     def close(self) -> None:
         self._boot.join()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _done(result: Future | list) -> bool:
-    return not isinstance(result, Future) or result.done()
+@dataclass
+class _Batch:
+    """A batch of image work: what it was made of, and its results (a list) or a worker's future."""
+
+    carries: list  # (carry, image)
+    masks: list
+    result: Future | list | None = None
+    pool: ProcessPoolExecutor | None = None  # that the future belongs to
+    tries: int = 0  # times a worker died with it
+
+    def items(self) -> list[tuple[Image, Image | None]]:
+        return [(i, m) for (_, i), m in zip(self.carries, self.masks, strict=True)]
+
+    def done(self) -> bool:
+        return not isinstance(self.result, Future) or self.result.done()
+
+    def first(self) -> Image | None:
+        """The first frame (what a note about the batch is reported on)."""
+        return next((i for _, i in self.carries if i is not None), None)
 
 
-def _joined(carries: list, result: Future | list) -> Iterator[tuple]:
-    encoded = result.result() if isinstance(result, Future) else result
-    for (carry, image), (jpg, png, why) in zip(carries, encoded, strict=True):
-        if why is not None:
-            _report(image, why)
-        yield carry, jpg, png

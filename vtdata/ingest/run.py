@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 import time
@@ -22,9 +23,10 @@ from vtdata.ingest.session import Plan, plan_session, planned_camera, session_id
 from vtdata.layout import load_layout
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
-from vtdata.readers import SourceError, find_sources, open_source
+from vtdata.readers import SourceError, open_source
+from vtdata.readers.discover import Found, survey
 from vtdata.store.lock import StoreLock
-from vtdata.store.manifest import MANIFEST
+from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.staged import StagedTable
 from vtdata.store.writer import RowError, Writer
 
@@ -52,9 +54,16 @@ class SessionOutcome:
 
 
 @dataclass
+class _StoreFailed(SessionOutcome):
+    """A recording not stored because writing the store failed (a full disk, a quota, a file size
+    limit, an I/O error): every recording after it would fail alike, so the run stops after it."""
+
+
+@dataclass
 class IngestReport:
     outcomes: list[SessionOutcome] = field(default_factory=list)
     seconds: float = 0.0
+    warnings: list[str] = field(default_factory=list)  # about the run, not one recording (a folder without any)
 
     def count(self, status: str) -> int:
         return sum(o.status == status for o in self.outcomes)
@@ -115,8 +124,9 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
     if stage is not None and plan.streams.num_rows:
         try:
             plan.streams = stage(plan.streams)
-        except OSError as exc:
-            return SessionOutcome(str(path), "failed", sid, message=f"{path}: staging its streams failed: {exc}")
+        except OSError as exc:  # the store's disk: the next recordings would fail alike
+            return _StoreFailed(str(path), "failed", sid, message=f"{path}: not stored: staging its streams in the "
+                                f"store failed ({_os_error(exc)})")
     release_freed_memory()  # pass 1's temporaries: freed, but resident until trimmed (70 MB of 30 minutes)
     task, task_id = task_of(opts, plan)
     stamps = plan.frame_stamps
@@ -159,26 +169,38 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
 
 
 # -- the run -----------------------------------------------------------------------------------------------
-def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, workers: int = 1,
+def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestOptions, workers: int = 1,
            progress: bool | None = None) -> IngestReport:
-    """Ingest every recording under ``paths`` into ``store``; a failing recording is reported, never fatal.
+    """Ingest every recording under ``paths`` (or what :func:`~vtdata.readers.discover.survey` found)
+    into ``store``; a failing recording is reported, never fatal.
 
     Before any work: an option wrong for every recording alike raises :class:`~vtdata.ingest.options.OptionError`,
-    a path that does not exist :class:`~vtdata.readers.SourceError`, a store that another run is writing
+    nothing to read at all (every path given missing, a dangling link, a FIFO..., or folders without
+    recordings) :class:`~vtdata.readers.SourceError`, a store that another run is writing
     :class:`~vtdata.store.lock.StoreLocked` (the store's lock is held for the whole run), a store of
-    another image size :class:`~vtdata.store.writer.StoreMismatch` (nothing is written). A run that
-    publishes nothing into a store folder it created removes that folder again (and the parents it
-    created), still holding the lock, so a failed first ingest leaves no empty store behind."""
+    another image size :class:`~vtdata.store.writer.StoreMismatch` (nothing is written), a store that
+    cannot be created or locked :class:`OSError`. Among paths that can be read, one that cannot is a
+    failed recording like any other (nothing is opened that is not a regular file or a folder).
+
+    Writing the store failing during the run (a full disk, a file size limit, an I/O error) fails the
+    recording being stored and ends the run: what was stored stays, the report says what was not, the
+    writer's temporary files are removed. A run that publishes nothing into a store folder it created
+    removes that folder again (and the parents it created), still holding the lock, so a failed first
+    ingest leaves no empty store behind."""
     t0 = time.perf_counter()
     report = IngestReport()
     check_options(opts, load_layout())
-    sources = find_sources(paths)
+    found = paths if isinstance(paths, Found) else survey(paths)
+    if mistakes := found.mistakes():
+        raise SourceError("; ".join(mistakes))
+    sources = found.candidates
+    report.warnings += [f"{p}: no recordings (*.mcap, *.bag, rosbag2 folders) in this folder" for p in found.empty]
     created = _first_missing(Path(store))
     disable = None if progress is None else not progress
     lock = StoreLock(store).acquire()
     try:
-        with Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size),
-                    lock=lock) as writer:
+        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock)
+        try:
             images = ImagePool(workers) if workers > 1 and sources else LocalImages()
             try:
                 overall = tqdm(total=len(sources), desc="ingest", unit="session", disable=disable)
@@ -186,12 +208,42 @@ def ingest(paths: Sequence[str | Path], store: str | Path, opts: IngestOptions, 
                 overall.close()
             finally:
                 images.close()
+        finally:
+            # complete sessions are published, also on Ctrl-C or an error in a later session
+            try:
+                writer.close()
+            except OSError as exc:  # the writer has removed what it did not publish
+                _not_published(report, store, f"publishing its shard failed ({_os_error(exc)})")
+        if any(isinstance(o, _StoreFailed) for o in report.outcomes):
+            _not_published(report, store, "its shard was not published: writing the store failed")
     finally:
         if created is not None and not (Path(store) / MANIFEST).exists():  # nothing was published
             shutil.rmtree(created, ignore_errors=True)
         lock.release()
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _not_published(report: IngestReport, store: str | Path, why: str) -> None:
+    """After a failure to write the store: the recordings reported as ingested that the manifest on disk
+    does not list (their shard was still open) become failed ones."""
+    try:
+        listed = set((load_manifest(store) or {"sessions": []})["sessions"])
+    except Exception:  # noqa: BLE001 (an unreadable manifest: nothing of this run can be counted as stored)
+        listed = set()
+    for o in report.outcomes:
+        if o.status == "ingested" and o.session_id not in listed:
+            o.status, o.frames, o.message = "failed", 0, f"{o.source}: not stored: {why}"
+
+
+def _os_error(exc: OSError) -> str:
+    """An OSError in words, with the store's advice for a full disk or a file size limit."""
+    text = f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        text += "; free space on the store's disk"
+    elif exc.errno == errno.EFBIG:
+        text += "; a file size limit (ulimit -f) or the file system's largest file"
+    return text
 
 
 def _first_missing(path: Path) -> Path | None:
@@ -213,10 +265,20 @@ def _ingest_sessions(sources, writer: Writer, opts: IngestOptions, images: Local
     # The next session's first pass (pure Python: tactile and joint messages) runs in a thread while
     # this session's images are encoded (OpenCV releases the GIL; with --workers, other processes do).
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vtdata-plan") as planner:
-        encoded = images.map(spec, _pass2_inputs(sources, opts, writer, planner))
-        for k, group in groupby(encoded, key=lambda item: item[0][0]):
-            report.outcomes.append(_write_session(sources[k], group, writer, opts, disable))
-            overall.update()
+        inputs = _pass2_inputs(sources, opts, writer, planner)
+        encoded = images.map(spec, inputs)
+        try:
+            for k, group in groupby(encoded, key=lambda item: item[0][0]):
+                outcome = _write_session(sources[k], group, writer, opts, disable)
+                report.outcomes.append(outcome)
+                overall.update()
+                if isinstance(outcome, _StoreFailed):  # writing the store failed: so would every further session
+                    if rest := len(sources) - k - 1:
+                        outcome.message += f"; the run stops here: {rest} more recording{'s' * (rest > 1)} not read"
+                    break
+        finally:
+            encoded.close()
+            inputs.close()
 
 
 @dataclass(frozen=True)
@@ -240,7 +302,7 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
             prep.record.split = split_for(prep.record.session_id, opts.split_seed, opts.val_fraction, splits,
                                           last=k == len(sources) - 1)
             splits.append(prep.record.split)
-        if k + 1 < len(sources):
+        if k + 1 < len(sources) and not isinstance(prep, _StoreFailed):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
         end = _SessionEnd()
         if isinstance(prep, Prepared):
@@ -249,6 +311,8 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
                 yield (k, prep, planned), image, mask
             end = _SessionEnd(camera.value)
         yield (k, prep, end), None, None
+        if isinstance(prep, _StoreFailed):  # the run stops after it
+            return
 
 
 def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: IngestOptions, disable) -> SessionOutcome:
@@ -280,14 +344,25 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
     frames = Returning(frames_of(pictures, prep.plan, record.session_id, record.task_id))
     bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
+    produced: list[BaseException] = []  # what the frames raised (reading the recording), not the writer
+
     def finished_frames():
-        yield from bar
+        try:
+            yield from bar
+        except BaseException as exc:
+            produced.append(exc)
+            raise
         finish_session(prep, frames.value, pictures.value.missing)
         if frames.value.written == 0:  # every frame was undecodable: an empty session would be no data, reported as success
             raise _NothingDecoded
 
     try:
         n = writer.add_session(record, finished_frames(), prep.plan.streams)
+    except OSError as exc:  # writing the store (add_session wrote nothing of it and removed its temporaries)
+        if produced and exc is produced[0]:
+            raise
+        return _StoreFailed(str(path), "failed", record.session_id, message=f"{path}: not stored: writing the store "
+                            f"failed ({_os_error(exc)})", warnings=prep.plan.warnings + list(prep.source.stats.warnings))
     except RowError as exc:  # add_session wrote nothing of it; the sessions before and after are stored
         return SessionOutcome(str(path), "failed", record.session_id, message=f"{path}: {exc}",
                               warnings=prep.plan.warnings + list(prep.source.stats.warnings))

@@ -21,6 +21,8 @@ manifest's, or of another layout, is refused (:class:`StoreMismatch`) before any
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import functools
 import io
 import itertools
@@ -233,10 +235,10 @@ class Writer:
                 self.release()
 
     def abort(self) -> None:
-        """Drop the open shards' unpublished sessions (they are redone by the next run)."""
+        """Drop the open shards' unpublished sessions (they are redone by the next run) and their
+        temporary files, also when the disk refuses every further byte."""
         for shard in self._open.values():
-            self._finish_file(shard)
-            shard.tmp.unlink(missing_ok=True)
+            _drop_file(shard)
         self._open.clear()
         self._pending.clear()
         self._discard_all_staged()
@@ -286,6 +288,7 @@ class Writer:
                 fh.truncate(pos)
         except BaseException:
             self._pending.pop(split, None)  # their samples are in a shard that cannot be cut: never published
+            _drop_file(shard)
             raise
         # reopen for appending further sessions
         fh = open(shard.tmp, "ab")  # noqa: SIM115
@@ -301,20 +304,45 @@ class Writer:
 
     def _close_shard(self, split: str) -> None:
         shard = self._open.pop(split)
-        self._finish_file(shard)
         pending = self._pending.pop(split, [])
+        try:
+            self._finish_file(shard)
+        except BaseException:  # e.g. a full disk: the shard and its sessions are given up, its file removed
+            _drop_file(shard)
+            raise
         if shard.samples == 0:
             shard.tmp.unlink(missing_ok=True)
             if not pending:
                 return
-        final = self.root / shard.name
-        if shard.samples:
-            os.replace(shard.tmp, final)
-            fsync_dir(final.parent)
-            self.manifest["shards"].append({"name": shard.name, "split": split, "samples": shard.samples,
-                                            "bytes": final.stat().st_size, "sha256": sha256_file(final),
-                                            "sessions": list(shard.sessions)})
-        self._publish(pending)
+        before = copy.deepcopy(self.manifest)
+        try:
+            final = self.root / shard.name
+            if shard.samples:
+                os.replace(shard.tmp, final)
+                fsync_dir(final.parent)
+                self.manifest["shards"].append({"name": shard.name, "split": split, "samples": shard.samples,
+                                                "bytes": final.stat().st_size, "sha256": sha256_file(final),
+                                                "sessions": list(shard.sessions)})
+            self._publish(pending)
+        except BaseException:
+            self._unpublished(before, shard)
+            raise
+
+    def _unpublished(self, before: dict, shard: _OpenShard) -> None:
+        """Publishing failed (a full disk, an I/O error): remove the files this publishing made that the
+        manifest on disk does not list, and go back to that manifest (the one written, if the failure
+        came after it was replaced)."""
+        shard.tmp.unlink(missing_ok=True)
+        # vtdata.store.files.atomic_write_bytes's temporary name, left behind when the manifest's write failed
+        (self.root / f".{MANIFEST}.tmp-{os.getpid()}").unlink(missing_ok=True)
+        try:
+            on_disk = load_manifest(self.root) or before
+        except Exception:  # noqa: BLE001 (unreadable now: what this writer last published is what holds)
+            on_disk = before
+        listed = {e["name"] for e in (*on_disk["shards"], *on_disk["tables"])}
+        for name in {shard.name, *(e["name"] for e in (*self.manifest["shards"], *self.manifest["tables"]))} - listed:
+            (self.root / name).unlink(missing_ok=True)  # names come from the manifest's counts: none is listed
+        self.manifest = on_disk
 
     # -- tables and manifest ------------------------------------------------------------------------------
     def _publish(self, pending: list[_Pending]) -> None:
@@ -346,15 +374,29 @@ class Writer:
         tmp = final.with_name(f".{part}.{self._temp}")
         # dictionaries only for strings: on numbers they cost memory, time and bytes (streams 38 -> 31 MB)
         strings = [f.name for f in schema if pa.types.is_string(f.type)]
-        with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True, use_dictionary=strings) as w:
-            for t in tables:
-                groups = (pa.Table.from_batches([b]) for b in record_batches(t, STREAM_ROWS)) if kind == "streams" else [t]
-                for g in groups:
-                    g = g if g.schema.equals(schema, check_metadata=True) else g.cast(schema)
-                    w.write_table(g, row_group_size=max(g.num_rows, 1))
-        os.replace(tmp, final)
-        self.manifest["tables"].append({"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
-                                        "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)})
+        try:
+            with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True, use_dictionary=strings) as w:
+                for t in tables:
+                    groups = (pa.Table.from_batches([b]) for b in record_batches(t, STREAM_ROWS)) if kind == "streams" else [t]
+                    for g in groups:
+                        g = g if g.schema.equals(schema, check_metadata=True) else g.cast(schema)
+                        w.write_table(g, row_group_size=max(g.num_rows, 1))
+            os.replace(tmp, final)
+            entry = {"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
+                     "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)}
+        except BaseException:  # neither file is listed yet (the part's name comes from the manifest's count)
+            tmp.unlink(missing_ok=True)
+            final.unlink(missing_ok=True)
+            raise
+        self.manifest["tables"].append(entry)
+
+
+def _drop_file(shard: _OpenShard) -> None:
+    """Close a shard's temporary file without writing what is still buffered (a full disk refuses it
+    again) and delete it."""
+    with contextlib.suppress(OSError):  # a buffered writer whose raw file is closed closes without flushing
+        getattr(shard.fh, "raw", shard.fh).close()
+    shard.tmp.unlink(missing_ok=True)
 
 
 def _session_table(row: dict, sid: str) -> pa.Table:

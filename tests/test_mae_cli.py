@@ -139,3 +139,16 @@ def test_attention_on_a_tactile_only_model(data, tmp_path, capsys):
     line = one_line(capsys.readouterr().err, "attention")
     assert "tactile-only" in line and "no image" in line
     assert not out.exists()
+
+
+def test_resume_bounds_a_tampered_config_before_building_the_model(data, tmp_path, capsys):
+    import json
+
+    run = tmp_path / "run"
+    assert train(data["train"], run) == 0
+    capsys.readouterr()
+    cfg = run / "checkpoints" / "step_00000002" / "config.json"
+    cfg.write_text(json.dumps({**json.loads(cfg.read_text()), "depth": 100_000}))
+    assert train(data["train"], run, "--max-steps", "4", "--resume") == 2
+    line = one_line(capsys.readouterr().err, "train")
+    assert "depth = 100000" in line and "config.json" in line

@@ -250,7 +250,10 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
         except ckpt_io.CheckpointError as exc:
             raise SetupError(f"--resume: {exc}") from None
         check_resumable(resume_meta, tc.resume)
-        cfg = MAEConfig.from_dict(json.loads((ckpt_io.resolve(tc.resume) / "config.json").read_text()))
+        try:  # sizes bounded before any model is built from it
+            cfg = ckpt_io.read_config(ckpt_io.resolve(tc.resume))
+        except ckpt_io.CheckpointError as exc:
+            raise SetupError(f"--resume: {exc}") from None
     else:
         cfg = make_config(tc.preset, **tc.model)
 

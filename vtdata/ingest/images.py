@@ -12,6 +12,7 @@ import math
 import multiprocessing
 import os
 import struct
+import sys
 import threading
 import warnings
 from collections import deque
@@ -363,14 +364,25 @@ class ImagePool(LocalImages):
                                    initargs=(os.getpid(),))
 
     def _start(self) -> None:
-        try:  # submitting starts every worker process (and waits for the fork server to be up)
-            for f in [self._pool.submit(_ping) for _ in range(self.workers)]:
-                f.result()
-            self._up = True
+        problem = None
+        try:
+            for attempt in range(2):  # a worker killed as the pool starts: start it again, once
+                pool = self._pool
+                try:  # submitting starts every worker process (and waits for the fork server to be up)
+                    for f in [pool.submit(_ping) for _ in range(self.workers)]:
+                        f.result()
+                    self._up = True
+                    return
+                except BrokenProcessPool as exc:
+                    problem = exc
+                    if attempt == 0:
+                        self._restart(pool)
         except Exception as exc:  # noqa: BLE001 (no processes here: the work stays in this process)
-            warnings.warn(f"ingest image workers did not start ({type(exc).__name__}: {exc}); encoding in the main "
-                          "process", RuntimeWarning, stacklevel=1)
+            problem = exc
         finally:
+            if not self._up:
+                sys.stderr.write(f"warning: ingest image workers could not be started ({type(problem).__name__}: "
+                                 f"{problem}); the images are encoded in the main process\n")
             self._ready.set()
 
     def wait_ready(self, timeout: float | None = None) -> bool:
@@ -424,7 +436,7 @@ class ImagePool(LocalImages):
     def _restart(self, broken: ProcessPoolExecutor) -> None:
         """Start the pool again if ``broken`` is still the current one (its other batches fail alike)."""
         if broken is self._pool:
-            broken.shutdown(wait=False, cancel_futures=True)
+            _stop(broken)
             self._pool = self._new_pool()
             self.restarts += 1
 
@@ -458,7 +470,21 @@ class ImagePool(LocalImages):
 
     def close(self) -> None:
         self._boot.join()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._up and not getattr(self._pool, "_broken", False):
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        else:  # a broken pool's surviving workers may never see its terminate: joining them could hang
+            _stop(self._pool)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Shut a (broken) pool down without waiting, killing the worker processes still alive, so that neither
+    this call nor the executor's exit hook waits on a survivor that missed the pool's terminate."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # the executor's own table of workers
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=5)
 
 
 @dataclass

@@ -376,6 +376,8 @@ class ImagePool(LocalImages):
                 except BrokenProcessPool as exc:
                     problem = exc
                     if attempt == 0:
+                        sys.stderr.write(f"warning: an ingest image worker died ({DIED}) as the pool started; "
+                                         "it is started again\n")
                         self._restart(pool)
         except Exception as exc:  # noqa: BLE001 (no processes here: the work stays in this process)
             problem = exc

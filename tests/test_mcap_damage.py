@@ -20,8 +20,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Footer
-from mcap.writer import CompressionType, Writer
 
+from tests.test_readers import rechunk
 from vtdata.cli import main as cli_main
 from vtdata.profiles import detect
 from vtdata.readers import open_source
@@ -31,20 +31,9 @@ _HEAD = struct.Struct("<BQ")
 _FOOTER = 1 + 8 + 8 + 8 + 4
 
 
-def rewrite(src: Path, dst: Path, crcs: bool = True, chunk_size: int = 16 * 1024) -> Path:
-    """The same messages in small zstd chunks; ``crcs`` False: no chunk or summary CRCs."""
-    with open(src, "rb") as fh, open(dst, "wb") as out:
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=crcs)
-        writer.start(profile="ros2", library="test")
-        schemas, channels = {}, {}
-        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-        writer.finish()
-    return dst
+def rewrite(src: Path, dst: Path, crcs: bool = True) -> Path:
+    """The same messages in small zstd chunks (tests/test_readers.py's rechunk)."""
+    return rechunk(src, dst, crcs=crcs)
 
 
 @pytest.fixture(scope="module")

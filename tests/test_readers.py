@@ -156,11 +156,12 @@ def test_find_sources(sessions, tmp_path):
 # -- damage (the tests: test_readers_damage.py) ------------------------------------------------------
 
 
-def rechunk(src: Path, dst: Path, chunk_size: int = 16 * 1024) -> Path:
-    """The same messages with small chunks, so that damage hits one chunk of many."""
+def rechunk(src: Path, dst: Path, chunk_size: int = 16 * 1024, crcs: bool = True) -> Path:
+    """The same messages with small chunks, so that damage hits one chunk of many; ``crcs`` False: no chunk
+    or summary CRCs."""
     with open(src, "rb") as fh, open(dst, "wb") as out:
         reader = make_reader(fh)
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=crcs)
         writer.start(profile="ros2", library="test")
         schemas, channels = {}, {}
         for schema, channel, msg in reader.iter_messages(log_time_order=False):

@@ -31,3 +31,32 @@ def synth_sessions(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("synth")
     return {fmt: synth_session(out / f"s_{fmt}", fmt, seed=7, task="bottle_cap", cfg=SynthConfig(**SMALL)) for fmt in FORMATS}
+
+
+@pytest.fixture(scope="session")
+def s3(tmp_path_factory):
+    """A moto S3 server for the session, its endpoint and test credentials in the environment (for this
+    process and the CLI subprocesses it starts), and a private VTDATA_CACHE."""
+    from tests.s3server import S3_ENV, S3Server
+
+    server = S3Server()
+    saved = {k: os.environ.get(k) for k in (*S3_ENV, "VTDATA_CACHE")}
+    os.environ.update(server.env(), VTDATA_CACHE=str(tmp_path_factory.mktemp("vtdata-cache")))
+    try:
+        yield server
+    finally:
+        server.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture
+def bucket(s3, request):
+    """A new bucket on the session's S3 server; its ``s3://`` URL."""
+    import re
+
+    name = re.sub(r"[^a-z0-9-]", "-", request.node.name.lower())[:40].strip("-") + f"-{os.getpid() % 1000}"
+    return s3.bucket(name)

@@ -21,8 +21,10 @@ import pyarrow.parquet as pq
 
 from vtdata.jpeg import decode_rgb
 from vtdata.layout import load_layout
+from vtdata.store import remote
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
+from vtdata.store.remote import is_url
 from vtdata.tables import table_schema
 
 FILTER_KEYS = {"split": "split", "task": "task_id", "session": "session_id", "round": "round"}
@@ -34,14 +36,24 @@ class StoreError(ValueError):
 
 @dataclass(frozen=True)
 class Store:
-    root: Path
+    """One store: a folder, or a URL on object storage (:mod:`vtdata.store.remote`)."""
+
+    root: Path | str
     manifest: dict
 
     def files(self, kind: str) -> list[str]:
-        return [str(self.root / t["name"]) for t in self.manifest["tables"] if t["kind"] == kind]
+        """Local paths of the ``kind`` table's parts (a remote store's are fetched into the cache)."""
+        entries = [t for t in self.manifest["tables"] if t["kind"] == kind]
+        if is_url(self.root):
+            return [str(remote.fetch(self.path(t["name"]), t["sha256"], t["bytes"])) for t in entries]
+        return [self.path(t["name"]) for t in entries]
 
     def shards(self, split: str | None = None) -> list[dict]:
-        return [dict(s, path=str(self.root / s["name"])) for s in self.manifest["shards"] if split in (None, s["split"])]
+        """The manifest's shard entries with their ``path`` (a URL for a remote store)."""
+        return [dict(s, path=self.path(s["name"])) for s in self.manifest["shards"] if split in (None, s["split"])]
+
+    def path(self, name: str) -> str:
+        return remote.join(self.root, name)
 
 
 def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vtdata.open reads like builtins' open)
@@ -50,10 +62,11 @@ def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vt
         paths = [paths]
     stores, seen = [], set()
     for p in paths:
-        root = Path(p)
-        if root.resolve() in seen:
+        root = str(p).rstrip("/") if is_url(p) else Path(p)
+        key = root if is_url(root) else root.resolve()
+        if key in seen:
             continue  # the same store twice would count its sessions twice
-        seen.add(root.resolve())
+        seen.add(key)
         manifest = load_manifest(root)
         if manifest is None:
             raise StoreError(f"{root}: no {MANIFEST} here; not a vtdex store (make one with `vtdata ingest`)")
@@ -147,9 +160,12 @@ class Dataset:
         return self.sessions.loc[session]
 
     @functools.cache  # noqa: B019 (a dataset lives as long as its caches should)
-    def _frames_index(self, root: Path) -> StatsIndex:
+    def _frames_index(self, root: str) -> StatsIndex:
         """The frames row groups of the store at ``root`` by session (from the Parquet statistics)."""
-        return StatsIndex(next(s for s in self.stores if s.root == root).files("frames"), "session_id")
+        return StatsIndex(self._store(root).files("frames"), "session_id")
+
+    def _store(self, root: str) -> Store:
+        return next(s for s in self.stores if str(s.root) == root)
 
     def session_frames(self, session: str) -> SessionFrames:
         """Where one session's frames are (shards, offsets, keys) and their ``has_mask`` column, in frame
@@ -158,8 +174,8 @@ class Dataset:
 
     @functools.cache  # noqa: B019
     def _locations(self, session: str) -> SessionFrames:
-        root = Path(self._session_row(session)["store"])
-        return session_locations(root, self._frames_index(root), session, columns=["has_mask"])
+        root = str(self._session_row(session)["store"])
+        return session_locations(self._store(root), self._frames_index(root), session, columns=["has_mask"])
 
     def image_bytes(self, session: str, index: int) -> bytes:
         """The stored JPEG of frame ``index`` of ``session``."""

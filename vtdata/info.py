@@ -11,11 +11,11 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from vtdata.display import counts_text, format_duration, session_rows, summary
+from vtdata.store.remote import is_url, join, store_arg
 from vtdata.textable import write_table
 
 BAR = 20
@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(glove minus camera, ms), truncated/repaired flags, dropped counts); and per tactile sensor its activation frequency (share of frames in "
         "contact) and the median and 90th percentile duration of its contact segments.",
     )
-    p.add_argument("stores", nargs="+", type=Path, metavar="STORE", help="store directory (made by vtdata ingest)")
+    p.add_argument("stores", nargs="+", type=store_arg, metavar="STORE",
+                   help="store directory or URL such as s3://bucket/store (made by vtdata ingest)")
     p.add_argument("--max-sessions", type=int, default=50,
                    help="list at most this many sessions (default 50; 0 lists none)")
     p.add_argument("--no-sensors", action="store_true", help="skip the per-sensor table (reads every frame)")
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from vtdata.store.manifest import MANIFEST, ManifestError, load_manifest
 
     for p in args.stores:
-        if not p.is_dir():
+        if not is_url(p) and not p.is_dir():
             print(f"vtdata info: {p}: not a directory; expected a vtdex store (make one with `vtdata ingest`)",
                   file=sys.stderr)
             return 1
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
             if load_manifest(p) is None:
                 raise StoreError(f"{p}: no {MANIFEST} here; not a vtdex store (make one with `vtdata ingest`)")
         except json.JSONDecodeError as exc:
-            print(f"vtdata info: {p / MANIFEST}: not valid JSON ({exc}); not a vtdex store?", file=sys.stderr)
+            print(f"vtdata info: {join(p, MANIFEST)}: not valid JSON ({exc}); not a vtdex store?", file=sys.stderr)
             return 1
         except (StoreError, ManifestError, OSError) as exc:
             print(f"vtdata info: {exc}", file=sys.stderr)

@@ -91,6 +91,7 @@ def fail(command: str, error: Exception | str) -> int:
 def _run_train(args) -> int:
     from vtdata.dataset import StoreError
     from vtdata.store.manifest import ManifestError
+    from vtdata.store.remote import RemoteError
     from vtmae.checkpoint import CheckpointError
     from vtmae.train import NonFiniteLoss, SetupError, TrainConfig, cleanup_distributed, train
 
@@ -108,7 +109,7 @@ def _run_train(args) -> int:
     except NonFiniteLoss as exc:
         print(f"vtmae train: {exc}", file=sys.stderr)
         return 3
-    except (SetupError, StoreError, ManifestError, CheckpointError) as exc:
+    except (SetupError, StoreError, ManifestError, CheckpointError, RemoteError) as exc:
         return fail("train", exc)
     finally:
         cleanup_distributed()

@@ -156,8 +156,12 @@ def open_stores(data: list[str]):
     import vtdata
     from vtdata.store.manifest import MANIFEST
 
+    from vtdata.store.remote import is_url
+
     data = [data] if isinstance(data, (str, Path)) else list(data)
     for d in data:
+        if is_url(d):
+            continue  # vtdata.open names a missing manifest, bucket or credentials in one line
         p = Path(d)
         if not p.is_dir():
             raise SetupError(f"--data {d}: no such store folder" if not p.exists() else

@@ -14,6 +14,7 @@ from vtdata.layout import load_layout
 from vtdata.readers import SourceError
 from vtdata.readers.discover import survey
 from vtdata.store.lock import StoreLock, StoreLocked
+from vtdata.store.remote import is_url, store_arg
 from vtdata.store.writer import StoreMismatch
 from vtdata.textable import write_table
 
@@ -39,7 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("sources", nargs="+", type=Path, help="recording files or folders")
-    p.add_argument("--out", required=True, type=Path, default=argparse.SUPPRESS, help="store folder (created or appended to)")
+    p.add_argument("--out", required=True, type=store_arg, default=argparse.SUPPRESS,
+                   help="store folder, or a URL on object storage such as s3://bucket/store (created or appended to; "
+                        "credentials and endpoint from the AWS environment: docs/scale.md)")
     p.add_argument("--workers", type=int, default=1, help="processes for the image work (decode, resize, encode: most of an ingest's time); "
                    "one process reads, aligns and writes, so the store's bytes do not depend on N")
     add_flags(p, IngestOptions)
@@ -95,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
         for line in mistakes[:-1]:
             print(f"{PROG}: {line}", file=sys.stderr)
         usage_error(PROG, mistakes[-1])
+    if args.force and is_url(args.out):
+        usage_error(PROG, f"--force: {args.out} is on object storage, where a store is not moved aside; remove its "
+                          "prefix with your storage's tools, or ingest into a new URL")
     if args.force:
         try:
             backup, removed = _move_aside(args.out)

@@ -27,6 +27,7 @@ from vtdata.readers import SourceError, open_source
 from vtdata.readers.discover import Found, survey
 from vtdata.store.lock import StoreLock
 from vtdata.store.manifest import MANIFEST, load_manifest
+from vtdata.store.remote import RemoteLock, is_url
 from vtdata.store.staged import StagedTable
 from vtdata.store.writer import RowError, Writer
 
@@ -195,9 +196,9 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
         raise SourceError("; ".join(mistakes))
     sources = found.candidates
     report.warnings += [f"{p}: no recordings (*.mcap, *.bag, rosbag2 folders) in this folder" for p in found.empty]
-    created = _first_missing(Path(store))
+    created = None if is_url(store) else _first_missing(Path(store))
     disable = None if progress is None else not progress
-    lock = StoreLock(store).acquire()
+    lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     try:
         writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock)
         try:

@@ -44,5 +44,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     fsync_dir(path.parent)
 
 
+def json_bytes(doc: dict) -> bytes:
+    """A JSON document as the store writes it (manifests locally and on object storage alike)."""
+    return (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode()
+
+
 def atomic_write_json(path: Path, doc: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, json_bytes(doc))

@@ -9,6 +9,8 @@ from pathlib import Path
 import jsonschema
 
 from vtdata.contract import load_json
+from vtdata.store import remote
+from vtdata.store.remote import is_url
 from vtdata.tables import TABLES, store_schema_version
 
 MANIFEST = "manifest.json"
@@ -43,8 +45,16 @@ def validate_manifest(doc: dict, source: str = MANIFEST) -> None:
 def read_manifest(path: str | Path) -> dict:
     """The JSON document of a manifest file, unvalidated; :class:`ManifestError` in one line naming the
     file when it is not JSON (``OSError`` when it cannot be read, FileNotFoundError included)."""
-    path = Path(path)
-    data = path.read_bytes()
+    if is_url(path):
+        data = remote.cat(str(path))
+    else:
+        path = Path(path)
+        data = path.read_bytes()
+    return parse_manifest(data, path)
+
+
+def parse_manifest(data: bytes, path) -> dict:
+    """:func:`read_manifest` of bytes read from ``path``."""
     try:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -74,11 +84,19 @@ def stale_temporaries(root: str | Path) -> list[Path]:
 
 
 def load_manifest(root: str | Path) -> dict | None:
-    """The validated manifest of the store at ``root``; None when there is none (not a store yet)."""
-    path = Path(root) / MANIFEST
-    if not path.exists():
-        return None
-    doc = read_manifest(path)
+    """The validated manifest of the store at ``root`` (a folder or a URL); None when there is none (not
+    a store yet)."""
+    if is_url(root):
+        path = remote.join(root, MANIFEST)
+        data = remote.read_optional(path)
+        if data is None:
+            return None
+        doc = parse_manifest(data, path)
+    else:
+        path = Path(root) / MANIFEST
+        if not path.exists():
+            return None
+        doc = read_manifest(path)
     validate_manifest(doc, source=str(path))
     if doc["schema_version"] > SCHEMA_VERSION:
         raise ManifestError(f"{path}: store schema version {doc['schema_version']} is newer than this vtdex reads "

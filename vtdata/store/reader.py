@@ -26,6 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vtdata.jpeg import jpeg_size
+from vtdata.store import remote
 
 STRING_FIELDS = ("key", "session_id")
 
@@ -92,9 +93,10 @@ class SessionFrames:
             raise IndexError(f"session {session} has {len(self)} frames; index {index} is out of range")
 
 
-def session_locations(root, index: StatsIndex, session: str, columns: Sequence[str] = ()) -> SessionFrames:
-    """:class:`SessionFrames` of ``session`` from a store's frames ``index`` (by ``session_id``), with
-    any further frames ``columns`` in ``.table``. Reads that session's row group only."""
+def session_locations(store, index: StatsIndex, session: str, columns: Sequence[str] = ()) -> SessionFrames:
+    """:class:`SessionFrames` of ``session`` from ``store``'s frames ``index`` (by ``session_id``), with
+    any further frames ``columns`` in ``.table``. Reads that session's row group only. ``store`` has
+    ``path(name)`` (:class:`vtdata.dataset.Store`); its shard paths are URLs for a remote store."""
     cols = ["frame_index", "shard", "image_offset", "image_bytes", "key", *columns]
     t = read_rows(index.lookup(session), cols, "session_id", session).sort_by("frame_index")
     if t.num_rows == 0:
@@ -102,13 +104,23 @@ def session_locations(root, index: StatsIndex, session: str, columns: Sequence[s
     shards = t["shard"].to_pylist()
     names = sorted(set(shards))
     pos = {n: k for k, n in enumerate(names)}
-    return SessionFrames([str(root / n) for n in names], np.array([pos[s] for s in shards]),
+    return SessionFrames([store.path(n) for n in names], np.array([pos[s] for s in shards]),
                          t["image_offset"].to_numpy(), t["image_bytes"].to_numpy(), t["key"].to_pylist(), t)
 
 
 def member_index(path: str) -> dict[str, tuple[int, int]]:
-    """``{member name: (data offset, size)}`` of a shard, from one pass over its tar headers.
-    Raises ``tarfile.TarError`` / ``OSError`` when the shard is not a readable tar."""
+    """``{member name: (data offset, size)}`` of a shard, from one pass over its tar headers (of a URL:
+    read through the remote filesystem, headers only). Raises ``tarfile.TarError`` / ``OSError`` when
+    the shard is not a readable tar."""
+    if remote.is_url(path):
+        fs, inner = remote.filesystem(path)
+        try:
+            with fs.open(inner, "rb", block_size=1 << 16) as fh, tarfile.open(fileobj=fh, mode="r:") as tar:
+                return {m.name: (m.offset_data, m.size) for m in tar if m.isfile()}
+        except tarfile.TarError:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise remote.explain(path, "reading its tar headers", exc) from None
     with tarfile.open(path, "r:") as tar:
         return {m.name: (m.offset_data, m.size) for m in tar if m.isfile()}
 
@@ -121,6 +133,8 @@ class ShardFiles:
         self._members: dict[str, dict[str, tuple[int, int]]] = {}
 
     def read(self, path: str, offset: int, size: int) -> bytes:
+        if remote.is_url(path):  # one ranged read, never the whole shard
+            return remote.cat(path, int(offset), int(offset) + int(size))
         fh = self._files.get(path)
         if fh is None:
             fh = self._files[path] = builtins.open(path, "rb")  # noqa: SIM115 (kept open; see close())
@@ -143,12 +157,20 @@ class ShardFiles:
 # -- the training loader's view of a shard --------------------------------------------------------------------
 @dataclass(frozen=True)
 class ShardSource:
-    """A shard and the ``frames`` row groups that describe its samples (found once, from Parquet statistics)."""
+    """A shard and the ``frames`` row groups that describe its samples (found once, from Parquet
+    statistics). ``path`` is a URL for a remote store's shard: :meth:`local` fetches it whole into the
+    cache (checked against the manifest's ``sha256`` and ``bytes``)."""
 
     path: str
     name: str
     samples: int
     row_groups: tuple[tuple[str, tuple[int, ...]], ...]
+    sha256: str = ""
+    bytes: int = 0
+
+    def local(self) -> str:
+        """A local file with the shard's bytes."""
+        return str(remote.fetch(self.path, self.sha256, self.bytes)) if remote.is_url(self.path) else self.path
 
     def first_image_size(self) -> tuple[int, int]:
         """(height, width) of the shard's first stored frame, from its JPEG header."""
@@ -156,6 +178,8 @@ class ShardSource:
         t = pq.ParquetFile(f).read_row_group(rgs[0], columns=["image_offset", "image_bytes"]).slice(0, 1).to_pylist()[0]
         if t["image_bytes"] == 0:
             raise ValueError(f"{self.path}: stored without an image (a store without camera); leave 'image' out of fields")
+        if remote.is_url(self.path):
+            return jpeg_size(remote.cat(self.path, t["image_offset"], t["image_offset"] + t["image_bytes"]))
         with open(self.path, "rb") as fh:
             fh.seek(t["image_offset"])
             return jpeg_size(fh.read(t["image_bytes"]))
@@ -170,7 +194,7 @@ def shard_sources(stores: Sequence, split: str) -> list[ShardSource]:
     for store in stores:
         index = StatsIndex(store.files("frames"), "shard")
         for s in store.shards(split):
-            out.append(ShardSource(s["path"], s["name"], s["samples"], tuple(index.lookup(s["name"]))))
+            out.append(ShardSource(s["path"], s["name"], s["samples"], tuple(index.lookup(s["name"])), s["sha256"], s["bytes"]))
     return sorted(out, key=lambda s: s.path)
 
 
@@ -189,7 +213,8 @@ class OpenShard:
         self.size = table["image_bytes"].to_numpy()
         self.keys = table["key"].to_pylist()
         self.columns = {c: batch_column(table, c) for c in columns}
-        with open(src.path, "rb") as fh:
+        self.local = src.local()
+        with open(self.local, "rb") as fh:
             self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         bad = (self.offset < 0) | (self.offset + self.size > len(self.mm))
         if bad.any():
@@ -202,7 +227,7 @@ class OpenShard:
         """(offset, size) per row of each member extension."""
         row_of = {k: i for i, k in enumerate(self.keys)}
         found = {e: (np.full(self.n, -1, np.int64), np.zeros(self.n, np.int64)) for e in exts}
-        for name, (off, size) in member_index(self.src.path).items():
+        for name, (off, size) in member_index(self.local).items():
             key, _, ext = name.partition(".")
             if ext in found and key in row_of:
                 found[ext][0][row_of[key]], found[ext][1][row_of[key]] = off, size

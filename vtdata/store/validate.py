@@ -29,16 +29,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vtdata.jpeg import decode_rgb, jpeg_size
+from vtdata.store import remote
 from vtdata.store.files import sha256_file
 from vtdata.store.manifest import (
     MANIFEST,
     SCHEMA_VERSION,
     ManifestError,
+    parse_manifest,
     read_manifest,
     stale_temporaries,
     validate_manifest,
 )
 from vtdata.store.reader import ShardFiles, member_index
+from vtdata.store.remote import is_url, store_arg
 from vtdata.tables import table_schema
 
 MAX_PER_SHARD = 10
@@ -49,7 +52,12 @@ _SPLITS = ("train", "val")
 
 
 def validate_store(root: str | Path, check_images: bool = True, deep: bool = False) -> list[str]:
-    """All problems found (empty when the store is sound), one line each. ``deep``: see the module."""
+    """All problems found (empty when the store is sound), one line each. ``deep``: see the module.
+
+    A URL (a store on object storage) is downloaded whole into a local mirror in the cache and checked
+    there (every byte is read either way); the lines name the URL."""
+    if is_url(root):
+        return _validate_remote(str(root).rstrip("/"), check_images, deep)
     root = Path(root)
     path = root / MANIFEST
     try:
@@ -95,6 +103,26 @@ def validate_store(root: str | Path, check_images: bool = True, deep: bool = Fal
     if deep:
         _deep(root, doc, sessions, problems)
     return problems
+
+
+def _validate_remote(url: str, check_images: bool, deep: bool) -> list[str]:
+    where = remote.join(url, MANIFEST)
+    try:
+        data = remote.read_optional(where)
+    except remote.RemoteError as exc:
+        return [str(exc)]
+    if data is None:
+        return [f"{where}: missing (not a vtdex store?)"]
+    try:
+        doc = parse_manifest(data, where)
+        validate_manifest(doc, source=where)
+        local = remote.mirror(url, data, doc)
+    except ManifestError as exc:
+        return exc.lines()
+    except remote.RemoteError as exc:
+        return [str(exc)]
+    prefix = str(local)
+    return [line.replace(prefix, url) for line in validate_store(local, check_images, deep)]
 
 
 def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, dict], list[dict]]:
@@ -395,7 +423,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "row counts, one row group per session, shard sample counts, splits and image offsets, per-session "
                        "frame counts in the tables and the shards, stale temporary manifests. Exits 1 and lists the "
                        "first 20 problems when anything is wrong.")
-    p.add_argument("store", type=Path)
+    p.add_argument("store", type=store_arg, help="store folder or URL (s3://bucket/store)")
     p.add_argument("--deep", action="store_true",
                    help="also read every column of every table and every member of every sample (each image "
                    "decoded, each .npy and json member compared with its frames row), and compare splits and frame "
@@ -413,7 +441,7 @@ def run(args: argparse.Namespace) -> int:
         if len(problems) > 20:
             print(f"  ... and {len(problems) - 20} more", file=sys.stderr)
         return 1
-    doc = read_manifest(args.store / MANIFEST)
+    doc = read_manifest(remote.join(args.store, MANIFEST))
     print(f"{args.store}: ok ({len(doc['sessions'])} sessions, {doc.get('counts', {}).get('frames', 0)} frames, "
           f"{len(doc['shards'])} shards{', deep' if args.deep else ''})")
     return 0

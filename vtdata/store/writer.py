@@ -27,6 +27,7 @@ import functools
 import io
 import itertools
 import os
+import shutil
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -35,9 +36,10 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vtdata.store.files import atomic_write_json, fsync_dir, sha256_file
+from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
+from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder
 from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
@@ -112,16 +114,37 @@ class Writer:
     and released at the end of the ``with`` block (or by :meth:`close` of a writer used without one);
     a caller that holds the lock already passes it as ``lock`` and releases it itself. ``image_size``
     other than the manifest's (a store's frames are all of one size), or another ``layout``, raises
-    :class:`StoreMismatch` before anything is written."""
+    :class:`StoreMismatch` before anything is written.
+
+    ``root`` may be a URL (``s3://bucket/store``): the writer stages its parts in a local folder and
+    uploads each publishing's parts before the manifest (:mod:`vtdata.store.remote`); its lock is then
+    a :class:`~vtdata.store.remote.RemoteLock`."""
 
     def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
                  created_by: str = "vtdata", image_size: tuple[int, int] | None = None,
-                 lock: StoreLock | None = None):
-        self.root = Path(root)
+                 lock: StoreLock | RemoteLock | None = None):
+        self.url = str(root).rstrip("/") if is_url(root) else None
+        self.where = self.url or str(root)  # what messages name
         self.shard_bytes = int(shard_bytes)
         self._own_lock = lock is None
-        self._lock = StoreLock(self.root).acquire() if lock is None else lock
+        self._on_publish = None
+        if self.url:
+            self._lock = RemoteLock(self.url).acquire() if lock is None else lock
         self._in_with = False
+        try:
+            if self.url:
+                published = load_manifest(self.url)
+                self.root = staging_folder(self.url)
+                if published:
+                    (self.root / MANIFEST).write_bytes(json_bytes(published))
+                self._on_publish = Publisher(self.url, self.root, published or {"shards": [], "tables": []})
+            else:
+                self.root = Path(root)
+                self._lock = StoreLock(self.root).acquire() if lock is None else lock
+        except BaseException:
+            if self.url:
+                self.release()
+            raise
         try:
             self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size)
             self._check_matches(layout, image_size)
@@ -142,11 +165,11 @@ class Writer:
 
     def _check_matches(self, layout: str, image_size: tuple[int, int] | None) -> None:
         if self.manifest["layout"] != layout:
-            raise StoreMismatch(f"{self.root}: store layout is {self.manifest['layout']!r}, not {layout!r}")
+            raise StoreMismatch(f"{self.where}: store layout is {self.manifest['layout']!r}, not {layout!r}")
         stored = self.manifest.get("image_size")
         if image_size and stored and list(image_size) != list(stored):
             h, w = stored
-            raise StoreMismatch(f"{self.root}: the store holds {h}x{w} images, not {image_size[0]}x{image_size[1]}: "
+            raise StoreMismatch(f"{self.where}: the store holds {h}x{w} images, not {image_size[0]}x{image_size[1]}: "
                                 "frames of another size are not appended (a store's images are all of one size)")
 
     def _remove_stale_temporaries(self) -> None:
@@ -158,7 +181,10 @@ class Writer:
                     tmp.unlink(missing_ok=True)
 
     def release(self) -> None:
-        """Release the store's lock (if this writer took it); :meth:`close` first, or what is unpublished is lost."""
+        """Release the store's lock (if this writer took it); :meth:`close` first, or what is unpublished is
+        lost. A remote store's writer also removes its staging folder."""
+        if self.url and getattr(self, "root", None) is not None:
+            shutil.rmtree(self.root, ignore_errors=True)
         if self._own_lock:
             self._lock.release()
 
@@ -191,7 +217,7 @@ class Writer:
         if not isinstance(sid, str) or not sid:
             raise ValueError(f"a session needs a session_id (a non-empty string), got {sid!r}")
         if sid in self._known:
-            raise ValueError(f"session {sid} is already in {self.root} (ingest skips it unless --force)")
+            raise ValueError(f"session {sid} is already in {self.where} (ingest skips it unless --force)")
         shard = self._shard(split)
         start_pos, start_samples = shard.pos, shard.samples
         rows = FrameRows()
@@ -359,6 +385,8 @@ class Writer:
         counts["frames"] = counts.get("frames", 0) + sum(p.frames.num_rows for p in pending)
         self.manifest["schema_version"] = SCHEMA_VERSION  # parts of earlier versions stay readable as they are
         validate_manifest(self.manifest, source=str(self.root / MANIFEST))
+        if self._on_publish is not None:  # a remote store: its parts, then its manifest, uploaded first
+            self._on_publish(self.manifest)
         atomic_write_json(self.root / MANIFEST, self.manifest)
         for p in pending:
             if isinstance(p.streams, StagedTable):

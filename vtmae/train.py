@@ -155,7 +155,6 @@ def open_stores(data: list[str]):
     wrong first: a path that does not exist, a folder of recordings instead of a store, no train split."""
     import vtdata
     from vtdata.store.manifest import MANIFEST
-
     from vtdata.store.remote import is_url
 
     data = [data] if isinstance(data, (str, Path)) else list(data)

@@ -7,7 +7,7 @@ content-addressed cache (``$VTDATA_CACHE``, default ``~/.cache/vtdata``): every 
 (the loader's memory-mapped shards, Parquet footers by statistics, ``vtdata validate``) then reads them
 unchanged, and since a part rewritten on the remote has another sha256 the cache is never stale.
 ``ds.image`` reads one JPEG with a ranged read at its recorded offset, never the whole shard. The cache
-is bounded by ``$VTDATA_CACHE_BYTES`` (e.g. ``20G``; least recently used objects are removed first).
+is bounded by ``$VTDATA_CACHE_BYTES`` (e.g. ``20G``; least recently used shards are removed first).
 
 Writing. ``vtdata.Writer(URL)`` writes into a local staging folder; each time it publishes, the new
 parts are uploaded under their final names and the manifest is put last (one PUT, which object storage
@@ -70,8 +70,10 @@ def filesystem(url: str):
     import fsspec.core
 
     kwargs = {}
-    if url.startswith(("s3://", "s3a://")) and os.environ.get("AWS_ENDPOINT_URL"):
-        kwargs["endpoint_url"] = os.environ["AWS_ENDPOINT_URL"]  # botocore's own variable; also keys fsspec's instance cache
+    if url.startswith(("s3://", "s3a://")):
+        kwargs["use_listings_cache"] = False  # other processes write the store: a cached listing would hide their objects
+        if os.environ.get("AWS_ENDPOINT_URL"):
+            kwargs["endpoint_url"] = os.environ["AWS_ENDPOINT_URL"]  # botocore's own variable; also keys fsspec's instance cache
     try:
         return fsspec.core.url_to_fs(url, **kwargs)
     except (ImportError, ValueError) as exc:
@@ -202,12 +204,14 @@ def fetch(url: str, sha256: str, size: int, limit: int | None = None) -> Path:
 
 
 def evict(limit: int | None, keep: Path | None = None) -> int:
-    """Remove least recently used cached objects until the cache holds at most ``limit`` bytes (never
-    ``keep``); returns the bytes removed. A removed shard that a loader has memory-mapped stays readable."""
+    """Remove least recently used cached shards until the cached shards hold at most ``limit`` bytes
+    (never ``keep``); returns the bytes removed. Table parts are not counted and stay (an open dataset
+    reads them by path; they are a small share of a store). A removed shard that a loader has
+    memory-mapped stays readable."""
     if limit is None:
         return 0
     files = []
-    for f in (cache_root() / "objects").glob("*/*"):
+    for f in (cache_root() / "objects").glob("*/*.tar"):
         try:
             st = f.stat()
         except FileNotFoundError:

@@ -46,6 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes for the image work (decode, resize, encode: most of an ingest's time); "
                    "one process reads, aligns and writes, so the store's bytes do not depend on N")
     add_flags(p, IngestOptions)
+    p.add_argument("--ray", action="store_true",
+                   help="read the recordings on a Ray cluster, one task per recording (a local one is started unless "
+                        "--ray-address is given; --workers N gives it N CPUs); this machine writes the store, byte-identical to an ingest without "
+                        "--ray. The recordings must be readable by every node at the same path (docs/scale.md)")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="the Ray cluster to use (implies --ray): host:port of its head, or 'auto' for the cluster "
+                        "this machine belongs to")
     p.add_argument("--force", action="store_true", help="rebuild: move an existing store aside to OUT.bak-N and ingest afresh")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -110,8 +117,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"--force: the previous store is kept at {backup}", file=sys.stderr)
         for p in removed:
             print(f"--force: removed the older backup {p} (the newest {KEEP_BACKUPS} are kept)", file=sys.stderr)
+    progress = False if args.no_progress else None
     try:
-        report = ingest(found, args.out, opts, workers=args.workers, progress=False if args.no_progress else None)
+        if args.ray or args.ray_address:
+            try:
+                from vtdata.ingest.cluster import ingest_ray
+            except ImportError as exc:
+                usage_error(PROG, f"--ray needs Ray ({exc}); pip install 'ray>=2.40' (or the vtdex[scale] extra)")
+            report = ingest_ray(found, args.out, opts, address=args.ray_address, progress=progress,
+                                num_cpus=args.workers if args.workers > 1 else None)
+        else:
+            report = ingest(found, args.out, opts, workers=args.workers, progress=progress)
     except StoreLocked as exc:
         usage_error(PROG, str(exc))
     except StoreMismatch as exc:

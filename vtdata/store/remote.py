@@ -41,7 +41,8 @@ _CHUNK = 8 << 20
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([KMGT]?)i?B?\s*$", re.I)
 FAULT_ENV = "VTDATA_FAULT"
 """Fault injection for tests only: ``before-manifest`` ends the process (exit 137, as kill -9 would)
-after a publishing's parts are uploaded and before its manifest is put."""
+after a publishing's parts are uploaded and before its manifest is put; ``task-dies-once:MARKER``
+ends the first Ray ingest task's worker (:mod:`vtdata.ingest.cluster`)."""
 
 
 class RemoteError(OSError):

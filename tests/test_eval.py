@@ -143,3 +143,16 @@ def test_eval_of_the_scripted_hand_matches_direct_rollouts_with_successes(tmp_pa
     row = summary["results"][0]
     assert row["success"] == pytest.approx(len(wins) / len(eps))
     assert row["completion_s"] == pytest.approx(np.mean(wins) / 60)
+
+
+def test_eval_on_ray_gives_the_episodes_of_one_machine(tmp_path):
+    """Each (task, object) group as a Ray task on a local 2-CPU cluster: the same episodes."""
+    from vtpolicy.evaluation.policies import ScriptedPolicy
+
+    out = {}
+    for ray in (False, True):
+        evaluate([ScriptedPolicy()], ["faucet"], ["train", "heldout"], [0], 3, tmp_path / str(ray), envs=2,
+                 episode_steps=120, progress=False, ray=ray)
+        out[ray] = pd.read_csv(tmp_path / str(ray) / "episodes.csv")
+    pd.testing.assert_frame_equal(out[False], out[True])
+    assert out[True]["object"].nunique() > 1  # several groups, several tasks

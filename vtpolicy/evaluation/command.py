@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -45,6 +46,11 @@ def register(sub) -> None:
     p.add_argument("--episode-steps", type=int, help="episode length (default: the task's, 600)")
     p.add_argument("--envs", type=int, default=2, help="parallel environments (default: 2)")
     p.add_argument("--video", action="store_true", help="write the first episode of each task and split as MP4")
+    p.add_argument("--ray", action="store_true",
+                   help="run each (task, object) group of episodes as a Ray task, on a local cluster started for the "
+                        "run unless --ray-address is given; the same episodes and results as without --ray")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="the Ray cluster to use (implies --ray): host:port of its head, or 'auto'")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
@@ -63,7 +69,8 @@ def _seeds(text: str) -> list[int]:
 
 def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: list[int], episodes: int,
              out: Path, envs: int = 2, lighting: bool = False, randomize: bool = False,
-             episode_steps: int | None = None, video: bool = False, progress: bool = True) -> dict:
+             episode_steps: int | None = None, video: bool = False, progress: bool = True,
+             ray: bool = False, ray_address: str | None = None) -> dict:
     import pandas as pd
     from tqdm import tqdm
 
@@ -96,13 +103,28 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
                sys.stderr.isatty() else 0.1)
     rows = []
     t0 = time.perf_counter()
-    try:
-        for pol, sweep, jobs in plans:
-            opts.video_per_group = 1 if (video and sweep == "nominal") else 0
-            for ep in rollout.run(pol, jobs, opts, bar.update):
-                rows.append({**ep.row(), "config": config_of[id(pol)], "sweep": sweep})
-    finally:
-        bar.close()
+    if (ray or ray_address) and video:
+        raise ValueError("--video is written by a one-machine evaluation; leave out --ray for videos")
+    if ray or ray_address:
+        from vtpolicy.evaluation.cluster import cluster
+
+        ray_context = cluster(ray_address)
+    else:
+        ray_context = contextlib.nullcontext()
+    with ray_context:
+        try:
+            for pol, sweep, jobs in plans:
+                opts.video_per_group = 1 if (video and sweep == "nominal") else 0
+                if ray or ray_address:
+                    from vtpolicy.evaluation.cluster import run_ray
+
+                    done = run_ray(pol, jobs, opts, bar.update, address=ray_address)
+                else:
+                    done = rollout.run(pol, jobs, opts, bar.update)
+                for ep in done:
+                    rows.append({**ep.row(), "config": config_of[id(pol)], "sweep": sweep})
+        finally:
+            bar.close()
     df = pd.DataFrame(rows)
     df.to_csv(out / "episodes.csv", index=False)
     nominal = df[df["sweep"] == "nominal"]
@@ -144,7 +166,7 @@ def run(args) -> int:
     try:
         summary = evaluate(policies, args.tasks, splits, seeds, args.episodes, Path(args.out), args.envs,
                            args.lighting == "sweep", args.randomize, args.episode_steps, args.video,
-                           not args.no_progress)
+                           not args.no_progress, args.ray, args.ray_address)
     except ValueError as e:
         print(f"vtpolicy eval: {e}", file=sys.stderr)
         return 2

@@ -258,3 +258,15 @@ def test_humanlike_compares_rounds_with_a_reference_store(run, tmp_path, capsys)
     assert "lever: KDE MSE" in capsys.readouterr().out
     assert main(["humanlike", "--rollouts", rounds[0], "--reference", rounds[0].replace("round_000", "nothing"),
                  "--out", str(tmp_path / "x")]) == 2
+
+
+def test_rollouts_on_ray_write_the_same_round_stores(run, experts, tmp_path):
+    """--ray: each task's episodes as a Ray task on a local cluster; the round stores are the bytes of
+    the one-machine run's (the first round: same student, same seeds)."""
+    out = tmp_path / "ray"
+    distill(_cfg(out, experts, rounds=1, ray=True), command=["test"], log=lambda *_: None)
+    mine, theirs = out / "rounds" / "round_000", run / "rounds" / "round_000"
+    files = sorted(p.relative_to(mine) for p in mine.rglob("*") if p.is_file() and p.name != ".vtdata.lock")
+    assert files and files == sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file() and p.name != ".vtdata.lock")
+    for f in files:
+        assert (mine / f).read_bytes() == (theirs / f).read_bytes(), f

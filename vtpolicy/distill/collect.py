@@ -69,34 +69,50 @@ def shared_features(student, expert) -> bool:
 
 def collect_round(student, experts: dict, store: Path, round_: int, beta: float, episodes: int, envs: int,
                   seed: int, env_kwargs: dict, jpeg_quality: int = 90,
-                  progress: Callable[[int], None] | None = None) -> RoundResult:
-    """Run ``episodes`` episodes per expert task and write them to the store at ``store``."""
+                  progress: Callable[[int], None] | None = None, ray: bool = False,
+                  ray_address: str | None = None) -> RoundResult:
+    """Run ``episodes`` episodes per expert task and write them to the store at ``store`` (a folder or
+    a URL). ``ray``: each task's episodes run as a Ray task (its own ``envs`` environments) on the
+    cluster at ``ray_address`` (or a local one); the driver writes the same store as without."""
     image_size = max(student.image_size, *(e.image_size for e in experts.values()))
     sizes = {p.image_size for p in [student, *experts.values()] if p.image_size}
     if len(sizes) > 1:
         raise ValueError(f"the student and experts need cameras of different sizes ({sorted(sizes)} px); "
                          "use encoders of one image size")
     result = RoundResult(round_, beta)
+    tasks = sorted(experts, key=lambda t: task_info(t).id)
+    args = (episodes, min(envs, episodes), seed, round_, beta, jpeg_quality, image_size, env_kwargs)
     with Writer(store, created_by="vtpolicy distill", image_size=(image_size, image_size) if image_size else None) as w:
-        for task in sorted(experts, key=lambda t: task_info(t).id):
+        if ray or ray_address:
+            from vtpolicy.distill.cluster import task_episodes_ray
+
+            per_task = task_episodes_ray(student, experts, tasks, args, progress, ray_address)
+        else:
+            per_task = (task_episodes(student, experts[t], t, *args, progress=progress) for t in tasks)
+        for task, eps in zip(tasks, per_task):
             result.tasks[task] = tr = TaskRound(task)
-            n = min(envs, episodes)
-            venv = make_vec(task, n, split="train", image_size=image_size, **env_kwargs)
-            try:
-                dt_ns = int(round(1e9 / venv.get_attr("config")[0].control_hz))
-                for start in range(0, episodes, n):
-                    ids = list(range(start, min(start + n, episodes)))
-                    eps = _run_chunk(student, experts[task], venv, task, ids, n, seed, round_, beta,
-                                     jpeg_quality, dt_ns, progress)
-                    for ep in eps:
-                        w.add_session(ep.session, ep.frames)
-                        tr.episodes += 1
-                        tr.successes += int(ep.success)
-                        tr.frames += len(ep.frames)
-                        tr.expert_steps += ep.expert_steps
-            finally:
-                venv.close()
+            for ep in eps:
+                w.add_session(ep.session, ep.frames)
+                tr.episodes += 1
+                tr.successes += int(ep.success)
+                tr.frames += len(ep.frames)
+                tr.expert_steps += ep.expert_steps
     return result
+
+
+def task_episodes(student, expert, task: str, episodes: int, n: int, seed: int, round_: int, beta: float,
+                  jpeg_quality: int, image_size: int, env_kwargs: dict, progress=None) -> list[_Episode]:
+    """The round's ``episodes`` episodes of ``task`` in ``n`` vector environments, in episode order."""
+    venv = make_vec(task, n, split="train", image_size=image_size, **env_kwargs)
+    out: list[_Episode] = []
+    try:
+        dt_ns = int(round(1e9 / venv.get_attr("config")[0].control_hz))
+        for start in range(0, episodes, n):
+            ids = list(range(start, min(start + n, episodes)))
+            out += _run_chunk(student, expert, venv, task, ids, n, seed, round_, beta, jpeg_quality, dt_ns, progress)
+    finally:
+        venv.close()
+    return out
 
 
 @dataclass

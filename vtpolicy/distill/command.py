@@ -61,6 +61,11 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="RUN", help="run directory")
     p.add_argument("--overwrite", action="store_true", help="replace a distill run already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bars or progress lines")
+    p.add_argument("--ray", action="store_true",
+                   help="each task's rollouts of a round as a Ray task (a local cluster unless --ray-address); the "
+                        "rounds' stores are the same as without --ray")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="the Ray cluster to use (implies --ray): host:port of its head, or 'auto'")
     p.set_defaults(func=run)
 
 
@@ -98,7 +103,8 @@ def run(args) -> int:
                         rounds=args.rounds, steps_per_round=args.steps_per_round, envs=args.envs, beta=beta,
                         hidden=args.hidden, activation=args.activation, train_steps=args.train_steps,
                         batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers,
-                        randomize=not args.no_randomize, env=env, progress=not args.no_progress)
+                        randomize=not args.no_randomize, env=env, progress=not args.no_progress, ray=args.ray,
+                        ray_address=args.ray_address)
     try:
         final = distill(cfg, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]])
     except (RunMismatch, FileNotFoundError, PolicyError, ValueError) as e:

@@ -69,6 +69,9 @@ class DistillConfig:
     randomize: bool = True
     env: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
+    ray: bool = False
+    """Each task's rollouts of a round as a Ray task (a local cluster unless ``ray_address``)."""
+    ray_address: str | None = None
 
     def beta_of(self, round_: int) -> float:
         return float(self.beta[min(round_, len(self.beta) - 1)])
@@ -105,7 +108,7 @@ def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
     if (out / CONFIG).is_file() and not overwrite:
         saved = json.loads((out / CONFIG).read_text(encoding="utf-8"))
         mine = dataclasses.asdict(cfg)
-        keep = ("out", "progress", "rounds", "workers")  # what may change between a run and its continuation
+        keep = ("out", "progress", "rounds", "workers", "ray", "ray_address")  # what may change between a run and its continuation
         diff = sorted(k for k in mine if k not in keep and saved.get(k) != mine[k])
         if diff:
             raise RunMismatch(f"{out} holds a distill run with other settings ({', '.join(diff)}); "
@@ -201,7 +204,7 @@ def _round_store(out: Path, r: int, student, experts, cfg: DistillConfig, episod
     total = episodes * len(experts) * int(cfg.env.get("episode_steps") or 600)
     bar = _bar(cfg, total, f"round {r}: collect", "frame")
     result = collect_round(student, experts, tmp, r, cfg.beta_of(r), episodes, cfg.envs, cfg.seed, cfg.env_kwargs(),
-                           progress=bar)
+                           progress=bar, ray=cfg.ray, ray_address=cfg.ray_address)
     problems = validate_store(tmp)
     if problems:
         raise RuntimeError(f"round {r}: the store written to {tmp} does not validate: {problems[0]}")

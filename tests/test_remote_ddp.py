@@ -27,7 +27,7 @@ def _keys_worker(rank: int, world: int, init: str, stores: list[str], out: str) 
     torch.distributed.destroy_process_group()
 
 
-def test_torchrun_trains_from_s3_and_resumes(tmp_path, s3):
+def test_torchrun_trains_from_s3(tmp_path, s3):
     rec = tmp_path / "rec"
     cli("synth", "--sessions", 5, "--seconds", 1.5, "--size", "80x60", "--seed", 21, "--out", rec)
     url = s3.bucket("ddp-store") + "/store"
@@ -56,7 +56,6 @@ def test_torchrun_trains_from_s3_and_resumes(tmp_path, s3):
         assert res.returncode == 0, res.stderr[-3000:]
         return [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
 
-    r0, r1 = torchrun("--max-steps", "3")  # then the job is lost: its nodes are gone, the checkpoint stays
+    r0, r1 = torchrun("--max-steps", "3")
     assert r0["steps"] == r1["steps"] == 3 and r0["weights_sha256"] == r1["weights_sha256"]
-    r0, r1 = torchrun("--max-steps", "5", "--resume")
-    assert r0["steps"] == 5 and r0["steps_run"] == 2 and r0["weights_sha256"] == r1["weights_sha256"]
+    # (resuming a run whose processes were lost: tests/test_mae_train.py, the same code for any --data)

@@ -140,6 +140,19 @@ def test_profiles_load_and_detect_by_type():
     assert ros1 == {"camera": "/usb_cam/image_raw/compressed", "tactile": "/glove/tactile"}
 
 
+def test_optional_roles_are_never_taken_by_message_type_alone():
+    """A second colour camera is not a segmentation mask, a lone String topic is not session info: those
+    roles take the profile's topic or a topic named for them, never a topic of a matching type."""
+    base = {"/cam_front/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+            "/glove/tactile": "vtdex_msgs/msg/Tactile"}
+    roles = detect({**base, "/wrist_view/compressed": "sensor_msgs/msg/CompressedImage",
+                    "/operator/notes": "std_msgs/msg/String"})
+    assert roles == {"camera": "/cam_front/image_raw/compressed", "tactile": "/glove/tactile"}
+    named = detect({**base, "/cam_front/mask/compressed": "sensor_msgs/msg/CompressedImage",
+                    "/recording/session": "std_msgs/msg/String"})
+    assert named["segmentation"] == "/cam_front/mask/compressed" and named["session_info"] == "/recording/session"
+
+
 def test_detect_names_found_topics_when_a_role_is_missing():
     with pytest.raises(ProfileMismatch) as err:
         detect({"/chatter": "std_msgs/msg/String", "/camera/color/image_raw/compressed": "sensor_msgs/msg/CompressedImage"},

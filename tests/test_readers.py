@@ -148,7 +148,9 @@ def test_find_sources(sessions, tmp_path):
     assert rel == sorted(rel) == ["mcap/s_mcap.mcap", "ros1/s_ros1.bag", "ros2-mcap/s_ros2-mcap", "ros2-sqlite3/s_ros2-sqlite3", "split"]
     inner = next((tmp_path / "tree" / "ros2-mcap").rglob("*.mcap"))
     assert find_sources([inner]) == [inner.parent.resolve()]  # a storage file names its bag
-    assert open_source(split).stats.repaired and open_source(split).counts == open_source(sessions["ros2-mcap"][1]).counts
+    bare = open_source(split)  # no metadata.yaml: read from the storage, not a repair
+    assert not bare.stats.repaired and bare.counts == open_source(sessions["ros2-mcap"][1]).counts
+    assert any("no metadata.yaml" in w for w in bare.stats.warnings)
     with pytest.raises(SourceError, match="does not exist"):
         find_sources([tmp_path / "missing"])
 
@@ -244,7 +246,8 @@ def test_samples_metadata_traps(samples_dir):
         convert = open_source(r / storage / "convert_a")
         assert convert.stats.repaired and sum(convert.counts.values()) == 150
         split = open_source(r / storage / "reindex_test_bags" / "multiple_files")
-        assert split.stats.repaired and split.counts == {"/chatter": 3177} and len(split.files()) == 3
+        assert split.counts == {"/chatter": 3177} and len(split.files()) == 3  # no metadata.yaml: not a repair
+        assert not split.stats.repaired and any("no metadata.yaml" in w for w in split.stats.warnings)
         log = [rec.log_ns for rec in split.read({"session_info": "/chatter"})]
         assert len(log) == 3177 and log == sorted(log)
     t = samples_dir / "rosbag2" / "rosbag2_tests" / "resources"

@@ -127,8 +127,10 @@ def test_metadata_disagreeing_with_storage_is_repaired(sessions, tmp_path):
         assert any("disagrees" in w and "/glove/tactile" in w for w in src.stats.warnings)
         assert len(list(src.read({"tactile": "/glove/tactile"}))) == 400
         meta.unlink()
-        src = open_source(bag)
-        assert src.stats.repaired and any("no metadata.yaml" in w for w in src.stats.warnings)
+        src = open_source(bag)  # not a repair: rosbag2 keeps the metadata in the storage too, and it is read there
+        assert not src.stats.repaired and any("no metadata.yaml" in w and "read from the" in w for w in src.stats.warnings)
+        if fmt == "ros2-sqlite3":
+            assert any("read from the database itself" in w for w in src.stats.warnings)
         assert len(list(src.read({"tactile": "/glove/tactile"}))) == 400
 
 

@@ -206,12 +206,16 @@ class Rosbag2Source(Source):
             stats.repaired |= repaired
 
     def _load_metadata(self) -> dict | None:
+        # Without metadata.yaml nothing is repaired: rosbag2 keeps topics, types and messages in the storage
+        # itself (the .db3's tables, the MCAP's channels), which is what is read in any case.
+        kind = "database" if self.path.suffix == ".db3" or any(self.path.glob("*.db3")) else "storage file"
         if self.path.is_file():
-            self._note(f"{self.path}: a bare storage file without metadata.yaml; read directly", repaired=True)
+            self._note(f"{self.path}: a bare rosbag2 storage file without metadata.yaml; topics and types were read from "
+                       f"the {kind} itself")
             return None
         yaml_path = self.path / "metadata.yaml"
         if not yaml_path.is_file():
-            self._note(f"{self.path}: no metadata.yaml; the storage files are read directly", repaired=True)
+            self._note(f"{self.path}: no metadata.yaml; topics and types were read from the {kind} itself")
             return None
         try:
             doc = load_metadata_yaml(yaml_path)

@@ -138,6 +138,14 @@ class RecordingWriter:
         )
         self._emit("camera", "sensor_msgs/msg/CompressedImage", msg, stamp_ns if log_ns is None else log_ns)
 
+    def raw_image(self, stamp_ns: int, data: bytes, height: int, width: int, encoding: str, log_ns: int | None = None,
+                  topic: str = "/camera/color/image_raw", step: int | None = None, frame_id: str = "camera") -> None:
+        """An uncompressed ``sensor_msgs/Image`` frame on the camera role (any encoding, as given)."""
+        msg = self._types["sensor_msgs/msg/Image"](
+            header=self._header(stamp_ns, frame_id), height=height, width=width, encoding=encoding, is_bigendian=0,
+            step=step if step is not None else len(data) // max(height, 1), data=np.frombuffer(data, dtype=np.uint8))
+        self._emit("camera", "sensor_msgs/msg/Image", msg, stamp_ns if log_ns is None else log_ns, topic=topic)
+
     def segmentation(self, stamp_ns: int, labels: np.ndarray, log_ns: int | None = None) -> None:
         """Per-pixel labels (0 background, 1 hand, 2 object) as a PNG CompressedImage."""
         ok, png = cv2.imencode(".png", np.ascontiguousarray(labels, dtype=np.uint8))

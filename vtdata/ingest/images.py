@@ -36,7 +36,18 @@ MAX_IMAGE_PIXELS = 40_000_000
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers (not DHT, JPG, DAC)
-_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}
+_RAW = {  # sensor_msgs/Image encoding -> (bytes per pixel, OpenCV conversion to BGR or None)
+    "rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "rgba8": (4, cv2.COLOR_RGBA2BGR), "bgra8": (4, cv2.COLOR_BGRA2BGR),
+    "mono8": (1, None), "8uc1": (1, None), "8uc3": (3, None),
+    # Bayer mosaics, demosaiced (the pattern names the first row's first two and the second row's pixels)
+    "bayer_rggb8": (1, cv2.COLOR_BayerRGGB2BGR), "bayer_bggr8": (1, cv2.COLOR_BayerBGGR2BGR),
+    "bayer_gbrg8": (1, cv2.COLOR_BayerGBRG2BGR), "bayer_grbg8": (1, cv2.COLOR_BayerGRBG2BGR),
+    # packed 4:2:2 (ROS's yuv422 is UYVY byte order)
+    "yuv422": (2, cv2.COLOR_YUV2BGR_UYVY), "uyvy": (2, cv2.COLOR_YUV2BGR_UYVY), "yuyv": (2, cv2.COLOR_YUV2BGR_YUYV),
+    "yuv422_yuy2": (2, cv2.COLOR_YUV2BGR_YUYV),
+}
+_LOSSLESS_ONLY = ("mono16", "16uc1", "16sc1", "32fc1", "64fc1", "bgr16", "rgb16", "bgra16", "rgba16")
+"""16-bit and float images (depth): never squashed into an 8-bit JPEG, and not stored yet (refused, named)."""
 
 
 def image_bounds(megapixels: float) -> tuple[int, int]:
@@ -121,6 +132,13 @@ def refusal(payload: Image, max_side: int = MAX_IMAGE_SIDE, max_pixels: int = MA
     decoder to refuse (None here); compressed frames that are neither JPEG nor PNG are refused too,
     since their size cannot be read before decoding."""
     if payload.format == "raw":
+        enc = (payload.encoding or "").lower()
+        if enc in _LOSSLESS_ONLY:
+            return (f"sensor_msgs/Image encoding {payload.encoding!r} is 16-bit or float (depth?): it is not squashed into "
+                    "an 8-bit JPEG, and a store keeps no such camera yet; map an 8-bit colour or mono camera")
+        if enc not in _RAW:
+            return (f"sensor_msgs/Image encoding {payload.encoding!r} is not supported (supported: "
+                    f"{', '.join(_RAW)}; or a CompressedImage in JPEG or PNG)")
         kind, h, w = "raw image's", payload.height or 0, payload.width or 0
     else:
         found = declared_size(payload.data)
@@ -148,12 +166,13 @@ def _decode(payload: Image) -> np.ndarray | None:
     """:func:`decode_image` once the size is known to be within bounds."""
     if payload.format == "raw":
         h, w, enc = payload.height or 0, payload.width or 0, (payload.encoding or "").lower()
-        channels = _RAW_CHANNELS.get(enc)
+        channels, conv = _RAW.get(enc, (None, None))
         if channels is None or h * w == 0 or len(payload.data) < h * w * channels:
             return None
         img = np.frombuffer(payload.data, np.uint8)[: h * w * channels].reshape(h, w, channels)
-        conv = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(enc)
-        return cv2.cvtColor(img, conv) if conv is not None else (img[..., 0] if channels == 1 else img)
+        if channels == 1:
+            img = img[..., 0]
+        return cv2.cvtColor(img, conv) if conv is not None else img
     buf = np.frombuffer(payload.data, np.uint8)
     if buf.size == 0:
         return None

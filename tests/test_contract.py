@@ -75,11 +75,12 @@ def test_table_schemas_are_built_from_json():
     assert frames.field("tactile").type == pa.list_(pa.uint8(), 20)
     assert frames.field("tactile_raw").type == pa.list_(pa.float32(), 20)
     assert frames.field("timestamp_ns").type == pa.int64()
-    assert frames.metadata[b"vtdex.schema_version"] == b"2"
+    assert frames.metadata[b"vtdex.schema_version"] == b"3"
     v1 = table_schema("frames", 1)  # an earlier version: the fields added since left out, the rest unchanged
     assert "h_ipl" not in v1.names and "state" not in v1.names and v1.names == [n for n in frames.names if n in v1.names]
-    with pytest.raises(ValueError, match="schema version 3"):
-        table_schema("frames", 3)
+    assert frames.field("tactile").nullable and not table_schema("frames", 2).field("tactile").nullable  # nullable_since 3
+    with pytest.raises(ValueError, match="schema version 4"):
+        table_schema("frames", 4)
     for name in ("sessions", "frames", "streams"):
         doc = json.loads((schemas_dir() / "tables" / f"{name}.json").read_text())
         assert [f["name"] for f in doc["fields"]] == table_schema(name).names
@@ -169,3 +170,31 @@ def test_tactile_message_definition_is_in_schemas():
 
 def test_tasks_have_stable_ids():
     assert task_names() == ["bottle_cap", "faucet", "lever", "tabletop_reorient", "inhand_reorient"]
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda d: d["roles"]["camera"].update(typez=["x/y"]), "roles/camera"),
+    (lambda d: d["roles"].update(force={"topic": "/ft", "types": ["geometry_msgs/msg/WrenchStamped"]}), "roles"),
+    (lambda d: d["roles"]["tactile"].update(topic="glove/tactile"), "roles/tactile/topic"),
+    (lambda d: d.update(layout="glove99"), "layout"),
+    (lambda d: d["roles"].pop("camera"), "roles"),
+])
+def test_a_profile_file_with_a_mistake_is_refused_naming_the_key(tmp_path, edit, key):
+    from vtdata.ingest.options import IngestOptions, OptionError, check_options
+
+    doc = json.loads((schemas_dir() / "profiles" / "glove-ros2.json").read_text())
+    edit(doc)
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(OptionError) as err:
+        check_options(IngestOptions(profile=str(path)))
+    text = str(err.value)
+    assert str(path) in text and f"{key}:" in text and "\n" not in text
+    load_profile.cache_clear()
+
+
+def test_every_built_in_profile_fits_the_profile_schema():
+    from vtdata.profiles import available_profiles, check_profile
+
+    for name in available_profiles():
+        check_profile(json.loads((schemas_dir() / "profiles" / f"{name}.json").read_text()), name)

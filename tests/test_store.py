@@ -21,10 +21,10 @@ from vtdata.store.writer import STREAM_ROWS
 from vtdata.tables import table_schema
 
 
-def _frames(n: int, seed: int):
+def _frames(n: int, seed: int, side: int = 32):
     rng = np.random.default_rng(seed)
     for i in range(n):
-        img = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
+        img = rng.integers(0, 255, (side, side, 3), dtype=np.uint8)
         tac = (rng.random(20) > 0.7).astype(np.uint8)
         raw = rng.random(20).astype(np.float32)
         yield Frame({"timestamp_ns": i * 33_000_000, "tactile": tac.tolist(), "tactile_raw": raw.tolist(), "task_id": 0},
@@ -250,7 +250,10 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
     import shutil
 
     import vtdata
+    from vtdata.store.manifest import SCHEMA_VERSION
 
+    kept = sorted(FIXTURES.glob("store_v*"))
+    assert [p.name for p in kept] == [f"store_v{v}" for v in range(1, SCHEMA_VERSION)]  # one per earlier version
     old = FIXTURES / "store_v1"
     assert json.loads((old / "manifest.json").read_text())["schema_version"] == 1
     assert validate_store(old) == []
@@ -260,15 +263,21 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
     assert ds.sessions["seed"].isna().all() and ds.image(ds.sessions.session_id.iloc[0], 3).shape == (24, 24, 3)
     assert next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=5)))["image"].shape == (5, 3, 24, 24)
     ds.close()
-    # appending writes v2 parts next to the v1 ones; the store is v2 and still validates
-    store = tmp_path / "old"
-    shutil.copytree(old, store)
-    with Writer(store, shard_bytes=10**6) as w:
-        w.add_session(dict(_session(_ids(9)[-1]), seed=5, success=True), _frames(4, 1))
-    doc = json.loads((store / "manifest.json").read_text())
-    assert doc["schema_version"] == 2 and validate_store(store) == []
-    s = vtdata.open(store).sessions
-    assert len(s) == 3 and s["seed"].notna().sum() == 1
+    v2 = vtdata.open(FIXTURES / "store_v2")
+    assert validate_store(FIXTURES / "store_v2") == [] and len(v2) == 41
+    assert v2.sessions["frames_stamp_fallback"].isna().all()  # added in v3: null in a v2 store
+    assert v2.sessions["seed"].notna().sum() == 1 and v2.frames(pandas=True).h_ipl.notna().sum() == 6
+    assert next(iter(v2.torch("train", fields=("image", "tactile"), batch_size=4)))["tactile"].shape == (4, 20)
+    # appending writes current parts next to the old ones; the store takes the current version and validates
+    for version in range(1, SCHEMA_VERSION):
+        store = tmp_path / f"old{version}"
+        shutil.copytree(FIXTURES / f"store_v{version}", store)
+        with Writer(store, shard_bytes=10**6) as w:
+            w.add_session(dict(_session(_ids(9)[-1]), seed=5, success=True, image_height=24, image_width=24), _frames(4, 1, 24))
+        doc = json.loads((store / "manifest.json").read_text())
+        assert doc["schema_version"] == SCHEMA_VERSION and validate_store(store) == [], version
+        s = vtdata.open(store).sessions
+        assert s["seed"].notna().sum() == (1 if version == 1 else 2)
 
 
 def test_a_store_of_a_newer_version_is_refused_by_name(tmp_path):

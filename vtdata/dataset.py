@@ -214,6 +214,9 @@ class Dataset:
             if f.num_rows == 0:
                 continue
             t = f["timestamp_ns"].to_numpy()
+            if n_sensors == 0 or f["tactile"].null_count == f.num_rows:  # a store or session without touch
+                total += len(t)
+                continue
             tac = np.asarray(f["tactile"].combine_chunks().flatten(), np.uint8).reshape(-1, n_sensors)
             active += tac.sum(axis=0)
             total += len(t)

@@ -48,7 +48,8 @@ class Layout:
     sensors: tuple[Sensor, ...]
     rows: tuple[str, ...]
     cols: tuple[str, ...]
-    calibration: Calibration
+    calibration: Calibration | None
+    """The sensors' law (volts from newtons); None for a layout without one (or without sensors)."""
     full_scale_v: float
     glove_threshold: float
     sim_force_threshold_n: float
@@ -108,15 +109,15 @@ def load_layout(layout_id: str = "glove20") -> Layout:
     )
     if [s.index for s in sensors] != list(range(len(sensors))):
         raise ValueError(f"layout {layout_id}: sensor indices must be 0..n-1 in order")
-    cal = doc["calibration"]
-    binz = doc["binarize"]
+    cal = doc.get("calibration")
+    binz = doc.get("binarize", {})  # a layout without sensors (none) has neither
     return Layout(
         id=doc["id"],
         sensors=sensors,
         rows=tuple(doc["grid"]["rows"]),
         cols=tuple(doc["grid"]["cols"]),
-        calibration=Calibration(cal["a"], cal["b"], cal["c"], tuple(cal["fit_range_N"])),
-        full_scale_v=float(binz["full_scale_V"]),
-        glove_threshold=float(binz["glove_normalized_threshold"]),
-        sim_force_threshold_n=float(binz["sim_force_threshold_N"]),
+        calibration=Calibration(cal["a"], cal["b"], cal["c"], tuple(cal["fit_range_N"])) if cal else None,
+        full_scale_v=float(binz.get("full_scale_V", 1.0)),
+        glove_threshold=float(binz.get("glove_normalized_threshold", 0.5)),
+        sim_force_threshold_n=float(binz.get("sim_force_threshold_N", 0.0)),
     )

@@ -38,6 +38,8 @@ class Profile:
     ros_version: int
     roles: dict[str, Role]
     segmentation_labels: dict[str, int]
+    layout: str = "glove20"
+    """The tactile layout of the stores made with this profile (``schemas/layouts``); ``none``: no tactile."""
 
     def topic(self, role: str) -> str:
         return self.roles[role].topic
@@ -51,13 +53,32 @@ def available_profiles() -> list[str]:
     return sorted(p.stem for p in (schemas_dir() / "profiles").glob("*.json"))
 
 
-def _from_doc(doc: dict) -> Profile:
+def check_profile(doc, source: str) -> None:
+    """Raise ValueError in one line naming ``source``, the key and what was expected, unless ``doc``
+    fits ``schemas/profile.schema.json`` and names a known layout."""
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(load_json("profile.schema.json"))
+    errors = sorted(validator.iter_errors(doc), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if errors:
+        e = errors[0]
+        where = "/".join(map(str, e.absolute_path)) or "(top level)"
+        more = f" (and {len(errors) - 1} more problem{'s' * (len(errors) > 2)})" if len(errors) > 1 else ""
+        raise ValueError(f"{source}: {where}: {e.message}{more}; see docs/profiles.md")
+    layouts = {p.stem for p in (schemas_dir() / "layouts").glob("*.json")}
+    if doc.get("layout", "glove20") not in layouts:
+        raise ValueError(f"{source}: layout: unknown layout {doc['layout']!r}; known: {', '.join(sorted(layouts))}")
+
+
+def _from_doc(doc: dict, source: str = "profile") -> Profile:
+    check_profile(doc, source)
     roles = {
         name: Role(name, bool(r["required"]), r["topic"], tuple(r["types"]), r.get("hints", ""),
                    bool(r.get("hinted_only", False)))
         for name, r in doc["roles"].items()
     }
-    return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})))
+    return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})),
+                   str(doc.get("layout", "glove20")))
 
 
 @functools.cache
@@ -65,11 +86,14 @@ def load_profile(name_or_path: str = "glove-ros2") -> Profile:
     """A profile by name (``glove-ros2``) or from a JSON file of the same shape."""
     path = Path(name_or_path)
     if path.suffix == ".json" and path.exists():
-        with open(path, encoding="utf-8") as fh:
-            return _from_doc(json.load(fh))
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not JSON ({exc}); a profile is a JSON object (docs/profiles.md)") from None
+        return _from_doc(doc, str(path))
     if name_or_path not in available_profiles():
         raise KeyError(f"unknown profile {name_or_path!r}; known: {', '.join(available_profiles())} (or a .json file)")
-    return _from_doc(load_json("profiles", f"{name_or_path}.json"))
+    return _from_doc(load_json("profiles", f"{name_or_path}.json"), f"schemas/profiles/{name_or_path}.json")
 
 
 def detect(topics: dict[str, str], profile: Profile | None = None, source: str = "recording") -> dict[str, str]:
@@ -78,8 +102,10 @@ def detect(topics: dict[str, str], profile: Profile | None = None, source: str =
     A role takes the profile's topic when present with an accepted type; otherwise the one topic of an
     accepted type not already taken, using the role's name hints to break ties.
     """
-    # readers report types in ROS2 form, so a mismatch is best explained against the ROS2 profile
-    profiles = [profile] if profile else sorted((load_profile(n) for n in available_profiles()), key=lambda p: -p.ros_version)
+    # readers report types in ROS2 form, so a mismatch is best explained against the ROS2 profile; profiles of
+    # stores without touch (layout none) are never guessed: a glove recording must not lose its tactile
+    profiles = [profile] if profile else sorted((p for p in map(load_profile, available_profiles()) if p.layout != "none"),
+                                                key=lambda p: -p.ros_version)
     errors = []
     for prof in profiles:
         try:
@@ -115,7 +141,9 @@ def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, s
     if missing:
         found = ", ".join(f"{t} [{ty}]" for t, ty in sorted(topics.items())) or "no topics at all"
         wanted = "; ".join(f"{r.name}: a topic of type {' or '.join(r.types)} (e.g. {r.topic})" for r in missing)
-        raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}")
+        hint = (" A recording without touch: --profile camera-ros2 (a store of layout none)."
+                if [r.name for r in missing] == ["tactile"] and profile.layout != "none" else "")
+        raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}.{hint}")
     return chosen
 
 

@@ -35,7 +35,8 @@ def table_schema(name: str, version: int | None = None) -> pa.Schema:
 
     A field added in a later version carries ``"since": N`` in ``schemas/tables``; the schema of an
     earlier version is the current one without the fields added after it (fields are only ever added,
-    nullable, so a store of an earlier version reads as the current schema with those columns null)."""
+    nullable, so a store of an earlier version reads as the current schema with those columns null). A
+    field that became nullable carries ``"nullable_since": N`` (its earlier parts hold no null)."""
     if name not in TABLES:
         raise KeyError(f"unknown table {name!r}; expected one of {', '.join(TABLES)}")
     doc = load_json("tables", f"{name}.json")
@@ -43,7 +44,8 @@ def table_schema(name: str, version: int | None = None) -> pa.Schema:
     version = current if version is None else int(version)
     if not 1 <= version <= current:
         raise ValueError(f"table {name!r}: schema version {version} is not one of 1..{current} (a newer vtdex wrote it?)")
-    fields = [pa.field(f["name"], arrow_type(f["type"]), nullable=f["nullable"], metadata={"doc": f["doc"]})
+    fields = [pa.field(f["name"], arrow_type(f["type"]), nullable=f["nullable"] and int(f.get("nullable_since", 1)) <= version,
+                       metadata={"doc": f["doc"]})
               for f in doc["fields"] if int(f.get("since", 1)) <= version]
     return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(version)})
 

@@ -179,10 +179,14 @@ def open_stores(data: list[str]):
 
 def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
     ds = open_stores(tc.data)
-    if len(ds.layout) != cfg.num_tactile:
+    touch = "T" in cfg.modalities
+    if touch and len(ds.layout) == 0:
+        raise SetupError(f"--data {' '.join(map(str, tc.data))}: the store has no tactile (layout {ds.layout.id}); a "
+                         f"{cfg.modalities} model needs touch: train an image model with --modalities V")
+    if touch and len(ds.layout) != cfg.num_tactile:
         raise SetupError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
-    common = dict(fields=("image", "tactile"), image_size=cfg.image_size, image_format="uint8", tactile="binary",
-                  seed=tc.seed)
+    common = dict(fields=("image", "tactile") if touch else ("image",), image_size=cfg.image_size, image_format="uint8",
+                  tactile="binary", seed=tc.seed)
     train = ds.torch("train", batch_size=tc.batch_size, num_workers=tc.num_workers,
                      shuffle_buffer=tc.shuffle_buffer, **common)
     val = None

@@ -26,10 +26,9 @@ from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
-from vtdata.ingest.options import IngestOptions, check_options
+from vtdata.ingest.options import IngestOptions, check_options, store_layout
 from vtdata.ingest.run import IngestReport, SessionOutcome, ingest
 from vtdata.ingest.session import session_id_for, split_for
-from vtdata.layout import load_layout
 from vtdata.readers import SourceError, open_source
 from vtdata.readers.discover import Found, survey
 from vtdata.store.copy import session_parts
@@ -74,7 +73,7 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
 
     t0 = time.perf_counter()
     report = IngestReport()
-    check_options(opts, load_layout())
+    check_options(opts)
     found = paths if isinstance(paths, Found) else survey(paths)
     if mistakes := found.mistakes():
         raise SourceError("; ".join(mistakes))
@@ -83,7 +82,8 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     started = False
     try:
-        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock)
+        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
+                        layout=store_layout(opts).id)
         try:
             if not ray.is_initialized():
                 ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False,

@@ -10,7 +10,6 @@ from pathlib import Path
 from vtdata.ingest.flags import add_flags, options_from_args, usage_error
 from vtdata.ingest.options import IngestOptions, OptionError, check_options
 from vtdata.ingest.run import IngestReport, ingest
-from vtdata.layout import load_layout
 from vtdata.readers import SourceError
 from vtdata.readers.discover import survey
 from vtdata.store.lock import StoreLock, StoreLocked
@@ -50,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="read the recordings on a Ray cluster, one task per recording (a local one is started unless "
                         "--ray-address is given; --workers N gives it N CPUs); this machine writes the store, byte-identical to an ingest without "
                         "--ray. The recordings must be readable by every node at the same path (docs/scale.md)")
-    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+    p.add_argument("--ray-address", default=argparse.SUPPRESS, metavar="ADDRESS",
                    help="the Ray cluster to use (implies --ray): host:port of its head, or 'auto' for the cluster "
                         "this machine belongs to")
     p.add_argument("--force", action="store_true", help="rebuild: move an existing store aside to OUT.bak-N and ingest afresh")
@@ -97,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     among others that can is a failed recording (exit status 1)."""
     opts = options_from_args(IngestOptions, args, PROG)
     try:
-        check_options(opts, load_layout())
+        check_options(opts)
     except OptionError as exc:
         usage_error(PROG, str(exc))
     found = survey(args.sources)  # never opens a path: a FIFO cannot block here
@@ -119,12 +118,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"--force: removed the older backup {p} (the newest {KEEP_BACKUPS} are kept)", file=sys.stderr)
     progress = False if args.no_progress else None
     try:
-        if args.ray or args.ray_address:
+        address = getattr(args, "ray_address", None)
+        if args.ray or address:
             try:
                 from vtdata.ingest.cluster import ingest_ray
             except ImportError as exc:
                 usage_error(PROG, f"--ray needs Ray ({exc}); pip install 'ray>=2.40' (or the vtdex[scale] extra)")
-            report = ingest_ray(found, args.out, opts, address=args.ray_address, progress=progress,
+            report = ingest_ray(found, args.out, opts, address=address, progress=progress,
                                 num_cpus=args.workers if args.workers > 1 else None)
         else:
             report = ingest(found, args.out, opts, workers=args.workers, progress=progress)

@@ -28,8 +28,8 @@ class Aligned:
     """The candidate frames of a session, by rank: camera stamps and what was aligned to them."""
 
     frame_stamps: np.ndarray  # int64, strictly increasing (ingest moves equal camera times 1 ns apart)
-    tactile_raw: np.ndarray  # (n, sensors) float32
-    tactile: np.ndarray  # (n, sensors) uint8: contact events
+    tactile_raw: np.ndarray | None  # (n, sensors) float32; None: a session without touch
+    tactile: np.ndarray | None  # (n, sensors) uint8: contact events
     proprio: np.ndarray | None  # (n, joints) float32, or None without joint states
     action: np.ndarray | None = field(default=None, kw_only=True)
     """(n, actions) float32: the command in force at each frame (a NaN row: none yet), or None when the
@@ -61,7 +61,9 @@ class Returning(Generic[T, R]):
 def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: int | None, jpg: bytes,
                png: bytes | None = None, original: bytes | None = None) -> Frame:
     """Sample ``index`` of a session, from candidate frame ``r``: its frames row and its shard members."""
-    members = {"jpg": jpg, "tactile.npy": npy_bytes(aligned.tactile[r]), "tactile_raw.npy": npy_bytes(aligned.tactile_raw[r])}
+    members = {"jpg": jpg}
+    if aligned.tactile is not None:
+        members.update({"tactile.npy": npy_bytes(aligned.tactile[r]), "tactile_raw.npy": npy_bytes(aligned.tactile_raw[r])})
     stamp = int(aligned.frame_stamps[r])
     meta = {"session_id": session_id, "frame_index": index, "timestamp_ns": stamp, "task_id": task_id}
     if aligned.proprio is not None:
@@ -71,8 +73,9 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
     if original is not None:
         members["orig.jpg"] = original
     members["json"] = json.dumps(meta, sort_keys=True).encode()
-    row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": aligned.tactile_raw[r].tolist(),
-           "tactile": aligned.tactile[r].tolist(),
+    touch = aligned.tactile is not None
+    row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": aligned.tactile_raw[r].tolist() if touch else None,
+           "tactile": aligned.tactile[r].tolist() if touch else None,
            "proprio": None if aligned.proprio is None else aligned.proprio[r].tolist(), "has_mask": png is not None}
     if aligned.action is not None and not np.isnan(aligned.action[r]).all():
         row["action"] = aligned.action[r].tolist()
@@ -97,12 +100,15 @@ def frames_of(encoded: Iterable[tuple[int, bytes | None, bytes | None, bytes | N
 
 
 def streams_table(session_id: str, tac_t, tac_dev, tac_v, jnt_t=None, jnt_dev=None, jnt_v=None) -> pa.Table:
-    """The full-rate streams (tactile, then joints if given) built in the table's schema from buffers
-    (a cast would copy every value once more): times on the camera clock and on the device's own."""
-    parts = [("tactile", tac_t, tac_dev, tac_v)]
+    """The full-rate streams (tactile unless ``tac_t`` is None, then joints if given) built in the table's
+    schema from buffers (a cast would copy every value once more): times on the camera clock and on the
+    device's own."""
+    parts = [("tactile", tac_t, tac_dev, tac_v)] if tac_t is not None else []
     if jnt_t is not None:
         parts.append(("joints", jnt_t, jnt_dev, jnt_v))
     schema = table_schema("streams")
+    if not parts:
+        return schema.empty_table()
     tables = [pa.Table.from_arrays([repeated_string(session_id, len(t)), repeated_string(name, len(t)),
                                     numpy_column(t, pa.int64()), numpy_column(d, pa.int64()), list_column(v)], schema=schema)
               for name, t, d, v in parts]

@@ -79,8 +79,18 @@ class OptionError(ValueError):
     ``--calibration`` file, an unknown ``--profile``): reported once, before any recording is read."""
 
 
-def check_options(opts: IngestOptions, layout: Layout) -> None:
-    """Raise :class:`OptionError` (naming the flag) for an option that would fail every recording alike."""
+def store_layout(opts: IngestOptions) -> Layout:
+    """The tactile layout of the store an ingest with ``opts`` makes: its profile's (``glove20`` without
+    one; ``none`` for a profile of cameras without touch)."""
+    from vtdata.layout import load_layout
+    from vtdata.profiles import load_profile
+
+    return load_layout(load_profile(opts.profile).layout if opts.profile else "glove20")
+
+
+def check_options(opts: IngestOptions, layout: Layout | None = None) -> None:
+    """Raise :class:`OptionError` (naming the flag) for an option that would fail every recording alike;
+    ``layout`` defaults to the store's (:func:`store_layout`)."""
     if opts.profile:
         from vtdata.profiles import load_profile
 
@@ -90,8 +100,14 @@ def check_options(opts: IngestOptions, layout: Layout) -> None:
         except (KeyError, OSError, ValueError, TypeError) as exc:
             if isinstance(exc, KeyError) and not (given.suffix == ".json" and given.exists()):
                 raise OptionError(f"--profile: {exc.args[0]}") from None  # an unknown name
+            if isinstance(exc, ValueError) and str(exc).startswith(str(given)):
+                raise OptionError(f"--profile: {exc}") from None  # the file's own problem, naming its key
             raise OptionError(f"--profile {opts.profile}: not a readable recording profile "
                               f"({type(exc).__name__}: {exc})") from None
+    try:
+        layout = layout or store_layout(opts)
+    except (KeyError, ValueError) as exc:
+        raise OptionError(f"--profile {opts.profile}: its layout: {exc.args[0]}") from None
     try:
         Binarizer(layout, opts)
     except ValueError as exc:

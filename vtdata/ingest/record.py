@@ -67,6 +67,8 @@ class SessionRecord:
     messages_reordered: int
     tactile_gap_max_ns: int
     clock_offset_ns: int
+    frames_stamp_fallback: int | None = None
+    frames_stamp_nudged: int | None = None
     image_height: int
     image_width: int
     options: str

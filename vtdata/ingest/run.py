@@ -17,10 +17,9 @@ from tqdm import tqdm
 
 from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
-from vtdata.ingest.options import Binarizer, IngestOptions, check_options
+from vtdata.ingest.options import Binarizer, IngestOptions, check_options, store_layout
 from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.session import Plan, plan_session, planned_camera, session_id_for, split_for, task_of
-from vtdata.layout import load_layout
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, open_source
@@ -99,7 +98,9 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
         sid = session_id_for(sha)
         if known(sid):
             return SessionOutcome(str(path), "present", sid)
-        layout = load_layout()
+        layout = store_layout(opts)
+        if len(layout) == 0:  # a store without touch: no tactile role, whatever the recording holds
+            roles.pop("tactile", None)
         binarize = Binarizer(layout, opts)
         plan = plan_session(source, roles, layout, opts, binarize, sid)  # checks the session info (ValueError)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
@@ -142,7 +143,8 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         n_tactile=plan.counts["tactile"], n_joints=plan.counts["joints"],
         frames_dropped_sync=plan.sync.frames_dropped_sync, messages_dropped=plan.messages_invalid,
         messages_reordered=plan.sync.messages_reordered, tactile_gap_max_ns=plan.sync.tactile_gap_max_ns,
-        clock_offset_ns=plan.sync.clock_offset_ns, image_height=opts.image_size, image_width=opts.image_size,
+        clock_offset_ns=plan.sync.clock_offset_ns, frames_stamp_fallback=plan.counts["frames_stamp_fallback"],
+        frames_stamp_nudged=plan.counts["frames_stamp_nudged"], image_height=opts.image_size, image_width=opts.image_size,
         options=json.dumps(opts.fingerprint(), sort_keys=True),
     )
     return Prepared(source, roles, plan, record)
@@ -190,7 +192,7 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     ingest leaves no empty store behind."""
     t0 = time.perf_counter()
     report = IngestReport()
-    check_options(opts, load_layout())
+    check_options(opts)
     found = paths if isinstance(paths, Found) else survey(paths)
     if mistakes := found.mistakes():
         raise SourceError("; ".join(mistakes))
@@ -200,7 +202,8 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     disable = None if progress is None else not progress
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     try:
-        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock)
+        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
+                        layout=store_layout(opts).id)
         try:
             images = ImagePool(workers) if workers > 1 and sources else LocalImages()
             try:

@@ -231,10 +231,13 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         act_stamp_a, act_log_a, act_v = act_stamp_a[ok], act_log_a[ok], act_v[ok]
     sync = SyncStats()
     sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(jnt_stamp_a)
+    touch = "tactile" in roles  # a session without touch keeps every camera frame (nothing to align them to)
     if opts.clock_offset_ms is not None:
         sync.clock_offset_ns = int(opts.clock_offset_ms * 1e6)
     elif cam_has_header and len(tac_stamp_a):
         sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, tac_log_a, tac_stamp_a)
+    elif cam_has_header and not touch and len(jnt_stamp_a):  # no glove: the joints' own clock, by their arrivals
+        sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, np.asarray(jnt_log, np.int64), jnt_stamp_a)
     off = sync.clock_offset_ns
 
     if len(tac_stamp_a) > 1 and (np.diff(tac_stamp_a) < 0).any():  # sort only when needed: a copy of every row
@@ -245,7 +248,10 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     cam_order = np.argsort(cam_stamp_a, kind="stable")  # by time; frames of one time in arrival order
     frames, nudged = strictly_increasing(cam_stamp_a[cam_order])  # two frames never merge
     tol = int(opts.tolerance_ms * 1e6)
-    raw, valid = tactile_per_frame(frames, tac_t, tac_v, opts.tactile_align, tol)
+    if touch:
+        raw, valid = tactile_per_frame(frames, tac_t, tac_v, opts.tactile_align, tol)
+    else:
+        raw, valid = None, np.ones(len(frames), bool)
     sync.frames_dropped_sync = int((~valid).sum())
     proprio = None
     jnt_t = None
@@ -260,7 +266,8 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
         act_off = estimate_offset(cam_log_a, cam_stamp_a, act_log_a, act_stamp_a) if cam_has_header else 0
         ao = np.argsort(act_stamp_a, kind="stable")
         action = latest_per_frame(frames, act_stamp_a[ao] - act_off, act_v[ao])[valid]
-    streams = streams_table(session_id, tac_t, tac_dev, tac_v, jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
+    streams = streams_table(session_id, *((tac_t, tac_dev, tac_v) if touch else (None, None, None)),
+                            jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
     fallback = {why: int((cam_why == why).sum()) for why in (STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED)}
     counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
                   actions=len(act_v) if act_v is not None else 0, frames_stamp_fallback=sum(fallback.values()),
@@ -268,7 +275,9 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     warnings += _camera_warnings(f"{source.path}: topic {roles.get('camera')}", counts, fallback, sync.frames_dropped_sync, tol)
     rank = np.full(len(cam_order), -1, np.int64)
     rank[cam_order[valid]] = np.arange(int(valid.sum()))
-    return Plan(frames[valid], raw[valid], binarize.for_session(info)(raw[valid]), proprio, streams, sync, counts, warnings, info, cam_info,
+    raw_kept = None if raw is None else raw[valid]
+    binary = None if raw is None else binarize.for_session(info)(raw_kept)
+    return Plan(frames[valid], raw_kept, binary, proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank, action=action)
 
 

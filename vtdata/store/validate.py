@@ -292,10 +292,13 @@ def _frames_rows(table: pa.Table, capped: _Capped, g: int, sessions: dict[str, d
     stamps = np.array([r["timestamp_ns"] for r in rows], np.int64)
     if (np.diff(stamps) < 0).any():
         capped.add(f"{where}: timestamp_ns goes backwards at frame {int(np.argmax(np.diff(stamps) < 0)) + 1}")
-    tactile = np.asarray([r["tactile"] for r in rows])
+    touch = [r["tactile"] is not None for r in rows]
+    if any(touch) and not all(touch):
+        capped.add(f"{where}: tactile is null in some frames only (a session has touch in every frame or in none)")
+    tactile = np.asarray([r["tactile"] for r in rows if r["tactile"] is not None])
     if tactile.size and ((tactile != 0) & (tactile != 1)).any():
         capped.add(f"{where}: tactile holds values other than 0 and 1")
-    raw = np.asarray([r["tactile_raw"] for r in rows], np.float32)
+    raw = np.asarray([r["tactile_raw"] for r in rows if r["tactile_raw"] is not None], np.float32)
     if raw.size and not np.isfinite(raw).all():
         capped.add(f"{where}: tactile_raw holds non-finite values")
     return rows

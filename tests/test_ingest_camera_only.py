@@ -1,0 +1,89 @@
+"""Recordings without touch (a camera, or a camera and joint states): a store of layout ``none`` with the
+``camera-ros2`` profile, end to end -- validate, info, vtdata.open, the loader, vtmae train --modalities V;
+a VT or T model on it is refused in one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import vtdata
+from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.run import ingest
+from vtdata.recording import open_recording
+
+BIN = Path(sys.executable).parent
+JOINTS = [f"arm_j{k}" for k in range(7)]
+
+
+def _record(path: Path, joints: bool, frames: int = 24, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    with open_recording(path, "mcap", profile="camera-ros2") as rec:
+        for k in range(frames):
+            img = cv2.GaussianBlur(rng.integers(0, 255, (60, 80, 3), np.uint8), (7, 7), 2)
+            rec.image(k * 33_000_000, cv2.imencode(".jpg", img)[1].tobytes())
+        if joints:
+            for k in range(frames * 3):
+                rec.joints(k * 11_000_000, JOINTS, np.full(7, k / 100.0))
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cam")
+    for k in range(4):
+        _record(root / "rec" / f"arm_{k}.mcap", joints=k % 2 == 0, seed=k)
+    report = ingest([root / "rec"], root / "store", IngestOptions(profile="camera-ros2", image_size=32,
+                                                                   val_fraction=0.25), progress=False)
+    assert report.failed == 0, [o.message for o in report.outcomes]
+    return root / "store"
+
+
+def test_camera_only_and_camera_joints_stores_work_end_to_end(store):
+    ds = vtdata.open(store)
+    assert ds.stores[0].manifest["layout"] == "none" and len(ds.layout) == 0
+    s = ds.sessions.sort_values("source_path")
+    assert s.n_frames.tolist() == [24] * 4 and (s.n_tactile == 0).all()  # every camera frame kept
+    f = ds.frames(pandas=True)
+    assert f.tactile.isna().all() and f.tactile_raw.isna().all()
+    with_joints = s.session_id.iloc[0]
+    prop = ds.frames(columns=["proprio"], filter={"session": with_joints}, pandas=True).proprio
+    assert prop.notna().all() and len(prop.iloc[0]) == 7
+    t, v = ds.stream(with_joints, "joints")
+    assert v.shape == (72, 7)
+    assert ds.image(with_joints, 3).shape == (32, 32, 3)
+    batch = next(iter(ds.torch("train", fields=("image", "key"), batch_size=4)))
+    assert batch["image"].shape == (4, 3, 32, 32)
+    with pytest.raises(KeyError, match="tactile"):
+        next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4)))
+    for cmd in (["validate", str(store), "--deep"], ["info", str(store)]):
+        r = subprocess.run([str(BIN / "vtdata"), *cmd], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    assert "ok (4 sessions" in subprocess.run([str(BIN / "vtdata"), "validate", str(store)], capture_output=True,
+                                              text=True).stdout
+
+
+def test_vtmae_trains_v_on_it_and_refuses_touch_in_one_line(store, tmp_path):
+    tiny = ["--image-size", "32", "--patch-size", "8", "--embed-dim", "32", "--depth", "1", "--num-heads", "2",
+            "--decoder-dim", "32", "--decoder-depth", "1", "--decoder-heads", "2", "--num-workers", "0", "--no-progress"]
+    ok = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(store), "--out", str(tmp_path / "v"), "--modalities",
+                         "V", "--max-steps", "3", "--batch-size", "8", *tiny], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    for m in ("VT", "T"):
+        r = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(store), "--out", str(tmp_path / m), "--modalities",
+                            m, "--max-steps", "3", "--batch-size", "8", *tiny], capture_output=True, text=True)
+        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert "no tactile" in r.stderr and "--modalities V" in r.stderr
+        assert not (tmp_path / m / "checkpoints").exists()
+
+
+def test_glove_recordings_are_never_detected_as_camera_only(tmp_path):
+    """Without --profile the camera profile is not guessed; a recording without touch is told about it."""
+    _record(tmp_path / "arm.mcap", joints=True)
+    report = ingest([tmp_path / "arm.mcap"], tmp_path / "store", IngestOptions(image_size=32), progress=False)
+    (o,) = report.outcomes
+    assert o.status == "failed" and "--profile camera-ros2" in o.message

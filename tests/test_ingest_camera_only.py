@@ -87,3 +87,26 @@ def test_glove_recordings_are_never_detected_as_camera_only(tmp_path):
     report = ingest([tmp_path / "arm.mcap"], tmp_path / "store", IngestOptions(image_size=32), progress=False)
     (o,) = report.outcomes
     assert o.status == "failed" and "--profile camera-ros2" in o.message
+
+
+def test_profile_init_drafts_a_profile_that_ingests(tmp_path):
+    from tests.test_remote import cli
+
+    _record(tmp_path / "rec" / "arm.mcap", joints=True)
+    draft = cli("profile", "init", tmp_path / "rec", "--name", "arm").stdout
+    doc = __import__("json").loads(draft)
+    assert doc["layout"] == "none" and set(doc["roles"]) == {"camera", "joints"}
+    assert "tactile" in doc["description"] or "layout none" in doc["description"]
+    (tmp_path / "arm.json").write_text(draft)
+    r = cli("ingest", tmp_path / "rec", "--out", tmp_path / "store", "--profile", tmp_path / "arm.json",
+            "--image-size", "32", "--no-progress")
+    assert "1 ingested" in r.stdout
+    # a glove recording: a glove20 draft; no camera at all: one line, exit 1
+    cli("synth", "--sessions", 1, "--seconds", 0.5, "--out", tmp_path / "glove")
+    glove = __import__("json").loads(cli("profile", "init", tmp_path / "glove").stdout)
+    assert glove["layout"] == "glove20" and glove["roles"]["camera"]["topic"].endswith("image_raw/compressed")
+    assert glove["roles"]["segmentation"]["topic"].startswith("/camera/segmentation")
+    with open_recording(tmp_path / "nocam.mcap", "mcap") as rec:
+        rec.tactile(0, np.zeros(20, np.float32))
+    r = cli("profile", "init", tmp_path / "nocam.mcap", check=False)
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "no camera topic" in r.stderr

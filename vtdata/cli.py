@@ -9,10 +9,11 @@ from vtdata import info as info_command
 from vtdata.importers import vtdexmanip as vtdexmanip_command
 from vtdata.ingest import command as ingest_command
 from vtdata.readers import probe as probe_command
+from vtdata.readers import profile_init as profile_command
 from vtdata.store import validate as validate_command
 from vtdata.synth import command as synth_command
 
-COMMANDS = [synth_command, probe_command, ingest_command, vtdexmanip_command, validate_command, info_command]
+COMMANDS = [synth_command, probe_command, profile_command, ingest_command, vtdexmanip_command, validate_command, info_command]
 
 
 def build_parser() -> argparse.ArgumentParser:

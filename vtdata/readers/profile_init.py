@@ -1,0 +1,105 @@
+"""``vtdata profile init RECORDING... > my-profile.json``: a draft recording profile from what the
+recordings hold, ready to edit (docs/profiles.md).
+
+Each role of the built-in profiles takes the topic that detection would give it, over the topics of all
+the recordings named, with the message type found there. A role that has no topic is left out, and the
+draft's ``description`` says why (a JSON file has no comments). Without a tactile topic the draft is a
+``camera-ros2`` one, for a store of layout ``none``. The draft is checked against the profile schema
+before it is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+
+from vtdata.profiles import check_profile, load_profile
+from vtdata.readers.discover import find_sources, open_source
+from vtdata.readers.source import SourceError
+from vtdata.rosmsg import normalize_type
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("profile", help="write a draft recording profile from recordings",
+                       description="vtdata profile init RECORDING... > my-profile.json: a draft profile (JSON) with each "
+                       "role mapped to the topic found for it, roles without a topic left out and named in its "
+                       "description; edit it, then ingest with --profile my-profile.json (docs/profiles.md).")
+    sub2 = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    init = sub2.add_parser("init", help="a draft profile from what the recordings hold, on stdout")
+    init.add_argument("paths", nargs="+", type=Path, metavar="RECORDING", help="recording files, rosbag2 folders or folders of them")
+    init.add_argument("--name", default="my-profile", help="the profile's name (default: my-profile)")
+    p.set_defaults(func=run)
+
+
+def draft(topics: dict[str, str], counts: dict[str, int], name: str) -> dict:
+    """A profile for recordings with ``topics`` ({topic: type}); ``counts`` say how many messages each has."""
+    glove = load_profile("glove-ros2")
+    has_touch = any(glove.roles["tactile"].accepts(t) for t in topics.values())
+    base = glove if has_touch else load_profile("camera-ros2")
+    roles, notes, taken = {}, [], set()
+    for role in base.roles.values():
+        fits = [t for t, ty in topics.items() if role.accepts(ty) and t not in taken]
+        if role.hinted_only:
+            fits = [t for t in fits if t == role.topic or (role.hints and re.search(role.hints, t, re.I))]
+        else:  # a topic named for a hinted-only role of the same type is that role's (a mask is no camera)
+            rivals = [o for o in base.roles.values() if o.hinted_only and o.hints]
+            fits = [t for t in fits if not any(o.accepts(topics[t]) and re.search(o.hints, t, re.I) for o in rivals)]
+        if len(fits) > 1:
+            named = [t for t in fits if t == role.topic or (role.hints and re.search(role.hints, t, re.I))]
+            fits = named or fits
+        if not fits:
+            notes.append(f"{role.name}: no topic of type {' or '.join(role.types)}"
+                         f"{' named like ' + repr(role.hints) if role.hinted_only else ''}: left out")
+            continue
+        topic = max(fits, key=lambda t: counts.get(t, 0))  # the busiest of several: check it is the right one
+        taken.add(topic)
+        doc = f"found {topic} ({topics[topic]}, {counts.get(topic, 0)} messages)"
+        if len(fits) > 1:
+            doc += f"; other candidates: {', '.join(t for t in fits if t != topic)}"
+        roles[role.name] = {"required": role.required, "topic": topic, "types": [normalize_type(topics[topic])],
+                            "hints": role.hints, **({"hinted_only": True} if role.hinted_only else {}), "doc": doc}
+    unused = sorted(set(topics) - taken)
+    description = (f"Draft made by vtdata profile init from {len(topics)} topics"
+                   f"{'; no tactile topic: a store of layout none (cameras, joints only)' if not has_touch else ''}. "
+                   + " ".join(f"{n}." for n in notes) + (f" Topics no role uses: {', '.join(unused)}." if unused else ""))
+    out = {"name": name, "schema_version": 1, "ros_version": 2, "layout": base.layout, "description": description.strip(),
+           "roles": roles, "segmentation_labels": base.segmentation_labels}
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    topics: dict[str, str] = {}
+    counts: dict[str, int] = {}
+    paths = find_sources(args.paths)
+    if not paths:
+        print(f"vtdata profile init: no recordings (*.mcap, *.bag, rosbag2 folders) in {', '.join(map(str, args.paths))}",
+              file=sys.stderr)
+        return 2
+    for path in paths:
+        try:
+            with open_source(path) as src:
+                for topic, ty in src.topics.items():
+                    if topics.setdefault(topic, ty) != ty:
+                        print(f"vtdata profile init: {path}: topic {topic} is {ty} here and {topics[topic]} in an earlier "
+                              "recording; the draft keeps the first", file=sys.stderr)
+                    counts[topic] = counts.get(topic, 0) + src.counts.get(topic, 0)
+        except (SourceError, OSError) as exc:
+            print(f"vtdata profile init: {exc}", file=sys.stderr)
+            return 1
+    doc = draft(topics, counts, args.name)
+    if "camera" not in doc["roles"]:
+        print("vtdata profile init: no camera topic (sensor_msgs/CompressedImage or sensor_msgs/Image) in "
+              f"{len(paths)} recording(s): a store needs one; topics found: "
+              f"{', '.join(f'{t} [{ty}]' for t, ty in sorted(topics.items())) or 'none'}", file=sys.stderr)
+        return 1
+    check_profile(doc, "the draft")
+    try:
+        sys.stdout.write(json.dumps(doc, indent=1) + "\n")
+        sys.stdout.flush()
+    except BrokenPipeError:  # `vtdata profile init ... | head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0

@@ -72,8 +72,9 @@ def test_calibration_law_round_trip():
 
 def test_table_schemas_are_built_from_json():
     frames = table_schema("frames")
-    assert frames.field("tactile").type == pa.list_(pa.uint8(), 20)
-    assert frames.field("tactile_raw").type == pa.list_(pa.float32(), 20)
+    assert frames.field("tactile").type == pa.list_(pa.uint8())  # any layout's width since version 3
+    assert frames.field("tactile_raw").type == pa.list_(pa.float32())
+    assert table_schema("frames", 2).field("tactile").type == pa.list_(pa.uint8(), 20)  # glove20 only until 2
     assert frames.field("timestamp_ns").type == pa.int64()
     assert frames.metadata[b"vtdex.schema_version"] == b"3"
     v1 = table_schema("frames", 1)  # an earlier version: the fields added since left out, the rest unchanged

@@ -20,7 +20,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from vtdata.jpeg import decode_rgb
-from vtdata.layout import load_layout
+from vtdata.layout import store_layout_of
 from vtdata.store import remote
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
@@ -79,7 +79,7 @@ def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vt
 class Dataset:
     def __init__(self, stores: list[Store]):
         self.stores = stores
-        self.layout = load_layout(stores[0].manifest["layout"])
+        self.layout = store_layout_of(stores[0].manifest)
         self._shards = ShardFiles()
 
     # -- tables --------------------------------------------------------------------------------------

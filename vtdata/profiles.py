@@ -27,6 +27,8 @@ class Role:
     types: tuple[str, ...]
     hints: str
     hinted_only: bool = False
+    fields: tuple[str, ...] = ()
+    """Tactile: the message fields (dotted paths) that give the sensors' values; empty: its raw/data array."""
 
     def accepts(self, msgtype: str) -> bool:
         return normalize_type(msgtype) in {normalize_type(t) for t in self.types}
@@ -53,9 +55,10 @@ def available_profiles() -> list[str]:
     return sorted(p.stem for p in (schemas_dir() / "profiles").glob("*.json"))
 
 
-def check_profile(doc, source: str) -> None:
+def check_profile(doc, source: str, near: Path | None = None) -> None:
     """Raise ValueError in one line naming ``source``, the key and what was expected, unless ``doc``
-    fits ``schemas/profile.schema.json`` and names a known layout."""
+    fits ``schemas/profile.schema.json`` and names a known layout (built in, or ``ID.json`` in ``near``,
+    the profile file's folder)."""
     import jsonschema
 
     validator = jsonschema.Draft202012Validator(load_json("profile.schema.json"))
@@ -66,15 +69,17 @@ def check_profile(doc, source: str) -> None:
         more = f" (and {len(errors) - 1} more problem{'s' * (len(errors) > 2)})" if len(errors) > 1 else ""
         raise ValueError(f"{source}: {where}: {e.message}{more}; see docs/profiles.md")
     layouts = {p.stem for p in (schemas_dir() / "layouts").glob("*.json")}
-    if doc.get("layout", "glove20") not in layouts:
-        raise ValueError(f"{source}: layout: unknown layout {doc['layout']!r}; known: {', '.join(sorted(layouts))}")
+    name = doc.get("layout", "glove20")
+    if name not in layouts and not (near is not None and (Path(near) / f"{name}.json").is_file()):
+        raise ValueError(f"{source}: layout: unknown layout {name!r}; known: {', '.join(sorted(layouts))}, or a layout "
+                         f"file {name}.json next to the profile")
 
 
-def _from_doc(doc: dict, source: str = "profile") -> Profile:
-    check_profile(doc, source)
+def _from_doc(doc: dict, source: str = "profile", near: Path | None = None) -> Profile:
+    check_profile(doc, source, near)
     roles = {
-        name: Role(name, bool(r["required"]), r["topic"], tuple(r["types"]), r.get("hints", ""),
-                   bool(r.get("hinted_only", False)))
+        name: Role(name, bool(r.get("required", False)), r["topic"], tuple(r["types"]), r.get("hints", ""),
+                   bool(r.get("hinted_only", False)), tuple(r.get("fields", ())))
         for name, r in doc["roles"].items()
     }
     return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})),
@@ -90,7 +95,7 @@ def load_profile(name_or_path: str = "glove-ros2") -> Profile:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{path}: not JSON ({exc}); a profile is a JSON object (docs/profiles.md)") from None
-        return _from_doc(doc, str(path))
+        return _from_doc(doc, str(path), path.parent)
     if name_or_path not in available_profiles():
         raise KeyError(f"unknown profile {name_or_path!r}; known: {', '.join(available_profiles())} (or a .json file)")
     return _from_doc(load_json("profiles", f"{name_or_path}.json"), f"schemas/profiles/{name_or_path}.json")

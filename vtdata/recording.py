@@ -138,6 +138,15 @@ class RecordingWriter:
         )
         self._emit("camera", "sensor_msgs/msg/CompressedImage", msg, stamp_ns if log_ns is None else log_ns)
 
+    @property
+    def types(self) -> dict:
+        """Message classes of this recording's ROS generation by type name (``geometry_msgs/msg/Vector3`` ...)."""
+        return self._types
+
+    def message(self, topic: str, msgtype: str, msg: Any, log_ns: int) -> None:
+        """Any message (made from :attr:`types`) on any topic: recordings of other sensors."""
+        self._emit("other", msgtype, msg, log_ns, topic=topic)
+
     def raw_image(self, stamp_ns: int, data: bytes, height: int, width: int, encoding: str, log_ns: int | None = None,
                   topic: str = "/camera/color/image_raw", step: int | None = None, frame_id: str = "camera") -> None:
         """An uncompressed ``sensor_msgs/Image`` frame on the camera role (any encoding, as given)."""

@@ -36,7 +36,8 @@ def table_schema(name: str, version: int | None = None) -> pa.Schema:
     A field added in a later version carries ``"since": N`` in ``schemas/tables``; the schema of an
     earlier version is the current one without the fields added after it (fields are only ever added,
     nullable, so a store of an earlier version reads as the current schema with those columns null). A
-    field that became nullable carries ``"nullable_since": N`` (its earlier parts hold no null)."""
+    field that became nullable carries ``"nullable_since": N`` (its earlier parts hold no null), one whose
+    type changed ``"type_until_N"`` (:func:`_type_at`)."""
     if name not in TABLES:
         raise KeyError(f"unknown table {name!r}; expected one of {', '.join(TABLES)}")
     doc = load_json("tables", f"{name}.json")
@@ -44,10 +45,20 @@ def table_schema(name: str, version: int | None = None) -> pa.Schema:
     version = current if version is None else int(version)
     if not 1 <= version <= current:
         raise ValueError(f"table {name!r}: schema version {version} is not one of 1..{current} (a newer vtdex wrote it?)")
-    fields = [pa.field(f["name"], arrow_type(f["type"]), nullable=f["nullable"] and int(f.get("nullable_since", 1)) <= version,
-                       metadata={"doc": f["doc"]})
+    fields = [pa.field(f["name"], arrow_type(_type_at(f, version)),
+                       nullable=f["nullable"] and int(f.get("nullable_since", 1)) <= version, metadata={"doc": f["doc"]})
               for f in doc["fields"] if int(f.get("since", 1)) <= version]
     return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(version)})
+
+
+def _type_at(field: dict, version: int) -> str:
+    """A field's type in store schema ``version``: ``"type_until_N"`` gives its type up to version N (the
+    tactile columns were fixed-size lists of 20 until 2; any layout's width since 3: readers cast the old
+    parts, which Arrow does for fixed-size to variable lists)."""
+    for key in sorted((k for k in field if k.startswith("type_until_")), key=lambda k: int(k.rsplit("_", 1)[1])):
+        if version <= int(key.rsplit("_", 1)[1]):
+            return field[key]
+    return field["type"]
 
 
 def schema_version(name: str) -> int:

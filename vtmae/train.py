@@ -183,6 +183,10 @@ def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
     if touch and len(ds.layout) == 0:
         raise SetupError(f"--data {' '.join(map(str, tc.data))}: the store has no tactile (layout {ds.layout.id}); a "
                          f"{cfg.modalities} model needs touch: train an image model with --modalities V")
+    if touch and not ds.layout.binarizes:
+        raise SetupError(f"--data {' '.join(map(str, tc.data))}: layout {ds.layout.id} has no thresholds, so the store "
+                         "holds raw tactile values but no contact events to reconstruct; add binarize.threshold to the "
+                         "layout file and ingest again, or train with --modalities V")
     if touch and len(ds.layout) != cfg.num_tactile:
         raise SetupError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
     common = dict(fields=("image", "tactile") if touch else ("image",), image_size=cfg.image_size, image_format="uint8",
@@ -261,8 +265,12 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
             cfg = ckpt_io.read_config(ckpt_io.resolve(tc.resume))
         except ckpt_io.CheckpointError as exc:
             raise SetupError(f"--resume: {exc}") from None
-    else:
-        cfg = make_config(tc.preset, **tc.model)
+    else:  # the number of tactile tokens and the layout come from the store (not from glove20)
+        layout = open_stores(tc.data).layout
+        overrides = dict(tc.model)
+        if len(layout) and overrides.get("num_tactile") is None:
+            overrides.update(layout=layout.id, num_tactile=len(layout))
+        cfg = make_config(tc.preset, **overrides)
 
     torch.manual_seed(tc.seed)
     np.random.seed(tc.seed)
@@ -317,9 +325,9 @@ def train_prior(stores: list[str]) -> np.ndarray:
 
     ds = vtdata.open(stores)
     total, n = 0, None
+    width = len(ds.layout)  # the store's sensors (the column is a list of that many since schema 3)
     for rb in ds.iter_frames(columns=["tactile"], filter={"split": "train"}):
         col = rb.column("tactile")
-        width = col.type.list_size
         x = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float64).reshape(-1, width)
         n = x.sum(0) if n is None else n + x.sum(0)
         total += len(x)

@@ -83,7 +83,7 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
     started = False
     try:
         writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=store_layout(opts).id)
+                        layout=store_layout(opts).id, layout_doc=store_layout(opts).doc)
         try:
             if not ray.is_initialized():
                 ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False,

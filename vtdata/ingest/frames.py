@@ -63,7 +63,9 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
     """Sample ``index`` of a session, from candidate frame ``r``: its frames row and its shard members."""
     members = {"jpg": jpg}
     if aligned.tactile is not None:
-        members.update({"tactile.npy": npy_bytes(aligned.tactile[r]), "tactile_raw.npy": npy_bytes(aligned.tactile_raw[r])})
+        members["tactile.npy"] = npy_bytes(aligned.tactile[r])
+    if aligned.tactile_raw is not None:
+        members["tactile_raw.npy"] = npy_bytes(aligned.tactile_raw[r])
     stamp = int(aligned.frame_stamps[r])
     meta = {"session_id": session_id, "frame_index": index, "timestamp_ns": stamp, "task_id": task_id}
     if aligned.proprio is not None:
@@ -73,9 +75,9 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
     if original is not None:
         members["orig.jpg"] = original
     members["json"] = json.dumps(meta, sort_keys=True).encode()
-    touch = aligned.tactile is not None
-    row = {"timestamp_ns": stamp, "task_id": task_id, "tactile_raw": aligned.tactile_raw[r].tolist() if touch else None,
-           "tactile": aligned.tactile[r].tolist() if touch else None,
+    row = {"timestamp_ns": stamp, "task_id": task_id,
+           "tactile_raw": aligned.tactile_raw[r].tolist() if aligned.tactile_raw is not None else None,
+           "tactile": aligned.tactile[r].tolist() if aligned.tactile is not None else None,
            "proprio": None if aligned.proprio is None else aligned.proprio[r].tolist(), "has_mask": png is not None}
     if aligned.action is not None and not np.isnan(aligned.action[r]).all():
         row["action"] = aligned.action[r].tolist()

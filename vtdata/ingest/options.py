@@ -82,10 +82,13 @@ class OptionError(ValueError):
 def store_layout(opts: IngestOptions) -> Layout:
     """The tactile layout of the store an ingest with ``opts`` makes: its profile's (``glove20`` without
     one; ``none`` for a profile of cameras without touch)."""
-    from vtdata.layout import load_layout
+    from vtdata.layout import find_layout, load_layout
     from vtdata.profiles import load_profile
 
-    return load_layout(load_profile(opts.profile).layout if opts.profile else "glove20")
+    if not opts.profile:
+        return load_layout("glove20")
+    given = Path(opts.profile)
+    return find_layout(load_profile(opts.profile).layout, given.parent if given.suffix == ".json" else None)
 
 
 def check_options(opts: IngestOptions, layout: Layout | None = None) -> None:
@@ -145,6 +148,9 @@ class Binarizer:
 
     def __init__(self, layout: Layout, opts: IngestOptions):
         n = len(layout)
+        # the glove's law (glove20), a layout's own raw thresholds, or no contact events (raw values only)
+        self.mode = "glove" if layout.calibration is not None else ("raw" if layout.raw_threshold or opts.threshold else None)
+        self.raw_threshold = np.asarray(layout.raw_threshold or [0.0] * n, np.float32)
         self.calibration = load_calibration(opts.calibration, n) if opts.calibration else None
         default = 0.5 if self.calibration else layout.glove_threshold
         thr = np.asarray(opts.threshold if opts.threshold else [default], dtype=np.float32)
@@ -164,7 +170,7 @@ class Binarizer:
         if given, else the layout's). The law is monotonic, so this equals ``newtons(raw) > threshold``
         and reproduces a simulated recording's ``force > threshold`` exactly (no round trip)."""
         value = info.get("tactile_threshold_n") if isinstance(info, dict) else None
-        if value is None or self.explicit:
+        if value is None or self.explicit or self.mode != "glove":
             return self
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
             raise ValueError(f"session info: tactile_threshold_n must be a finite number of newtons >= 0, got {value!r}")
@@ -179,7 +185,11 @@ class Binarizer:
                                               self.threshold.shape).astype(np.float32)
         return out
 
-    def __call__(self, raw: np.ndarray) -> np.ndarray:
+    def __call__(self, raw: np.ndarray) -> np.ndarray | None:
+        if self.mode is None:
+            return None
+        if self.mode == "raw":  # a layout of its own: --threshold (in its raw unit) or the layout's thresholds
+            return (raw > (self.threshold if self.explicit else self.raw_threshold)).astype(np.uint8)
         if self.volts_threshold is not None:
             return (raw > self.volts_threshold).astype(np.uint8)
         if self.calibration:

@@ -203,7 +203,7 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     try:
         writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=store_layout(opts).id)
+                        layout=store_layout(opts).id, layout_doc=store_layout(opts).doc)
         try:
             images = ImagePool(workers) if workers > 1 and sources else LocalImages()
             try:

@@ -45,7 +45,8 @@ from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.ingest.record import check_session_info
 from vtdata.layout import Layout
-from vtdata.readers.payload import PayloadError, get
+from vtdata.readers.payload import PayloadError, get, values_at
+from vtdata.readers.records import Tactile
 from vtdata.store.staged import StagedTable
 from vtdata.tasks import task_info
 
@@ -125,6 +126,16 @@ def split_for(session_id: str, seed: int, val_fraction: float, others: Collectio
     return "train"
 
 
+def tactile_fields(opts: IngestOptions) -> tuple[str, ...]:
+    """The profile's tactile field paths (empty: the message's raw/data array)."""
+    if not opts.profile:
+        return ()
+    from vtdata.profiles import load_profile
+
+    role = load_profile(opts.profile).roles.get("tactile")
+    return role.fields if role else ()
+
+
 def _stamp(rec) -> int:
     return rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns
 
@@ -152,7 +163,20 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     info, cam_info, info_topic = {}, None, None
     wanted = {r: t for r, t in roles.items()
               if r in ("camera", "tactile", "joints", "actions", "session_info", "camera_info")}
+    fields = tactile_fields(opts)
+    if fields and "tactile" in wanted:  # values from named fields of any message type: read the message itself
+        wanted["tactile_fields"] = wanted.pop("tactile")
     for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
+        if rec.role == "tactile_fields":
+            try:
+                values = values_at(rec.payload, fields)
+            except (PayloadError, TypeError, ValueError) as exc:
+                if counts["tactile_wrong_length"] == 0:
+                    warnings.append(f"{source.path}: topic {rec.topic}: the profile's tactile fields cannot be read "
+                                    f"({exc}); such messages are dropped")
+                counts["tactile_wrong_length"] += 1
+                continue
+            rec = dataclasses.replace(rec, role="tactile", payload=Tactile(values, None))
         if rec.role == "camera":
             cam_stamp.append(_stamp(rec))
             cam_log.append(rec.log_ns)
@@ -276,7 +300,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     rank = np.full(len(cam_order), -1, np.int64)
     rank[cam_order[valid]] = np.arange(int(valid.sum()))
     raw_kept = None if raw is None else raw[valid]
-    binary = None if raw is None else binarize.for_session(info)(raw_kept)
+    binary = None if raw is None else binarize.for_session(info)(raw_kept)  # None: a layout without thresholds
     return Plan(frames[valid], raw_kept, binary, proprio, streams, sync, counts, warnings, info, cam_info,
                 copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank, action=action)
 

@@ -97,6 +97,18 @@ def tactile(msg: Any) -> Tactile:
     return Tactile(values, layout if isinstance(layout, str) else None)
 
 
+def values_at(msg: Any, paths: tuple[str, ...]) -> np.ndarray:
+    """The float32 values of the fields at dotted ``paths`` of a decoded message, in order (an array field
+    gives all its values): a tactile layout read from any message type (``wrench.force.x``, ...)."""
+    out = []
+    for path in paths:
+        obj = msg
+        for part in path.split("."):
+            obj = get(obj, part)
+        out.append(np.asarray(obj, dtype=np.float32).reshape(-1))
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
 def joints(msg: Any) -> Joints:
     return Joints([str(n) for n in get(msg, "name")], np.asarray(get(msg, "position"), dtype=np.float64).reshape(-1))
 

@@ -104,9 +104,11 @@ def load_manifest(root: str | Path) -> dict | None:
     return doc
 
 
-def empty_manifest(layout: str, created_by: str, image_size: tuple[int, int] | None) -> dict:
+def empty_manifest(layout: str, created_by: str, image_size: tuple[int, int] | None, layout_doc: dict | None = None) -> dict:
     doc = {"format": "vtdex-store", "schema_version": SCHEMA_VERSION, "layout": layout, "created_by": created_by,
            "sessions": [], "tables": [], "shards": [], "counts": {"sessions": 0, "frames": 0}}
+    if layout_doc:
+        doc["layout_doc"] = layout_doc
     if image_size:
         doc["image_size"] = list(image_size)
     return doc

@@ -122,7 +122,7 @@ class Writer:
 
     def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
                  created_by: str = "vtdata", image_size: tuple[int, int] | None = None,
-                 lock: StoreLock | RemoteLock | None = None):
+                 lock: StoreLock | RemoteLock | None = None, layout_doc: dict | None = None):
         self.url = str(root).rstrip("/") if is_url(root) else None
         self.where = self.url or str(root)  # what messages name
         self.shard_bytes = int(shard_bytes)
@@ -146,8 +146,8 @@ class Writer:
                 self.release()
             raise
         try:
-            self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size)
-            self._check_matches(layout, image_size)
+            self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size, layout_doc)
+            self._check_matches(layout, image_size, layout_doc)
             (self.root / "shards").mkdir(parents=True, exist_ok=True)
             for t in ("sessions", "frames", "streams"):
                 (self.root / "tables" / t).mkdir(parents=True, exist_ok=True)
@@ -163,9 +163,12 @@ class Writer:
         self._staged_lock = threading.Lock()  # stage_streams runs in the ingest's planner thread
         self._staged_names = itertools.count()
 
-    def _check_matches(self, layout: str, image_size: tuple[int, int] | None) -> None:
+    def _check_matches(self, layout: str, image_size: tuple[int, int] | None, layout_doc: dict | None = None) -> None:
         if self.manifest["layout"] != layout:
             raise StoreMismatch(f"{self.where}: store layout is {self.manifest['layout']!r}, not {layout!r}")
+        if (self.manifest.get("layout_doc") or None) != (layout_doc or None):
+            raise StoreMismatch(f"{self.where}: the store's layout {layout!r} is another file than the one given "
+                                "(sensors or thresholds differ); ingest into another --out")
         stored = self.manifest.get("image_size")
         if image_size and stored and list(image_size) != list(stored):
             h, w = stored

@@ -7,7 +7,7 @@ them with ``mcap.records``, decompress each chunk and check its uncompressed CRC
 what is damaged; a summary that fails its CRC is not used, and a summary's Schema or Channel record
 that differs from the CRC-checked copy inside a chunk gives way to it. Damage worked around sets
 ``stats.repaired``, a file without a footer ``stats.truncated``. Decoding: mcap_ros2 for cdr/ros2msg channels,
-mcap_ros1 for ros1 channels, ``json`` for JSON channels.
+mcap_ros1 for ros1 channels, ``json`` for JSON channels, mcap_protobuf for protobuf channels.
 """
 
 from __future__ import annotations
@@ -232,6 +232,12 @@ class McapFile:
                 from mcap_ros2.decoder import DecoderFactory as Ros2Factory
 
                 self._factories = [Ros2Factory(), Ros1Factory()]
+                try:  # protobuf channels (Foxglove's schemas, written without ROS)
+                    from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+
+                    self._factories.append(ProtobufFactory())
+                except ImportError:
+                    pass
             schema = self.schemas.get(ch.schema_id)
             for factory in self._factories:
                 try:

@@ -41,15 +41,16 @@ def get(obj: Any, *names: str, default: Any = _MISSING) -> Any:
 def stamp_ns(msg: Any) -> int | None:
     """The header stamp in ns, or None when the message has no header."""
     header = get(msg, "header", default=None)
-    if header is None:
-        return None
-    stamp = get(header, "stamp", default=None)
+    if header is None:  # Foxglove's schemas (protobuf, JSON) carry a top-level timestamp
+        stamp = get(msg, "timestamp", default=None)
+    else:
+        stamp = get(header, "stamp", default=None)
     if stamp is None:
         return None
     if isinstance(stamp, int | np.integer):
         return int(stamp)
-    sec = get(stamp, "sec", "secs")
-    nsec = get(stamp, "nanosec", "nsec", "nsecs", default=0)
+    sec = get(stamp, "sec", "secs", "seconds")
+    nsec = get(stamp, "nanosec", "nsec", "nsecs", "nanos", default=0)
     return int(sec) * 1_000_000_000 + int(nsec)
 
 

@@ -8,6 +8,7 @@ access through the frames' shard offsets, and training samples stream from the W
 from __future__ import annotations
 
 import functools
+import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,9 +192,19 @@ class Dataset:
         loc.check(session, index)
         return self._shards.member(loc.paths[loc.shard[index]], f"{loc.keys[index]}.{ext}")
 
-    def image(self, session: str, index: int) -> np.ndarray:
-        """Frame ``index`` of ``session`` as RGB uint8 (H, W, 3), read directly at its shard offset."""
-        return decode_rgb(self.image_bytes(session, index), where=f"session {session} frame {index}")
+    def image(self, session: str, index: int, camera: str | None = None) -> np.ndarray:
+        """Frame ``index`` of ``session`` as RGB uint8 (H, W, 3), read directly at its shard offset. With
+        ``camera`` (a profile's ``camera_NAME`` role): that camera's picture of the frame -- RGB uint8, or
+        for a depth camera its values (uint16 or float32, (H, W))."""
+        where = f"session {session} frame {index}"
+        if camera is None:
+            return decode_rgb(self.image_bytes(session, index), where=where)
+        if (jpg := self.member_bytes(session, index, f"{camera}.jpg")) is not None:
+            return decode_rgb(jpg, where=f"{where} camera {camera}")
+        if (npy := self.member_bytes(session, index, f"{camera}.npy")) is not None:
+            return np.load(io.BytesIO(npy), allow_pickle=False)
+        raise KeyError(f"{where} has no picture of camera {camera!r} (none within tolerance, or no such camera: "
+                       "the profile's camera_NAME roles name them)")
 
     # -- summaries -----------------------------------------------------------------------------------
     def stats(self, task: str | int | None = None) -> dict:

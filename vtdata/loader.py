@@ -89,6 +89,8 @@ def plan_fields(schema: pa.Schema | None, fields: Sequence[str], tactile: str) -
             continue
         if f == "mask":
             members[f] = "mask.png"
+        elif f.startswith("image."):  # another camera's picture (profile role camera_NAME): member NAME.jpg
+            members[f] = f[len("image."):] + ".jpg"
         elif f == "tactile":
             columns[f] = "tactile" if tactile == "binary" else "tactile_raw"
         elif schema is not None and schema.get_field_index(f) >= 0:
@@ -138,6 +140,9 @@ class BatchDecoder:
                 out[f] = self.gather(refs, f)
             elif f == "mask":
                 out[f] = np.stack([cv2.imdecode(np.frombuffer(s.member("mask.png", r), np.uint8), cv2.IMREAD_UNCHANGED) for s, r in refs])
+            elif f.startswith("image."):  # (B, H, W, 3) uint8 RGB of another camera
+                out[f] = np.stack([decode_rgb(bytes(s.member(self.members[f], r)), f"{s.src.path} sample {s.keys[r]} {f}")
+                                   for s, r in refs])
             else:
                 out[f] = np.stack([_npy(s.member(self.members[f], r)) for s, r in refs]).astype(np.float32)
         return out

@@ -79,7 +79,7 @@ def _from_doc(doc: dict, source: str = "profile", near: Path | None = None) -> P
     check_profile(doc, source, near)
     roles = {
         name: Role(name, bool(r.get("required", False)), r["topic"], tuple(r["types"]), r.get("hints", ""),
-                   bool(r.get("hinted_only", False)), tuple(r.get("fields", ())))
+                   bool(r.get("hinted_only", name.startswith("camera_"))), tuple(r.get("fields", ())))
         for name, r in doc["roles"].items()
     }
     return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})),

@@ -31,6 +31,8 @@ class Aligned:
     tactile_raw: np.ndarray | None  # (n, sensors) float32; None: a session without touch
     tactile: np.ndarray | None  # (n, sensors) uint8: contact events
     proprio: np.ndarray | None  # (n, joints) float32, or None without joint states
+    extras: list = field(default_factory=list, kw_only=True)
+    """The cameras beside the clock (:class:`vtdata.ingest.cameras.ExtraCamera`): a member each per frame."""
     action: np.ndarray | None = field(default=None, kw_only=True)
     """(n, actions) float32: the command in force at each frame (a NaN row: none yet), or None when the
     recording has no actions (the frames' ``action`` stays null)."""
@@ -72,6 +74,9 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
         members["proprio.npy"] = npy_bytes(aligned.proprio[r])
     if png is not None:
         members["mask.png"] = png
+    for cam in aligned.extras:
+        if (data := cam.get(r)) is not None:
+            members[f"{cam.name}.{cam.ext}"] = data
     if original is not None:
         members["orig.jpg"] = original
     members["json"] = json.dumps(meta, sort_keys=True).encode()

@@ -15,6 +15,8 @@ from pathlib import Path
 import pyarrow as pa
 from tqdm import tqdm
 
+from vtdata.ingest.align import camera_times
+from vtdata.ingest.cameras import extra_roles, plan_extra
 from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions, check_options, store_layout
@@ -129,6 +131,9 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         except OSError as exc:  # the store's disk: the next recordings would fail alike
             return _StoreFailed(str(path), "failed", sid, message=f"{path}: not stored: staging its streams in the "
                                 f"store failed ({_os_error(exc)})")
+    if extra_roles(roles):  # the cameras beside the clock: their pictures for the kept frames, spilled to disk
+        plan.extras = plan_extra(source, roles, plan.frame_stamps, camera_times, int(opts.tolerance_ms * 1e6),
+                                 opts.image_size, opts.crop, opts.jpeg_quality, plan.warnings)
     release_freed_memory()  # pass 1's temporaries: freed, but resident until trimmed (70 MB of 30 minutes)
     task, task_id = task_of(opts, plan)
     stamps = plan.frame_stamps

@@ -1,0 +1,130 @@
+"""Cameras beside the frame clock: the profile's ``camera_<name>`` roles (a wrist camera, a depth camera).
+
+The ``camera`` role is the frame clock: one sample per frame. Each other camera gives every sample its
+frame nearest in time (within ``--tolerance-ms``) as a shard member: ``<name>.jpg`` for 8-bit pictures
+(fitted to the store's size like the clock camera's), ``<name>.npy`` for depth and 16-bit or float
+images (``mono16``, ``16UC1``: uint16; ``32FC1``: float32; resized with nearest-neighbour, never squashed
+into 8 bits). A sample with no frame of that camera within tolerance has no such member; the report
+says how many. The pictures are encoded in pass 1's thread, after planning, and wait in a temporary
+file (not in memory) until their session's samples are written.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vtdata.ingest.images import _decode, fit, jpeg_bytes, refusal
+from vtdata.store.shard import npy_bytes
+
+PREFIX = "camera_"
+_DEPTH = {"mono16": np.uint16, "16uc1": np.uint16, "32fc1": np.float32}
+
+
+def extra_roles(roles: dict[str, str]) -> dict[str, str]:
+    """``{name: topic}`` of the cameras beside the clock (roles ``camera_<name>``)."""
+    return {r[len(PREFIX):]: t for r, t in roles.items() if r.startswith(PREFIX)}
+
+
+def nearest(frames: np.ndarray, times: np.ndarray, tol_ns: int) -> np.ndarray:
+    """For each frame time, the index into ``times`` (any order) of the nearest time within ``tol_ns``, or -1."""
+    if len(times) == 0:
+        return np.full(len(frames), -1, np.int64)
+    order = np.argsort(times, kind="stable")
+    st = times[order]
+    j = np.clip(np.searchsorted(st, frames), 1, len(st) - 1) if len(st) > 1 else np.zeros(len(frames), np.int64)
+    left = np.where(j > 0, j - 1, 0)
+    pick = np.where(np.abs(st[left] - frames) <= np.abs(st[j] - frames), left, j)
+    out = order[pick]
+    out[np.abs(st[pick] - frames) > tol_ns] = -1
+    return out
+
+
+@dataclass
+class ExtraCamera:
+    """One extra camera's members of a session: bytes per frame (by the frame's candidate rank), spilled."""
+
+    name: str
+    topic: str
+    ext: str = "jpg"
+    missing: int = 0
+    _spans: dict[int, tuple[int, int]] = field(default_factory=dict)
+    _file: object = None
+
+    def put(self, rank: int, data: bytes) -> None:
+        if self._file is None:
+            self._file = tempfile.TemporaryFile(prefix="vtdata-camera-")  # noqa: SIM115 (closed in close())
+        self._file.seek(0, 2)
+        self._spans[rank] = (self._file.tell(), len(data))
+        self._file.write(data)
+
+    def get(self, rank: int) -> bytes | None:
+        span = self._spans.get(rank)
+        if span is None:
+            return None
+        self._file.seek(span[0])
+        return self._file.read(span[1])
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def encode_extra(payload, size: int, crop: str, quality: int) -> tuple[str, bytes] | None:
+    """(member extension, bytes) of one extra-camera picture, or None when it cannot be decoded."""
+    if refusal(payload) is not None and (payload.encoding or "").lower() not in _DEPTH:
+        return None
+    enc = (payload.encoding or "").lower()
+    if payload.format == "raw" and enc in _DEPTH:
+        h, w, dtype = payload.height or 0, payload.width or 0, _DEPTH[enc]
+        if h * w == 0 or len(payload.data) < h * w * np.dtype(dtype).itemsize:
+            return None
+        depth = np.frombuffer(payload.data, dtype)[: h * w].reshape(h, w)
+        return "npy", npy_bytes(fit(depth, size, crop, cv2.INTER_NEAREST))
+    img = _decode(payload)
+    if img is None:
+        return None
+    jpg = jpeg_bytes(fit(img, size, crop, cv2.INTER_AREA), quality)
+    return ("jpg", jpg) if jpg is not None else None
+
+
+def plan_extra(source, roles: dict[str, str], frames: np.ndarray, camera_times, tol_ns: int, size: int, crop: str,
+               quality: int, warnings: list[str]) -> list[ExtraCamera]:
+    """Each extra camera's picture for every kept frame (``frames``: their times, in rank order): its
+    stamps are read (times as for the clock camera, :func:`camera_times`), matched, and the matched
+    messages decoded and encoded in one more pass over that topic."""
+    out = []
+    for name, topic in extra_roles(roles).items():
+        cam = ExtraCamera(name, topic)
+        stamp, log, header = [], [], []
+        for rec in source.read({"camera": topic}, stamps_only=frozenset({"camera"})):
+            stamp.append(rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns)
+            log.append(rec.log_ns)
+            header.append(rec.stamp_ns is not None)
+        times, _ = camera_times(np.asarray(stamp, np.int64), np.asarray(log, np.int64), np.asarray(header, bool))
+        match = nearest(frames, times, tol_ns)
+        wanted: dict[int, list[int]] = {}
+        for rank, k in enumerate(match):
+            if k >= 0:
+                wanted.setdefault(int(k), []).append(rank)
+        bad = 0
+        for k, rec in enumerate(source.read({"camera": topic})):
+            if k not in wanted:
+                continue
+            made = encode_extra(rec.payload, size, crop, quality)
+            if made is None:
+                bad += len(wanted[k])
+                continue
+            cam.ext = made[0]
+            for rank in wanted[k]:
+                cam.put(rank, made[1])
+        cam.missing = int((match < 0).sum()) + bad
+        if cam.missing:
+            warnings.append(f"{source.path}: topic {topic} (camera {name}): {cam.missing} of {len(frames)} frames have no "
+                            f"decodable picture of it within {tol_ns / 1e6:g} ms; they are stored without it")
+        out.append(cam)
+    return out

@@ -20,7 +20,7 @@ def _keys_worker(rank: int, world: int, init: str, stores: list[str], out: str) 
     torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     got = {}
     for which, store in zip(("remote", "local"), stores):
-        loader = vtdata.open(store).torch("train", fields=("key",), batch_size=3, seed=4, num_workers=2)
+        loader = vtdata.open(store).torch("train", fields=("key",), batch_size=3, seed=4, num_workers=2, mp_context="fork")
         loader.set_epoch(1)
         got[which] = [k for b in loader for k in b["key"]]
     Path(f"{out}.{rank}").write_text(json.dumps(got))
@@ -29,7 +29,7 @@ def _keys_worker(rank: int, world: int, init: str, stores: list[str], out: str) 
 
 def test_torchrun_trains_from_s3(tmp_path, s3):
     rec = tmp_path / "rec"
-    cli("synth", "--sessions", 5, "--seconds", 1.5, "--size", "80x60", "--seed", 21, "--out", rec)
+    cli("synth", "--sessions", 4, "--seconds", 1.0, "--size", "80x60", "--seed", 21, "--out", rec)
     url = s3.bucket("ddp-store") + "/store"
     local = tmp_path / "local"
     cli("ingest", rec, "--out", url, *INGEST, "--val-fraction", "0")

@@ -26,11 +26,10 @@ from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
-from vtdata.ingest.options import IngestOptions, check_options, store_layout
-from vtdata.ingest.run import IngestReport, SessionOutcome, ingest
+from vtdata.ingest.options import IngestOptions, store_layout
+from vtdata.ingest.run import IngestReport, SessionOutcome, checked_sources, ingest
 from vtdata.ingest.session import session_id_for, split_for
-from vtdata.readers import SourceError, open_source
-from vtdata.readers.discover import Found, survey
+from vtdata.readers import open_source
 from vtdata.store.copy import session_parts
 from vtdata.store.lock import StoreLock
 from vtdata.store.remote import FAULT_ENV, RemoteLock, is_url
@@ -73,12 +72,7 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
 
     t0 = time.perf_counter()
     report = IngestReport()
-    check_options(opts)
-    found = paths if isinstance(paths, Found) else survey(paths)
-    if mistakes := found.mistakes():
-        raise SourceError("; ".join(mistakes))
-    sources = [str(p) for p in found.candidates]
-    report.warnings += [f"{p}: no recordings (*.mcap, *.bag, rosbag2 folders) in this folder" for p in found.empty]
+    sources = [str(p) for p in checked_sources(paths, opts, report)]
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     started = False
     try:

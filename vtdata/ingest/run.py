@@ -197,12 +197,7 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     ingest leaves no empty store behind."""
     t0 = time.perf_counter()
     report = IngestReport()
-    check_options(opts)
-    found = paths if isinstance(paths, Found) else survey(paths)
-    if mistakes := found.mistakes():
-        raise SourceError("; ".join(mistakes))
-    sources = found.candidates
-    report.warnings += [f"{p}: no recordings (*.mcap, *.bag, rosbag2 folders) in this folder" for p in found.empty]
+    sources = checked_sources(paths, opts, report)
     created = None if is_url(store) else _first_missing(Path(store))
     disable = None if progress is None else not progress
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
@@ -231,6 +226,17 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
         lock.release()
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def checked_sources(paths: Sequence[str | Path] | Found, opts: IngestOptions, report: IngestReport) -> list[Path]:
+    """The recordings to read, after the checks that come before any work (options, paths: see
+    :func:`ingest`); folders without recordings become warnings of ``report``."""
+    check_options(opts)
+    found = paths if isinstance(paths, Found) else survey(paths)
+    if mistakes := found.mistakes():
+        raise SourceError("; ".join(mistakes))
+    report.warnings += [f"{p}: no recordings (*.mcap, *.bag, rosbag2 folders) in this folder" for p in found.empty]
+    return found.candidates
 
 
 def _not_published(report: IngestReport, store: str | Path, why: str) -> None:

@@ -116,6 +116,17 @@ class RunId:
         return pid_alive(self.pid, self.started)
 
 
+def refuse_a_live_holder(holder: RunId, root, lock) -> None:
+    """Raise :class:`StoreLocked` naming ``holder`` unless its process is known to be gone (a process on
+    another host cannot be checked: the message says to remove ``lock`` once that run is gone)."""
+    alive = holder.alive()
+    if alive is None:
+        raise StoreLocked(f"{root}: another run is writing this store ({holder.describe()}); if that run is no longer "
+                          f"running, remove {lock}")
+    if alive:
+        raise StoreLocked(f"{root}: another run is writing this store ({holder.describe()}); wait for it to finish")
+
+
 def _stderr_line(text: str) -> None:
     print(text, file=sys.stderr)
 
@@ -163,13 +174,7 @@ class StoreLock:
                                   "written); try again in a moment")
             why = f"{self.path} names no holder (a run was killed while taking it)"
         else:
-            alive = holder.alive()
-            if alive is None:
-                raise StoreLocked(f"{self.root}: another run is writing this store ({holder.describe()}); if that "
-                                  f"run is no longer running, remove {self.path}")
-            if alive:
-                raise StoreLocked(f"{self.root}: another run is writing this store ({holder.describe()}); "
-                                  "wait for it to finish")
+            refuse_a_live_holder(holder, self.root, self.path)
             why = f"the lock of {holder.describe()}, which is no longer running"
         if self._remove_if_unchanged(data):
             notice(f"{self.root}: took over {why}")

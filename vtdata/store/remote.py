@@ -302,7 +302,7 @@ class RemoteLock:
         self.held = False
 
     def acquire(self, notice: Callable[[str], None] | None = None) -> RemoteLock:
-        from vtdata.store.lock import RunId, StoreLocked
+        from vtdata.store.lock import RunId, StoreLocked, refuse_a_live_holder
 
         notice = notice or (lambda text: print(text, file=__import__("sys").stderr))
         fs, path = filesystem(self.url)
@@ -321,13 +321,7 @@ class RemoteLock:
             if holder is None:
                 raise StoreLocked(f"{self.root}: its lock {self.url} names no holder; if no run is writing this store, "
                                   "remove it")
-            alive = holder.alive()
-            if alive is None:
-                raise StoreLocked(f"{self.root}: another run is writing this store ({holder.describe()}); if that run "
-                                  f"is no longer running, remove {self.url}")
-            if alive:
-                raise StoreLocked(f"{self.root}: another run is writing this store ({holder.describe()}); wait for it "
-                                  "to finish")
+            refuse_a_live_holder(holder, self.root, self.url)
             if read_optional(self.url) == current:
                 remove(self.url)
                 notice(f"{self.root}: took over the lock of {holder.describe()}, which is no longer running")

@@ -23,8 +23,9 @@ from vtdata.ingest.run import ingest
 from vtdata.recording import open_recording
 from vtdata.store.files import safe_name
 from vtdata.store.lock import LOCK, RunId, StoreLock, StoreLocked, this_host
+from vtdata.store.rows import RowError
 from vtdata.store.validate import validate_store
-from vtdata.store.writer import RowError, StoreMismatch, Writer
+from vtdata.store.writer import StoreMismatch, Writer
 
 T0 = 1_700_000_000_000_000_000
 OPTS = IngestOptions(image_size=32)

@@ -18,10 +18,11 @@ import pytest
 
 import vtdata
 import vtdata.ingest.align as align
-import vtdata.ingest.session as session_module
+import vtdata.ingest.pass2 as session_module  # pass 2: planned_camera and its buffers
 from vtdata.ingest.options import Binarizer, IngestOptions
+from vtdata.ingest.pass2 import planned_camera
 from vtdata.ingest.run import ingest
-from vtdata.ingest.session import plan_session, planned_camera
+from vtdata.ingest.session import plan_session
 from vtdata.layout import load_layout
 from vtdata.profiles import detect
 from vtdata.readers import open_source

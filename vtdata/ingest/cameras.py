@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from vtdata.ingest.images import _decode, fit, jpeg_bytes, refusal
+from vtdata.ingest.images import jpeg_bytes
+from vtdata.ingest.pixels import _decode, fit, refusal
 from vtdata.store.shard import npy_bytes
 
 PREFIX = "camera_"

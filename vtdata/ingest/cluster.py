@@ -33,7 +33,8 @@ from vtdata.readers import open_source
 from vtdata.store.copy import session_parts
 from vtdata.store.lock import StoreLock
 from vtdata.store.remote import FAULT_ENV, RemoteLock, is_url
-from vtdata.store.writer import RowError, Writer
+from vtdata.store.rows import RowError
+from vtdata.store.writer import Writer
 
 MAX_RETRIES = 2
 

@@ -20,8 +20,9 @@ from vtdata.ingest.cameras import extra_roles, plan_extra
 from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions, check_options, store_layout
+from vtdata.ingest.pass2 import planned_camera
 from vtdata.ingest.record import SessionRecord
-from vtdata.ingest.session import Plan, plan_session, planned_camera, session_id_for, split_for, task_of
+from vtdata.ingest.session import Plan, plan_session, session_id_for, split_for, task_of
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, open_source
@@ -29,8 +30,9 @@ from vtdata.readers.discover import Found, survey
 from vtdata.store.lock import StoreLock
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.remote import RemoteLock, is_url
+from vtdata.store.rows import RowError
 from vtdata.store.staged import StagedTable
-from vtdata.store.writer import RowError, Writer
+from vtdata.store.writer import Writer
 
 
 @dataclass

@@ -404,7 +404,7 @@ def _check_jpeg(data: bytes, shape) -> str | None:
 def _check_png(data: bytes, shape) -> str | None:
     import cv2  # here: validate without --deep stays light
 
-    from vtdata.ingest.images import declared_size
+    from vtdata.ingest.pixels import declared_size
 
     found = declared_size(data)
     if found is None or found[0] != "PNG":

@@ -40,34 +40,12 @@ from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
 from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder
+from vtdata.store.rows import FrameRows, session_table
 from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 
-_ROWS_PER_CHUNK = 4096
 STREAM_ROWS = 65_536
-
-
-class FrameRows:
-    """Frames rows made columnar as they come, ``_ROWS_PER_CHUNK`` at a time: Python rows of a long
-    session cost ~1 KB each."""
-
-    def __init__(self) -> None:
-        self._rows: list[dict] = []
-        self._chunks: list[pa.Table] = []
-
-    def append(self, row: dict) -> None:
-        self._rows.append(row)
-        if len(self._rows) == _ROWS_PER_CHUNK:
-            self._flush()
-
-    def _flush(self) -> None:
-        self._chunks.append(pa.Table.from_pylist(self._rows, table_schema("frames")))
-        self._rows = []
-
-    def table(self) -> pa.Table:
-        self._flush()
-        return pa.concat_tables(self._chunks)
 
 
 @dataclass
@@ -83,11 +61,6 @@ class _OpenShard:
 
 class StoreMismatch(ValueError):
     """The store holds data of another layout or image size than the writer was asked to append."""
-
-
-class RowError(ValueError):
-    """A session's row does not fit the ``sessions`` schema (a value of the wrong type, a null where
-    the column allows none): that session is not written, the others are."""
 
 
 @dataclass
@@ -230,7 +203,7 @@ class Writer:
             table = rows.table()  # inside: a Ctrl-C here must not leave the samples in a shard to publish
             row = dict(session.row() if hasattr(session, "row") else session, n_frames=table.num_rows)
             check_row(row, frozenset(table_schema("sessions").names), f"session {sid}", "sessions")
-            row_table = _session_table(row, sid)  # here, not at publishing: a bad row must fail its session alone
+            row_table = session_table(row, sid)  # here, not at publishing: a bad row must fail its session alone
         except BaseException:
             self._rewind(split, start_pos, start_samples)
             if isinstance(streams, StagedTable):
@@ -428,21 +401,3 @@ def _drop_file(shard: _OpenShard) -> None:
     with contextlib.suppress(OSError):  # a buffered writer whose raw file is closed closes without flushing
         getattr(shard.fh, "raw", shard.fh).close()
     shard.tmp.unlink(missing_ok=True)
-
-
-def _session_table(row: dict, sid: str) -> pa.Table:
-    """``row`` as a one-row ``sessions`` table, or :class:`RowError` naming the column that does not fit."""
-    schema = table_schema("sessions")
-    for f in schema:
-        if row.get(f.name) is None and not f.nullable:
-            raise RowError(f"session {sid}: sessions.{f.name} is null; the column needs a {f.type} value")
-    try:
-        return pa.Table.from_pylist([row], schema)
-    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError) as exc:
-        for f in schema:
-            try:
-                pa.array([row.get(f.name)], f.type)
-            except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
-                raise RowError(f"session {sid}: sessions.{f.name} needs a {f.type} value, got {type(row[f.name]).__name__} "
-                               f"{row[f.name]!r:.60}") from None
-        raise RowError(f"session {sid}: its row does not fit the sessions schema: {exc}") from None

@@ -77,8 +77,9 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     started = False
     try:
+        layout = store_layout(opts)
         writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=store_layout(opts).id, layout_doc=store_layout(opts).doc)
+                        layout=layout.id, layout_doc=layout.doc)
         try:
             if not ray.is_initialized():
                 ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False,

@@ -204,8 +204,9 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     disable = None if progress is None else not progress
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     try:
+        layout = store_layout(opts)
         writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=store_layout(opts).id, layout_doc=store_layout(opts).doc)
+                        layout=layout.id, layout_doc=layout.doc)
         try:
             images = ImagePool(workers) if workers > 1 and sources else LocalImages()
             try:
@@ -374,7 +375,11 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
             raise _NothingDecoded
 
     try:
-        n = writer.add_session(record, finished_frames(), prep.plan.streams)
+        try:
+            n = writer.add_session(record, finished_frames(), prep.plan.streams)
+        finally:
+            for cam in prep.plan.extras:  # their pictures are in the shard now (or the session failed)
+                cam.close()
     except OSError as exc:  # writing the store (add_session wrote nothing of it and removed its temporaries)
         if produced and exc is produced[0]:
             raise

@@ -12,6 +12,7 @@ file (not in memory) until their session's samples are written.
 from __future__ import annotations
 
 import tempfile
+from collections import deque
 from dataclasses import dataclass, field
 
 import cv2
@@ -102,7 +103,9 @@ def plan_extra(source, roles: dict[str, str], frames: np.ndarray, camera_times, 
     for name, topic in extra_roles(roles).items():
         cam = ExtraCamera(name, topic)
         stamp, log, header = [], [], []
+        index_of: dict[int, deque] = {}  # log time -> pass 1's indices: pass 2 finds its messages by it
         for rec in source.read({"camera": topic}, stamps_only=frozenset({"camera"})):
+            index_of.setdefault(rec.log_ns, deque()).append(len(stamp))
             stamp.append(rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns)
             log.append(rec.log_ns)
             header.append(rec.stamp_ns is not None)
@@ -113,7 +116,11 @@ def plan_extra(source, roles: dict[str, str], frames: np.ndarray, camera_times, 
             if k >= 0:
                 wanted.setdefault(int(k), []).append(rank)
         bad = 0
-        for k, rec in enumerate(source.read({"camera": topic})):
+        for rec in source.read({"camera": topic}):  # (a message pass 2 cannot decode is skipped: never a shift)
+            found = index_of.get(rec.log_ns)
+            if not found:
+                continue
+            k = found.popleft()
             if k not in wanted:
                 continue
             made = encode_extra(rec.payload, size, crop, quality)

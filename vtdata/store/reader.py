@@ -172,6 +172,18 @@ class ShardSource:
         """A local file with the shard's bytes."""
         return str(remote.fetch(self.path, self.sha256, self.bytes)) if remote.is_url(self.path) else self.path
 
+    def open(self):
+        """``(local path, open file)`` of the shard; a cached copy that another process evicted between its
+        fetch and this opening is fetched again (a bounded cache shared by loader workers)."""
+        for attempt in range(3):
+            path = self.local()
+            try:
+                return path, builtins.open(path, "rb")
+            except FileNotFoundError:
+                if attempt == 2 or not remote.is_url(self.path):
+                    raise
+        raise AssertionError("unreachable")
+
     def first_image_size(self) -> tuple[int, int]:
         """(height, width) of the shard's first stored frame, from its JPEG header."""
         f, rgs = self.row_groups[0]
@@ -213,8 +225,8 @@ class OpenShard:
         self.size = table["image_bytes"].to_numpy()
         self.keys = table["key"].to_pylist()
         self.columns = {c: batch_column(table, c) for c in columns}
-        self.local = src.local()
-        with open(self.local, "rb") as fh:
+        self.local, fh = src.open()
+        with fh:
             self.mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         bad = (self.offset < 0) | (self.offset + self.size > len(self.mm))
         if bad.any():
@@ -227,7 +239,10 @@ class OpenShard:
         """(offset, size) per row of each member extension."""
         row_of = {k: i for i, k in enumerate(self.keys)}
         found = {e: (np.full(self.n, -1, np.int64), np.zeros(self.n, np.int64)) for e in exts}
-        for name, (off, size) in member_index(self.local).items():
+        self.mm.seek(0)
+        with tarfile.open(fileobj=self.mm, mode="r:") as tar:  # the mapped file itself: no copy, no second open
+            index = {m.name: (m.offset_data, m.size) for m in tar if m.isfile()}
+        for name, (off, size) in index.items():
             key, _, ext = name.partition(".")
             if ext in found and key in row_of:
                 found[ext][0][row_of[key]], found[ext][1][row_of[key]] = off, size

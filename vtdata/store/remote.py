@@ -30,7 +30,6 @@ import hashlib
 import os
 import re
 import secrets
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -175,9 +174,11 @@ def fetch(url: str, sha256: str, size: int, limit: int | None = None) -> Path:
     the same object each see a complete file). ``limit`` (default ``$VTDATA_CACHE_BYTES``) bounds the
     cache afterwards; the object just fetched is kept."""
     dest = _object_path(sha256, url)
-    if dest.exists():
-        os.utime(dest)  # recently used
+    try:
+        os.utime(dest)  # recently used (and there: a cache hit)
         return dest
+    except FileNotFoundError:
+        pass
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     fs, path = filesystem(url)
@@ -208,7 +209,8 @@ def evict(limit: int | None, keep: Path | None = None) -> int:
     """Remove least recently used cached shards until the cached shards hold at most ``limit`` bytes
     (never ``keep``); returns the bytes removed. Table parts are not counted and stay (an open dataset
     reads them by path; they are a small share of a store). A removed shard that a loader has
-    memory-mapped stays readable."""
+    memory-mapped stays readable; one removed by another process between its fetch and its opening is
+    fetched again (:meth:`vtdata.store.reader.ShardSource.open`)."""
     if limit is None:
         return 0
     files = []
@@ -242,8 +244,7 @@ def mirror(url: str, manifest_bytes: bytes, doc: dict) -> Path:
     """A local folder with ``url``'s manifest and every part it lists (as stored, unchecked; a part that
     is missing on the storage is missing here too), for ``vtdata validate`` to check as a local store."""
     tag = hashlib.sha1(url.encode()).hexdigest()[:12]
-    root = cache_root() / "mirrors" / tag
-    shutil.rmtree(root, ignore_errors=True)
+    root = cache_root() / "mirrors" / f"{tag}-{os.getpid()}-{secrets.token_hex(4)}"  # this run's: the caller removes it
     root.mkdir(parents=True)
     (root / "manifest.json").write_bytes(manifest_bytes)
     fs, base = filesystem(url)
@@ -269,19 +270,19 @@ class Publisher:
 
     def __init__(self, url: str, staging: Path, published: dict):
         self.url, self.staging = url, staging
-        self.uploaded = {e["name"] for e in (*published["shards"], *published["tables"])}
+        # by name and content: a part name reused after a failed publishing (counters go back) is uploaded again
+        self.uploaded = {(e["name"], e["sha256"]) for e in (*published["shards"], *published["tables"])}
 
     def __call__(self, manifest: dict) -> None:
-        for entry in (*manifest["shards"], *manifest["tables"]):
-            if entry["name"] not in self.uploaded:
-                upload(self.staging / entry["name"], join(self.url, entry["name"]))
+        new = [e for e in (*manifest["shards"], *manifest["tables"]) if (e["name"], e["sha256"]) not in self.uploaded]
+        for entry in new:
+            upload(self.staging / entry["name"], join(self.url, entry["name"]))
         if os.environ.get(FAULT_ENV) == "before-manifest":
             os._exit(137)
         put(join(self.url, "manifest.json"), json_bytes(manifest))
-        for entry in (*manifest["shards"], *manifest["tables"]):
-            if entry["name"] not in self.uploaded:
-                self.uploaded.add(entry["name"])
-                (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here
+        for entry in new:
+            self.uploaded.add((entry["name"], entry["sha256"]))
+            (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here
 
 
 class RemoteLock:
@@ -314,7 +315,11 @@ class RemoteLock:
                 except FileExistsError:
                     continue  # created meanwhile: look at it
                 except Exception as exc:  # noqa: BLE001
+                    if any(code in str(exc) for code in ("PreconditionFailed", "ConditionalRequestConflict", "412", "409")):
+                        continue  # another create won (S3-compatible servers word it so): look at it
                     raise explain(self.url, "taking the store's lock", exc) from None
+                if read_optional(self.url) != self._bytes:  # a takeover racing ours replaced it: look again
+                    continue
                 self.held = True
                 return self
             holder = RunId.from_bytes(current)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import shutil
 import sys
 import tarfile
 from collections import Counter
@@ -121,8 +122,11 @@ def _validate_remote(url: str, check_images: bool, deep: bool) -> list[str]:
         return exc.lines()
     except remote.RemoteError as exc:
         return [str(exc)]
-    prefix = str(local)
-    return [line.replace(prefix, url) for line in validate_store(local, check_images, deep)]
+    try:
+        prefix = str(local)
+        return [line.replace(prefix, url) for line in validate_store(local, check_images, deep)]
+    finally:
+        shutil.rmtree(local, ignore_errors=True)  # this run's mirror (every byte of the store)
 
 
 def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, dict], list[dict]]:

@@ -337,8 +337,8 @@ class Writer:
         shard.tmp.unlink(missing_ok=True)
         # vtdata.store.files.atomic_write_bytes's temporary name, left behind when the manifest's write failed
         (self.root / f".{MANIFEST}.tmp-{os.getpid()}").unlink(missing_ok=True)
-        try:
-            on_disk = load_manifest(self.root) or before
+        try:  # a remote store's truth is its manifest there (its PUT may have landed before the failure)
+            on_disk = load_manifest(self.url or self.root) or before
         except Exception:  # noqa: BLE001 (unreadable now: what this writer last published is what holds)
             on_disk = before
         listed = {e["name"] for e in (*on_disk["shards"], *on_disk["tables"])}

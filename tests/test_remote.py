@@ -190,3 +190,20 @@ def test_server_stopped_during_an_epoch_is_an_error_not_a_hang(recordings, tmp_p
         assert r.returncode == 2 and "cannot be reached" in r.stderr
     finally:
         own.stop()
+
+
+def test_a_failure_after_the_manifest_landed_does_not_fork_the_store(bucket, monkeypatch):
+    """The manifest's PUT lands, then the publishing fails: the writer goes on from the storage's manifest
+    (not its staging copy), so the next publishing neither reuses a part name nor drops the session."""
+    from tests.test_store import _frames, _ids, _session
+
+    url = f"{bucket}/store"
+    a, b = _ids(2)
+    w = vtdata.Writer(url, shard_bytes=1)  # every session closes (and publishes) its shard
+    monkeypatch.setenv(remote.FAULT_ENV, "after-manifest-once")
+    with pytest.raises(OSError, match="injected"):
+        w.add_session(_session(a), _frames(3, 0))
+    w.add_session(_session(b), _frames(3, 1))
+    w.close()
+    assert cli("validate", url, "--deep").stdout.startswith(f"{url}: ok (2 sessions")
+    assert set(vtdata.open(url).sessions.session_id) == {a, b}

@@ -26,6 +26,7 @@ cache's size; the transfer itself is fsspec's.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -40,7 +41,8 @@ _CHUNK = 8 << 20
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([KMGT]?)i?B?\s*$", re.I)
 FAULT_ENV = "VTDATA_FAULT"
 """Fault injection for tests only: ``before-manifest`` ends the process (exit 137, as kill -9 would)
-after a publishing's parts are uploaded and before its manifest is put; ``task-dies-once:MARKER``
+after a publishing's parts are uploaded and before its manifest is put; ``after-manifest-once`` raises an
+OSError once, after a publishing's manifest PUT landed; ``task-dies-once:MARKER``
 ends the first Ray ingest task's worker (:mod:`vtdata.ingest.cluster`)."""
 
 
@@ -283,6 +285,9 @@ class Publisher:
         for entry in new:
             self.uploaded.add((entry["name"], entry["sha256"]))
             (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here
+        if os.environ.get(FAULT_ENV) == "after-manifest-once" and not getattr(self, "_faulted", False):
+            self._faulted = True
+            raise OSError(errno.EIO, "injected: a failure after the manifest's PUT landed")
 
 
 class RemoteLock:

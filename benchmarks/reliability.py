@@ -70,6 +70,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' recording helpers
+
 from vtdata.profiles import load_profile
 from vtdata.recording import open_recording
 from vtdata.store.lock import LOCK, RunId, this_host
@@ -962,22 +964,10 @@ _FOOTER = 1 + 8 + 8 + 8 + 4
 
 
 def rewrite(src: Path, dst: Path, crcs: bool, chunk_size: int = 16 * 1024) -> Path:
-    """The same messages in small zstd chunks (the real mcap writer), with or without CRCs."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
+    """The same messages in small zstd chunks (the real mcap writer), with or without CRCs: the tests' helper."""
+    from tests.test_readers import rechunk
 
-    with open(src, "rb") as fh, open(dst, "wb") as out:
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=crcs)
-        writer.start(profile="ros2", library="reliability")
-        schemas, channels = {}, {}
-        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-        writer.finish()
-    return dst
+    return rechunk(src, dst, chunk_size, crcs)
 
 
 def chunk_indexes(path: Path) -> list:

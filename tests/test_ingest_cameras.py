@@ -70,3 +70,17 @@ def test_a_wrist_camera_and_a_depth_camera_beside_the_clock(tmp_path):
     got = np.asarray(b["image.wrist"])
     assert got.shape == (3, S, S, 3) and got.dtype == np.uint8  # (B, H, W, 3) RGB
     assert np.abs(got[0].astype(int) - wrist[0][1].astype(int)).mean() < 8
+
+
+def test_camera_info_is_the_clock_cameras_intrinsics_never_an_extra_camera(synth_sessions, tmp_path):
+    """A glove recording carries ``camera_info`` (a ``camera_`` name): it is not matched as a picture stream
+    (which warned that no frame had a picture of it), and it is still found by type under another topic."""
+    from vtdata.profiles import extra_camera, load_profile
+
+    assert extra_camera("camera_info") is None and extra_camera("camera_wrist") == "wrist"
+    assert not load_profile("glove-ros2").roles["camera_info"].hinted_only
+    report = ingest([synth_sessions["mcap"].path], tmp_path / "store", IngestOptions(image_size=S), progress=False)
+    (o,) = report.outcomes
+    assert o.status == "ingested" and not [w for w in o.warnings if "camera info" in w], o.warnings
+    ds = vtdata.open(tmp_path / "store")
+    assert json.loads(ds.sessions.camera_info.iloc[0])["width"] == 160

@@ -18,6 +18,15 @@ from pathlib import Path
 from vtdata.contract import load_json, schemas_dir
 from vtdata.rosmsg import normalize_type
 
+_EXTRA_CAMERA = re.compile(r"camera_(?!info$)([a-z][a-z0-9]*)")
+
+
+def extra_camera(role: str) -> str | None:
+    """The camera's name of a ``camera_<name>`` role (a camera beside the frame clock), else None.
+    ``camera_info`` is the clock camera's intrinsics, never a camera (the schema reserves the name)."""
+    m = _EXTRA_CAMERA.fullmatch(role)
+    return m.group(1) if m else None
+
 
 @dataclass(frozen=True)
 class Role:
@@ -79,7 +88,7 @@ def _from_doc(doc: dict, source: str = "profile", near: Path | None = None) -> P
     check_profile(doc, source, near)
     roles = {
         name: Role(name, bool(r.get("required", False)), r["topic"], tuple(r["types"]), r.get("hints", ""),
-                   bool(r.get("hinted_only", name.startswith("camera_"))), tuple(r.get("fields", ())))
+                   bool(r.get("hinted_only", extra_camera(name) is not None)), tuple(r.get("fields", ())))
         for name, r in doc["roles"].items()
     }
     return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})),

@@ -20,15 +20,15 @@ import numpy as np
 
 from vtdata.ingest.images import jpeg_bytes
 from vtdata.ingest.pixels import _decode, fit, refusal
+from vtdata.profiles import extra_camera
 from vtdata.store.shard import npy_bytes
 
-PREFIX = "camera_"
 _DEPTH = {"mono16": np.uint16, "16uc1": np.uint16, "32fc1": np.float32}
 
 
 def extra_roles(roles: dict[str, str]) -> dict[str, str]:
     """``{name: topic}`` of the cameras beside the clock (roles ``camera_<name>``)."""
-    return {r[len(PREFIX):]: t for r, t in roles.items() if r.startswith(PREFIX)}
+    return {extra_camera(r): t for r, t in roles.items() if extra_camera(r)}
 
 
 def nearest(frames: np.ndarray, times: np.ndarray, tol_ns: int) -> np.ndarray:

@@ -72,6 +72,7 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tests' recording helpers
 
+from tests.test_hostile_inputs import LAUGHS, claiming  # one home for the hostile bytes: the tests
 from vtdata.profiles import load_profile
 from vtdata.recording import open_recording
 from vtdata.store.lock import LOCK, RunId, this_host
@@ -396,17 +397,6 @@ def jpeg_noise(seed: int = 0, h: int = 48, w: int = 64, blur: int = 0, quality: 
 
 def png_zeros(h: int = 48, w: int = 64) -> bytes:
     return cv2.imencode(".png", np.zeros((h, w), np.uint8))[1].tobytes()
-
-
-def claiming(data: bytes, h: int, w: int) -> bytes:
-    """``data`` with its JPEG SOF0 or PNG IHDR rewritten to declare ``h`` x ``w`` (nothing else changed)."""
-    out = bytearray(data)
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        out[16:24] = struct.pack(">II", w, h)
-        return bytes(out)
-    i = data.index(b"\xff\xc0")
-    out[i + 5: i + 9] = struct.pack(">HH", h, w)
-    return bytes(out)
 
 
 def tactile_around(rec, start_ns: int, end_ns: int, value: float = 0.04) -> None:
@@ -856,19 +846,6 @@ case(4, "JPEG header declaring 48x9000 (a side over 8192)")(
     lambda d: _hostile_frames_case(d, {3: claiming(jpeg_noise(3), 48, 9000)}, expect_stored=11))
 case(4, "segmentation PNG declaring 30000x30000")(
     lambda d: _hostile_frames_case(d, {}, masks={6: claiming(png_zeros(), 30000, 30000)}, expect_stored=12))
-
-LAUGHS = """rosbag2_bagfile_information:
-  version: 5
-  a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]
-  b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]
-  c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]
-  d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]
-  e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d]
-  f: &f [*e,*e,*e,*e,*e,*e,*e,*e,*e]
-  g: &g [*f,*f,*f,*f,*f,*f,*f,*f,*f]
-  relative_file_paths: [*g,*g,*g,*g,*g,*g,*g,*g,*g]
-"""
-
 
 def _yaml_case(d: Path, fmt: str) -> Result:
     truth = synth_session(d / "intact" / "bag", fmt, seed=31, task="lever", cfg=SynthConfig(seconds=2.0, width=96, height=72))

@@ -45,7 +45,7 @@ def _jpeg(h: int = 48, w: int = 64, seed: int = 0) -> bytes:
     return cv2.imencode(".jpg", img)[1].tobytes()
 
 
-def _claiming(data: bytes, h: int, w: int) -> bytes:
+def claiming(data: bytes, h: int, w: int) -> bytes:
     """``data`` with its JPEG SOF or PNG IHDR rewritten to declare ``h`` x ``w`` (the rest unchanged)."""
     out = bytearray(data)
     if data[:8] == b"\x89PNG\r\n\x1a\n":
@@ -63,7 +63,7 @@ def _png(h: int = 48, w: int = 64) -> bytes:
 @pytest.mark.parametrize("h, w", [(20000, 20000), (65500, 65500), (48, 9000)])
 @pytest.mark.parametrize("kind", ["jpeg", "png"])
 def test_a_header_declaring_a_huge_frame_is_refused_before_any_decoding(kind, h, w, monkeypatch):
-    data = _claiming(_jpeg() if kind == "jpeg" else _png(), h, w)
+    data = claiming(_jpeg() if kind == "jpeg" else _png(), h, w)
 
     def no_decoding(*args, **kwargs):
         raise AssertionError("a frame over the bounds was handed to a decoder")
@@ -79,7 +79,7 @@ def test_a_header_declaring_a_huge_frame_is_refused_before_any_decoding(kind, h,
 
 def test_junk_before_the_frame_header_does_not_hide_its_size(monkeypatch):
     """libjpeg skips bytes between marker segments (with a warning) and decodes what the SOF declares."""
-    data = _claiming(_jpeg(), 20000, 20000)
+    data = claiming(_jpeg(), 20000, 20000)
     i = data.index(b"\xff\xc0")
     data = data[:i] + b"junk\x00\xff\x00" + data[i:]
     monkeypatch.setattr(images.cv2, "imdecode", lambda *a: pytest.fail("handed to a decoder"))
@@ -91,7 +91,7 @@ def test_frames_within_the_bounds_decode_as_before():
     jpg, png = encode_frame(SPEC, Image("jpeg", _jpeg()), Image("png", _png()))
     assert jpg is not None and png is not None
     # the mask alone over the bounds: the frame is kept, without a mask
-    jpg, png = encode_frame(SPEC, Image("jpeg", _jpeg()), Image("png", _claiming(_png(), 30000, 30000)))
+    jpg, png = encode_frame(SPEC, Image("jpeg", _jpeg()), Image("png", claiming(_png(), 30000, 30000)))
     assert jpg is not None and png is None
     # a broken header is left to the decoder, which refuses it as before
     assert encode_frame(SPEC, Image("jpeg", b"\xff\xd8 not a jpeg"), None) == (None, None)
@@ -116,7 +116,7 @@ def test_a_store_reader_refuses_to_decode_a_huge_jpeg_header():
     from vtdata.jpeg import decode_rgb
 
     with pytest.raises(ValueError) as info:
-        decode_rgb(_claiming(_jpeg(), 20000, 20000), where="session s frame 3")
+        decode_rgb(claiming(_jpeg(), 20000, 20000), where="session s frame 3")
     assert str(info.value).startswith("session s frame 3: the JPEG header declares 20000x20000 px")
     assert decode_rgb(_jpeg()).shape == (48, 64, 3)
 
@@ -125,7 +125,7 @@ def test_a_store_reader_refuses_to_decode_a_huge_jpeg_header():
 def test_a_refused_frame_is_named_where_it_was_read(where):
     notes: list[str] = []  # what the source's stats.warn would hold
     origin = records.Origin(Path("rec.mcap"), "/camera/image/compressed", 7, 1234, notes.append)
-    hostile = Image("jpeg", _claiming(_jpeg(), 20000, 20000), origin=origin)
+    hostile = Image("jpeg", claiming(_jpeg(), 20000, 20000), origin=origin)
     items = [(0, Image("jpeg", _jpeg()), None), (1, hostile, None), (2, Image("jpeg", _jpeg()), None)]
     pool = LocalImages() if where == "local" else ImagePool(2)
     try:
@@ -154,8 +154,8 @@ def _recording(path: Path, frames: list[bytes]) -> Path:
 
 def test_ingest_refuses_frames_over_the_bound_names_them_and_goes_on(tmp_path):
     frames = [_jpeg(seed=i) for i in range(12)]
-    frames[5] = _claiming(frames[5], 20000, 20000)
-    frames[8] = _claiming(_png(), 65500, 65500)  # a PNG where a JPEG was announced
+    frames[5] = claiming(frames[5], 20000, 20000)
+    frames[8] = claiming(_png(), 65500, 65500)  # a PNG where a JPEG was announced
     path = _recording(tmp_path / "hostile", frames)
     t = time.perf_counter()
     report = ingest([path], tmp_path / "store", IngestOptions(image_size=32), progress=False)
@@ -267,7 +267,7 @@ def test_a_pickle_declaring_far_more_grids_than_frames_is_refused_before_any_arr
 def test_a_png_frame_declaring_a_huge_size_is_named(tmp_path):
     pkl = _tree(tmp_path / "tree", 4, pickle.dumps([_grid() for _ in range(4)]))
     frame = pkl.parents[1] / "videos" / "s_01" / "s_01_idx=2.png"
-    frame.write_bytes(_claiming(frame.read_bytes(), 30000, 30000))
+    frame.write_bytes(claiming(frame.read_bytes(), 30000, 30000))
     report = vtdexmanip.import_vtdexmanip(tmp_path / "tree", tmp_path / "store", progress=False)
     (o,) = report.outcomes
     assert o.status == "ingested" and o.frames == 3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -94,6 +95,8 @@ def test_eval_of_a_constructed_policy_matches_a_direct_rollout(tmp_path):
     assert (tmp_path / "success.png").stat().st_size > 1000
     md = (tmp_path / "results.md").read_text()
     assert "| lever | train | 1 | 2 | 6 | 0.00 ± 0.00 |" in md
+    strict = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"JSON has {c}"))
+    assert strict["results"][0]["success_std_runs"] is None  # one run: no spread, written as null (never NaN)
 
 
 def test_eval_scripted_video_and_lighting_sweep(tmp_path):

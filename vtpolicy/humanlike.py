@@ -11,11 +11,12 @@ round, an eval run written as a store). Violin plots show both side by side.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from vtpolicy.runs import write_json
 
 GRID = 256
 TOP = 3
@@ -111,7 +112,7 @@ def run(args) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "humanlike.json").write_text(json.dumps(result, indent=1), encoding="utf-8")
+    write_json(out / "humanlike.json", result)
     violins(result, out / "humanlike.png")
     for task, r in result.items():
         mse = "n/a" if r["mean_kde_mse"] is None else f"{r['mean_kde_mse']:.4g}"

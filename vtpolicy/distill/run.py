@@ -38,7 +38,7 @@ from vtpolicy.distill.collect import RoundResult, TaskRound, collect_round
 from vtpolicy.distill.student import StudentSpec, feature_stats, fit, new_net, policy_config, student_policy
 from vtpolicy.features import Features, encoder_ref
 from vtpolicy.nets import parse_hidden
-from vtpolicy.runs import pin_encoder, start_run, write_config
+from vtpolicy.runs import pin_encoder, start_run, write_config, write_json
 
 CONFIG, METRICS = "distill_config.json", "metrics.csv"
 
@@ -209,7 +209,7 @@ def _round_store(out: Path, r: int, student, experts, cfg: DistillConfig, episod
     if problems:
         raise RuntimeError(f"round {r}: the store written to {tmp} does not validate: {problems[0]}")
     tmp.rename(final)
-    summary.write_text(json.dumps(result.as_dict(), indent=1), encoding="utf-8")
+    write_json(summary, result.as_dict())
     return result
 
 

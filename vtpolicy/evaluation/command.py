@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 import time
 from pathlib import Path
@@ -77,6 +76,7 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
     from vtdata.tasks import task_info
     from vtpolicy.evaluation import report, rollout
     from vtpolicy.evaluation.policies import config_key
+    from vtpolicy.runs import write_json
 
     labels: dict[str, str] = {}  # configuration key -> the name of its first run
     config_of = {}
@@ -146,7 +146,7 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
     summary = {"policies": [str(getattr(p, "path", None) or p.name) for p in policies], "seeds": seeds,
                "episodes": episodes, "splits": splits, "wall_s": round(time.perf_counter() - t0, 1),
                "results": agg.to_dict(orient="records")}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
+    write_json(out / "summary.json", summary)
     return summary
 
 

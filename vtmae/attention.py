@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from vtdata.jsonio import write_json
 from vtmae.data import frames_table, normalise
 from vtmae.figures import HandPanel, auto_zoom, frame_panel, imwrite, overlay, tile, write_video
 from vtmae.model import FusionMAE, record_attention
@@ -398,5 +399,5 @@ def attention_command(checkpoint, data, out, sessions=None, split=None, layer="l
     written = export(maps, out, layout, video=video, grid_frames=grid_frames, zoom=zoom, frame_pngs=frame_pngs,
                      attrs=attrs)
     summary = {**maps.meta, **attrs, "frames": len(maps), "summary": summarise(maps), "written": written}
-    Path(out, "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
+    write_json(Path(out, "summary.json"), summary)
     return summary

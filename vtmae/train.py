@@ -43,6 +43,7 @@ from timm.optim import param_groups_weight_decay
 from timm.scheduler import CosineLRScheduler
 from tqdm import tqdm
 
+from vtdata.jsonio import write_json
 from vtmae import checkpoint as ckpt_io
 from vtmae.engine_pretrain import (
     NonFiniteLoss,
@@ -378,7 +379,7 @@ def train(tc: TrainConfig) -> dict:
             "weights_sha256": summary["weights_sha256"]}))
         dist.barrier()
     if run.main:
-        (run.dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str), encoding="utf-8")
+        write_json(run.dir / "summary.json", summary)
     return summary
 
 

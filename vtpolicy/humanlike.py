@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vtpolicy.runs import write_json
+from vtdata.jsonio import write_json
 
 GRID = 256
 TOP = 3

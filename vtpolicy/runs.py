@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import shutil
 from pathlib import Path
-from typing import Any
 
 
 def pin_encoder(encoder: str | None) -> str | None:
@@ -41,18 +39,3 @@ def start_run(out: Path, config_name: str, kind: str, overwrite: bool, error: ty
 def write_config(out: Path, config_name: str, cfg) -> None:
     (out / config_name).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
 
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as strict JSON: a NaN or infinite float (no spread over one run, say) is written as null,
-    never as ``NaN``, which JSON parsers other than Python's refuse."""
-    Path(path).write_text(json.dumps(_finite(obj), indent=1, default=str, allow_nan=False), encoding="utf-8")

@@ -31,6 +31,7 @@ import torch
 from safetensors.torch import load_file
 
 import vtdata
+from vtdata.jsonio import write_json
 from vtdata.store.validate import validate_store
 from vtdata.tasks import task_info
 from vtpolicy import policy as policy_io
@@ -38,7 +39,7 @@ from vtpolicy.distill.collect import RoundResult, TaskRound, collect_round
 from vtpolicy.distill.student import StudentSpec, feature_stats, fit, new_net, policy_config, student_policy
 from vtpolicy.features import Features, encoder_ref
 from vtpolicy.nets import parse_hidden
-from vtpolicy.runs import pin_encoder, start_run, write_config, write_json
+from vtpolicy.runs import pin_encoder, start_run, write_config
 
 CONFIG, METRICS = "distill_config.json", "metrics.csv"
 

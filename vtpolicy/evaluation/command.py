@@ -73,10 +73,10 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
     import pandas as pd
     from tqdm import tqdm
 
+    from vtdata.jsonio import write_json
     from vtdata.tasks import task_info
     from vtpolicy.evaluation import report, rollout
     from vtpolicy.evaluation.policies import config_key
-    from vtpolicy.runs import write_json
 
     labels: dict[str, str] = {}  # configuration key -> the name of its first run
     config_of = {}

@@ -54,6 +54,22 @@ def test_report_metrics_on_known_episodes():
     assert none.success == 0 and none.completion_steps == 600  # no success: the episode length
 
 
+def test_success_chart_names_runs_shortly_and_gives_experts_only_their_task(tmp_path):
+    rows = [dict(config=f"/w/sim/students/{n}", task=t, split=sp, success=0.5, success_se=0.1, success_std_runs=np.nan)
+            for n in ("state", "vt") for t in ("lever", "faucet") for sp in ("train", "heldout")]
+    rows += [dict(config="/w/sim/experts/lever", task="lever", split=sp, success=0.0, success_se=0.0,
+                  success_std_runs=np.nan) for sp in ("train", "heldout")]
+    agg = pd.DataFrame(rows)
+    names = report.short_names(list(agg["config"]))
+    assert names["/w/sim/experts/lever"] == "experts/lever" and names["/w/sim/students/vt"] == "students/vt"
+    assert report.short_names(["/w/sim/students/vt"]) == {"/w/sim/students/vt": "vt"}
+    bars, centres = report.bar_layout(agg)
+    assert [(t, c) for _, t, c, _ in bars if "experts" in c] == [("lever", "/w/sim/experts/lever")] * 2
+    assert len(bars) == 10 and len(centres) == 2 and centres[0] < bars[6][0] < centres[1]  # 6 lever bars, 4 faucet
+    report.success_chart(agg, tmp_path / "s.png", "students and an expert")
+    assert (tmp_path / "s.png").stat().st_size > 1000
+
+
 def test_jobs_are_seeded_and_objects_cycled():
     jobs = rollout.plan(["lever"], ["train", "heldout"], [0, 1], 3)
     assert len(jobs) == 12 and len({j.reset_seed for j in jobs}) == 12

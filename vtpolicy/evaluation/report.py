@@ -75,22 +75,63 @@ def markdown(runs: pd.DataFrame, agg: pd.DataFrame, header: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
-    plt = pyplot()
+def short_names(configs: list[str]) -> dict[str, str]:
+    """Each configuration's path without the prefix all of them share (``students/vt``, ``experts/lever``)."""
+    configs = list(dict.fromkeys(configs))
+    parts = [Path(c).parts for c in configs]
+    common = 0
+    while len(configs) > 1 and all(len(p) > common + 1 for p in parts) and len({p[common] for p in parts}) == 1:
+        common += 1
+    if len(configs) == 1:
+        common = max(len(parts[0]) - 1, 0)
+    return {c: "/".join(p[common:]) for c, p in zip(configs, parts)}
 
-    tasks = list(dict.fromkeys(agg["task"]))
-    bars = list(dict.fromkeys(zip(agg["config"], agg["split"])))
-    width = 0.8 / max(len(bars), 1)
-    fig, ax = plt.subplots(figsize=(1.6 * len(tasks) + 2, 3.4))
-    several = agg["config"].nunique() > 1
-    for k, (config, split) in enumerate(bars):
-        sub = agg[(agg["config"] == config) & (agg["split"] == split)].set_index("task").reindex(tasks)
-        err = sub["success_std_runs"].where(sub["success_std_runs"].notna(), sub["success_se"]).fillna(0)
-        ax.bar(np.arange(len(tasks)) + (k - (len(bars) - 1) / 2) * width, sub["success"].fillna(0), width,
-               yerr=err, capsize=3, label=f"{config}: {split} objects" if several else f"{split} objects")
-    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=15)
-    ax.set(ylabel="success rate", ylim=(0, 1.05), title=title)
-    ax.legend(fontsize=8)
+
+def bar_layout(agg: pd.DataFrame, gap: float = 0.6) -> tuple[list[tuple[float, str, str, str]], list[float]]:
+    """Bars of the success chart: ``(x, task, config, split)``, grouped by task; a configuration gets bars
+    only in the tasks it was evaluated on (a single-task expert: its own), train and held-out side by side.
+    Also the x of each task's label."""
+    bars, centres, x = [], [], 0.0
+    for task in dict.fromkeys(agg["task"]):
+        sub = agg[agg["task"] == task]
+        start = x
+        for config in dict.fromkeys(sub["config"]):
+            for split in dict.fromkeys(sub[sub["config"] == config]["split"]):
+                bars.append((x, task, config, split))
+                x += 1.0
+        centres.append((start + x - 1.0) / 2)
+        x += gap
+    return bars, centres
+
+
+def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
+    """Success per task: one colour per configuration, train objects solid, held-out objects hatched;
+    error bars: the spread across runs where there are several, else the SE over evaluation seeds."""
+    import textwrap
+
+    from matplotlib.patches import Patch
+
+    plt = pyplot()
+    names = short_names(list(agg["config"]))
+    colours = {c: plt.get_cmap("tab10" if len(names) <= 10 else "tab20")(k) for k, c in enumerate(names)}
+    bars, centres = bar_layout(agg)
+    fig, ax = plt.subplots(figsize=(min(max(0.32 * len(bars) + 4.5, 7.0), 24.0), 3.6))
+    for x, task, config, split in bars:
+        row = agg[(agg["task"] == task) & (agg["config"] == config) & (agg["split"] == split)].iloc[0]
+        err = row["success_std_runs"] if pd.notna(row["success_std_runs"]) else row["success_se"]
+        ax.bar(x, row["success"], 0.9, yerr=0 if pd.isna(err) else err, capsize=2, color=colours[config],
+               hatch="///" if split != "train" else None, edgecolor="white" if split != "train" else None,
+               linewidth=0)
+        if row["success"] == 0:  # a bar of height 0 is no bar: say it is a measured 0
+            ax.text(x, 0.01, "0", ha="center", va="bottom", fontsize=6, color=colours[config])
+    ax.set_xticks(centres, list(dict.fromkeys(agg["task"])), rotation=15)
+    ax.set(ylabel="success rate", ylim=(0, 1.05))
+    ax.set_title(textwrap.shorten(title, 110, placeholder=" …"), fontsize=9)
+    handles = [Patch(color=colours[c], label=n) for c, n in names.items()]
+    splits = list(dict.fromkeys(agg["split"]))
+    handles += [Patch(facecolor="white", hatch="///" if s != "train" else None, edgecolor="black",
+                      label=f"{s} objects") for s in splits]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path)

@@ -38,4 +38,3 @@ def start_run(out: Path, config_name: str, kind: str, overwrite: bool, error: ty
 
 def write_config(out: Path, config_name: str, cfg) -> None:
     (out / config_name).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
-

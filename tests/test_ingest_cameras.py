@@ -74,7 +74,7 @@ def test_a_wrist_camera_and_a_depth_camera_beside_the_clock(tmp_path):
 
 def test_camera_info_is_the_clock_cameras_intrinsics_never_an_extra_camera(synth_sessions, tmp_path):
     """A glove recording carries ``camera_info`` (a ``camera_`` name): it is not matched as a picture stream
-    (which warned that no frame had a picture of it), and it is still found by type under another topic."""
+    (which warned that no frame had a picture of it), and it is not hinted-only: detection by type applies to it."""
     from vtdata.profiles import extra_camera, load_profile
 
     assert extra_camera("camera_info") is None and extra_camera("camera_wrist") == "wrist"

@@ -63,7 +63,7 @@ def test_absurd_sizes_in_the_config_are_refused_before_anything_is_built(run):
 
 def test_a_config_that_does_not_match_the_weights_names_the_tensor(run):
     _edit_json(_ckpt(run) / "config.json", embed_dim=64, decoder_embed_dim=32)
-    with pytest.raises(CheckpointError, match=r"model\.safetensors: .* has shape \[.*\], config\.json's model needs"):
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: .* has shape \[.*\], the model in config\.json needs"):
         load_model(run)
 
 

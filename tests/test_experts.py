@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -68,26 +69,39 @@ def test_run_layout_and_learning_curve(expert):
     assert "expert/return_mean" in acc.Tags()["scalars"] and "train/value_loss" in acc.Tags()["scalars"]
 
 
-def test_loaded_policy_acts_as_ppo_deterministic_and_never_unpickles(expert, monkeypatch):
-    from stable_baselines3 import PPO
+def _resumed_ppo(run: Path):
+    """PPO rebuilt from a run's config with its last checkpoint's resume state (as --resume does)."""
+    from vtpolicy.experts import resume, vecenv
+    from vtpolicy.experts.train import CONFIG, _features, make_ppo
 
-    final = policy_io.resolve(expert)
-    ppo = PPO.load(final / "resume" / "ppo.zip", device="cpu")  # our own test file: allowed to unpickle here
-    stats = __import__("safetensors.torch", fromlist=["load_file"]).load_file(str(final / "resume" / "norm.safetensors"))
+    cfg = ExpertConfig(**json.loads((run / CONFIG).read_text()))
+    cfg.subprocess = False
+    features = _features(cfg)
+    venv = vecenv.build(cfg.task, features, cfg.envs, cfg.env_kwargs(features.image_size), cfg.seed, False, cfg.gamma)
+    ppo = make_ppo(cfg, venv)
+    resume.load(ppo, policy_io.resolve(run) / "resume")
+    return ppo, venv
 
+
+def _refuse_unpickling(monkeypatch) -> None:
     def refuse(*a, **k):
-        raise AssertionError("vtpolicy.load must not unpickle")
+        raise AssertionError("nothing here may unpickle")
 
     monkeypatch.setattr(pickle, "load", refuse)
     monkeypatch.setattr(pickle, "loads", refuse)
     monkeypatch.setattr(torch, "load", refuse)
-    (final / "resume" / "ppo.zip").rename(final / "resume" / "ppo.zip.away")  # not needed to load
-    try:
-        pol = vtpolicy.load(expert)
-        obs = _obs_batch("lever", 4, seed=10)
-        ours = pol.act(obs)
-    finally:
-        (final / "resume" / "ppo.zip.away").rename(final / "resume" / "ppo.zip")
+
+
+def test_loaded_policy_acts_as_ppo_deterministic_and_never_unpickles(expert, monkeypatch):
+    final = policy_io.resolve(expert)
+    assert not list(final.rglob("*.zip"))  # no stable-baselines3 zip (cloudpickle) is written at all
+    _refuse_unpickling(monkeypatch)
+    ppo, venv = _resumed_ppo(expert)
+    venv.close()
+    stats = __import__("safetensors.torch", fromlist=["load_file"]).load_file(str(final / "resume" / "norm.safetensors"))
+    pol = vtpolicy.load(expert)
+    obs = _obs_batch("lever", 4, seed=10)
+    ours = pol.act(obs)
     monkeypatch.undo()
     x = np.concatenate([obs["proprio"], obs["state"]], axis=1)
     mean, var = stats["obs_rms.mean"].numpy(), stats["obs_rms.var"].numpy()
@@ -112,7 +126,7 @@ def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
     cfg["obs"]["type"] = "state"
     cfg["net"]["hidden"] = [64, 64]  # weights are 32-32
     (bad / "policy.json").write_text(json.dumps(cfg))
-    with pytest.raises(policy_io.PolicyError, match="does not match the network"):
+    with pytest.raises(policy_io.PolicyError, match="the network in policy.json needs"):
         vtpolicy.load(bad)
     cfg["net"]["hidden"] = [32, 32]
     cfg["task_ids"] = [0]  # lever is task 2
@@ -134,6 +148,53 @@ def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
         vtpolicy.load(run)
     with pytest.raises(FileNotFoundError):
         vtpolicy.load(tmp_path / "nowhere")
+
+
+def _peak_rss_mb(code: str) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``code`` in a fresh interpreter; its result and its peak RSS (MB)."""
+    wrapped = code + "\nimport resource, sys\nprint('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)"
+    r = subprocess.run([sys.executable, "-c", wrapped], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    rss = [float(line.split()[1]) / 1024 for line in r.stderr.splitlines() if line.startswith("RSS ")]
+    return r, rss[-1] if rss else float("nan")
+
+
+def test_a_huge_declared_network_is_refused_before_anything_is_allocated(expert, tmp_path):
+    import shutil
+
+    bad = tmp_path / "huge"
+    shutil.copytree(policy_io.resolve(expert), bad)
+    cfg = json.loads((bad / "policy.json").read_text())
+    cfg["net"]["hidden"] = [16384, 16384]  # within the schema's bound: 1 GB of float32 if it were built
+    (bad / "policy.json").write_text(json.dumps(cfg))
+    code = f"import vtpolicy\ntry:\n    vtpolicy.load({str(bad)!r})\nexcept ValueError as e:\n    print(e)"
+    r, rss = _peak_rss_mb(code)
+    assert re.search(r"policy.safetensors: \S+ has shape \[.*\], the network in policy.json needs \[.*16384", r.stdout), r.stderr
+    _, base = _peak_rss_mb(f"import vtpolicy\nvtpolicy.load({str(policy_io.resolve(expert))!r})")
+    assert rss < base + 200, (rss, base)  # nothing of the declared 1 GB was allocated
+    cfg["net"]["hidden"] = [25000, 25000]  # beyond the schema's bound: refused before the weights are opened
+    (bad / "policy.json").write_text(json.dumps(cfg))
+    with pytest.raises(policy_io.PolicyError, match="net/hidden/0"):
+        vtpolicy.load(bad)
+
+
+@pytest.mark.parametrize("content", ["pickle", "huge_header", "truncated"])
+def test_a_weights_file_that_is_no_safetensors_is_one_line_from_load_and_eval(expert, tmp_path, content):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(policy_io.resolve(expert), bad)
+    weights = bad / "policy.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes({"pickle": pickle.dumps({"net.0.weight": [1.0]}),
+                         "huge_header": (2**62).to_bytes(8, "little") + data[8:],
+                         "truncated": data[: len(data) // 2]}[content])
+    with pytest.raises(policy_io.PolicyError, match="policy.safetensors"):
+        vtpolicy.load(bad)
+    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "eval", "--policy", str(bad), "--out",
+                        str(tmp_path / "eval"), "--episodes", "1", "--seeds", "1"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=120)
+    assert r.returncode != 0 and "policy.safetensors" in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_existing_run_is_refused_without_resume_or_overwrite(expert, tmp_path):
@@ -232,6 +293,74 @@ def test_vt_expert_encodes_all_envs_in_one_batched_forward(tmp_path, monkeypatch
         vtpolicy.load(out)
     with pytest.raises(ValueError, match="differ from those the run was trained with"):
         train_expert(_cfg(out, obs="vt", encoder=str(enc), subprocess=False), resume=True)
+
+
+class _Payload:
+    """What a hostile ppo.zip would carry: unpickling it creates ``marker``."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_resume_never_unpickles_a_run_folder(expert, tmp_path, monkeypatch):
+    import shutil
+    import zipfile
+
+    from vtpolicy.experts.resume import ResumeError
+
+    run = tmp_path / "copied"
+    shutil.copytree(expert, run)
+    marker = tmp_path / "payload-ran"
+    evil = pickle.dumps(_Payload(marker))
+    resume_dir = policy_io.resolve(run) / "resume"
+    with zipfile.ZipFile(resume_dir / "ppo.zip", "w") as z:  # a replaced stable-baselines3 zip
+        z.writestr("data", evil)
+        z.writestr("policy.pth", evil)
+    _refuse_unpickling(monkeypatch)
+    # with the safetensors state beside it, the zip is never opened: the run resumes and trains on
+    assert train_expert(_cfg(run, steps=768, subprocess=False), resume=True).name == "step_000000768"
+    assert not marker.exists()
+    ppo, venv = _resumed_ppo(run)
+    venv.close()
+    assert ppo.num_timesteps == 768 and ppo._n_updates == 3
+    assert all(len(s) == 3 for s in ppo.policy.optimizer.state_dict()["state"].values())  # Adam's moments back
+    # a checkpoint holding only a zip (written before safetensors resume) is refused, not unpickled
+    resume_dir = policy_io.resolve(run) / "resume"
+    shutil.copy(policy_io.resolve(expert) / "resume" / "ppo.json", resume_dir / "ppo.json")
+    (resume_dir / "ppo.safetensors").unlink()
+    (resume_dir / "ppo.zip").write_bytes((policy_io.resolve(expert) / "resume" / "ppo.json").read_bytes())
+    with pytest.raises(ResumeError, match="never unpickles.*--overwrite"):
+        train_expert(_cfg(run, steps=1024, subprocess=False), resume=True)
+    assert not marker.exists()
+
+
+def test_resume_state_declaring_other_or_huge_tensors_is_refused_before_allocating(expert, tmp_path):
+    import shutil
+    import struct
+
+    from vtpolicy.experts.resume import ResumeError
+
+    run = tmp_path / "tampered"
+    shutil.copytree(expert, run)
+    path = policy_io.resolve(run) / "resume" / "ppo.safetensors"
+    data = path.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8:8 + n])
+    name = next(k for k in header if k.startswith("policy.") and "weight" in k)
+    header[name]["shape"] = [100_000, 100_000]  # 40 GB if anyone believed it
+    blob = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(blob)) + blob + data[8 + n:])
+    with pytest.raises(ResumeError, match="ppo.safetensors"):
+        _resumed_ppo(run)
+    path.write_bytes(struct.pack("<Q", 2**62) + data[8:])  # a header length no file has
+    with pytest.raises(ResumeError, match="not a readable safetensors file"):
+        _resumed_ppo(run)
+    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(run),
+                        "--resume", "--no-progress"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode != 0 and "not a readable safetensors file" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_resume_before_the_first_checkpoint_starts_clean(tmp_path):

@@ -20,8 +20,8 @@ import pytest
 
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
+from vtdata.names import safe_name
 from vtdata.recording import open_recording
-from vtdata.store.files import safe_name
 from vtdata.store.lock import LOCK, RunId, StoreLock, StoreLocked, this_host
 from vtdata.store.rows import RowError
 from vtdata.store.validate import validate_store

@@ -152,3 +152,22 @@ def test_resume_bounds_a_tampered_config_before_building_the_model(data, tmp_pat
     assert train(data["train"], run, "--max-steps", "4", "--resume") == 2
     line = one_line(capsys.readouterr().err, "train")
     assert "depth = 100000" in line and "config.json" in line
+
+
+def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_it_again(data, tmp_path, capsys):
+    run = tmp_path / "early"
+    assert train(data["train"], run) == 0
+    for p in (run / "checkpoints").iterdir():  # as a kill before the first checkpoint leaves it
+        import shutil
+
+        shutil.rmtree(p)
+    (run / "latest.json").unlink()
+    with open(run / "metrics.csv", "a", encoding="utf-8") as fh:
+        fh.write("train,7,1,0.5,,,,,,,,,\n")  # a row of the killed run: not to be kept
+    (run / "notes.txt").write_text("keep")
+    assert train(data["train"], run) == 2  # still a run: a plain rerun is refused
+    assert "--resume" in one_line(capsys.readouterr().err, "train")
+    assert train(data["train"], run, "--resume") == 0
+    assert "starting it again from step 0" in capsys.readouterr().err
+    assert steps(run) == [1, 2] and (run / "checkpoints" / "step_00000002").is_dir()
+    assert (run / "notes.txt").read_text() == "keep"

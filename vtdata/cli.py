@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from vtdata import info as info_command
+from vtdata.edge import run_edge
 from vtdata.importers import vtdexmanip as vtdexmanip_command
 from vtdata.ingest import command as ingest_command
 from vtdata.readers import probe as probe_command
@@ -29,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    return run_edge("vtdata", args.command, lambda: args.func(args))
 
 
 if __name__ == "__main__":

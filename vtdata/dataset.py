@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from vtdata.jpeg import decode_rgb
 from vtdata.layout import store_layout_of
+from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
@@ -97,7 +98,9 @@ class Dataset:
         for s in self.stores:
             files = s.files("sessions")
             if files:
-                t = pa.concat_tables([pq.read_table(f, schema=table_schema("sessions")) for f in files]).to_pandas()
+                t = pa.concat_tables([pq.read_table(f, schema=table_schema("sessions")) for f in files])
+                _check_ids(t["session_id"], f"{s.root}: sessions table")
+                t = t.to_pandas()
                 t["store"] = str(s.root)
                 parts.append(t)
         if not parts:
@@ -113,6 +116,8 @@ class Dataset:
             table = table_schema("frames").empty_table()
         else:
             table = ds.to_table(columns=list(columns) if columns else None, filter=self._expression(filter or {}))
+            if "session_id" in table.column_names:
+                _check_ids(table["session_id"], f"{self}: frames table")
         return table.to_pandas() if pandas else table
 
     def iter_frames(self, columns: Sequence[str] | None = None, filter: dict | None = None, batch_size: int = 65536):  # noqa: A002
@@ -274,6 +279,14 @@ class Dataset:
         from vtdata.display import SessionView
 
         return SessionView(self, session_id)
+
+
+def _check_ids(ids, where: str) -> None:
+    """Session ids name files (attention figures, exports): a store is refused whole if one is not valid."""
+    try:
+        check_session_ids(ids, where)
+    except BadName as e:
+        raise StoreError(f"{e} (a damaged or tampered store: nothing is read from it)") from None
 
 
 def _runs(x: np.ndarray) -> np.ndarray:

@@ -304,6 +304,7 @@ def export(maps: AttentionMaps, out: str | Path, layout=None, video: bool = Fals
     and, with ``video``, ``attention.mp4`` (every panel). ``scale``: "session" (one colour scale per
     session, so intensities compare across its frames) or "frame". Returns the paths written."""
     from vtdata.layout import load_layout
+    from vtdata.names import path_name
     from vtdata.plot import pick_frames
 
     if maps.frames is None or maps.session_id is None:
@@ -321,7 +322,7 @@ def export(maps: AttentionMaps, out: str | Path, layout=None, video: bool = Fals
     pad_vals = maps.display_tactile()
     for sid in maps.sessions():
         idx = np.flatnonzero(maps.session_id == sid)
-        sdir = out / sid
+        sdir = out / path_name(sid)  # session ids are data: never a path of their own
         sdir.mkdir(exist_ok=True)
         vmax = float(disp[idx].max()) if scale == "session" else None
         pvmax = float(pad_vals[idx].max()) if (pad_vals is not None and scale == "session") else None

@@ -31,6 +31,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from vtmae.model import FusionMAE, MAEConfig
+from vtmae.weights import check_shapes, load_checked, meta_shapes
 
 LATEST = "latest.json"
 LIMITS = {"image_size": 1024, "patch_size": 64, "in_chans": 4, "embed_dim": 4096, "depth": 64, "num_heads": 64,
@@ -72,33 +73,14 @@ def read_config(ckpt: Path) -> MAEConfig:
 
 def check_weights(ckpt: Path, cfg: MAEConfig) -> None:
     """The safetensors header's names and shapes against the model ``cfg`` describes, nothing loaded."""
-    from safetensors import safe_open
-
-    path = ckpt / "model.safetensors"
-    with torch.device("meta"):
-        expected = {k: tuple(v.shape) for k, v in FusionMAE(cfg).state_dict().items()}
-    try:
-        with safe_open(str(path), "pt") as f:
-            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118 (safe_open is no dict)
-    except Exception as e:  # noqa: BLE001 (safetensors raises its own error types for a damaged header)
-        raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
-    if missing := sorted(set(expected) - set(found)):
-        raise CheckpointError(f"{path}: {len(missing)} tensor(s) of the model in config.json missing, e.g. {missing[0]}")
-    if extra := sorted(set(found) - set(expected)):
-        raise CheckpointError(f"{path}: {len(extra)} tensor(s) that the model in config.json lacks, e.g. {extra[0]}")
-    for k in sorted(expected):
-        if found[k] != expected[k]:
-            raise CheckpointError(f"{path}: {k} has shape {list(found[k])}, config.json's model needs {list(expected[k])}")
+    check_shapes(ckpt / "model.safetensors", meta_shapes(lambda: FusionMAE(cfg)), CheckpointError,
+                 "the model in config.json")
 
 
 def load_weights(ckpt: Path, cfg: MAEConfig) -> dict[str, torch.Tensor]:
     """The checked weights of a checkpoint: shapes as the config says, every value finite."""
-    check_weights(ckpt, cfg)
-    sd = load_file(str(ckpt / "model.safetensors"))
-    for k, v in sd.items():
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
-            raise CheckpointError(f"{ckpt / 'model.safetensors'}: {k} holds NaN or infinite values")
-    return sd
+    return load_checked(ckpt / "model.safetensors", meta_shapes(lambda: FusionMAE(cfg)), CheckpointError,
+                        "the model in config.json")
 
 
 def _write_json(path: Path, doc: dict) -> None:

@@ -262,6 +262,12 @@ def main(argv: list[str] | None = None) -> int:
     _probe_parser(sub)
 
     args = parser.parse_args(argv)
+    from vtdata.edge import run_edge
+
+    return run_edge("vtmae", args.command, lambda: _dispatch(args))
+
+
+def _dispatch(args) -> int:
     if args.command == "attention":
         return _run_attention(args)
     if args.command == "probe":

@@ -59,6 +59,16 @@ def run_dir_problem(out: Path, resume: bool, overwrite: bool) -> SetupError | No
     return None
 
 
+def never_checkpointed(resume: str | Path | None, out: Path) -> bool:
+    """Whether ``--resume`` names the run in ``out`` and that run was stopped before its first checkpoint
+    (its config written, no ``latest.json``): there is nothing to continue, so it starts again."""
+    if not resume or not (out / CONFIG).is_file() or (out / ckpt_io.LATEST).exists():
+        return False
+    if Path(resume).resolve() != out.resolve():
+        return False
+    return not any((p / "model.safetensors").is_file() for p in (out / "checkpoints").glob("step_*"))
+
+
 def clear_run(out: Path) -> None:
     """Remove a vtmae run's own files from ``out`` (``RUN_FILES``); other files stay."""
     for pattern in RUN_FILES:

@@ -33,7 +33,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import MISSING, asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +56,16 @@ from vtmae.engine_pretrain import (
     validate,
 )
 from vtmae.model import PRESETS, FusionMAE, MAEConfig, make_config
-from vtmae.rundir import CONFIG, CannotResume, Metrics, RunExists, SetupError, clear_run, run_dir_problem
+from vtmae.rundir import (
+    CONFIG,
+    CannotResume,
+    Metrics,
+    RunExists,
+    SetupError,
+    clear_run,
+    never_checkpointed,
+    run_dir_problem,
+)
 
 __all__ = ["NonFiniteLoss", "TrainConfig", "SetupError", "CannotResume", "RunExists", "train", "cleanup_distributed"]
 
@@ -251,6 +260,11 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
     before anything is written: a :class:`SetupError` leaves ``tc.out`` as it was."""
     rank, world, device = setup_distributed(tc.device)
     out = Path(tc.out)
+    if never_checkpointed(tc.resume, out):  # killed before its first checkpoint: start it again from step 0
+        if rank == 0:
+            print(f"--resume: {out} holds no checkpoint yet (stopped before its first); starting it again "
+                  "from step 0", file=sys.stderr)
+        tc = replace(tc, resume=None, overwrite=True)
     problem = run_dir_problem(out, bool(tc.resume), tc.overwrite) if rank == 0 else None
     if _refused_on_rank0(problem is not None, world, device):
         raise problem or SetupError(f"--out {out}: refused on rank 0 (its message says why)")

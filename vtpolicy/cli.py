@@ -54,7 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    from vtdata.edge import run_edge
+
+    return run_edge("vtpolicy", args.command, lambda: args.func(args))
 
 
 if __name__ == "__main__":

@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from vtdata.contract import load_json
 from vtdata.tasks import task_names
+from vtmae.weights import load_checked, meta_shapes
 from vtpolicy.features import Features
 from vtpolicy.nets import MLP
 
@@ -194,19 +195,17 @@ def load(path: str | Path, device: str = "cpu") -> Policy:
     if ids is not None and ids != [task_names().index(t) for t in config["tasks"]]:
         raise PolicyError(f"{d / POLICY_JSON}: field task_ids: {ids} do not match tasks {config['tasks']} in "
                           "schemas/tasks.json (trained with another task order?)")
-    if not (d / WEIGHTS).is_file():
-        raise PolicyError(f"{d}: {WEIGHTS} is missing")
-    tensors = load_file(str(d / WEIGHTS))
     n = config["net"]
-    net = MLP(n["in_dim"], n["hidden"], n["out_dim"], n["activation"])
-    try:
-        mean, var = tensors.pop("obs_norm.mean").numpy(), tensors.pop("obs_norm.var").numpy()
-        net.load_state_dict(tensors, strict=True)
-    except (KeyError, RuntimeError) as e:
-        raise PolicyError(f"{d / WEIGHTS}: does not match the network in {POLICY_JSON}: "
-                          f"{str(e).splitlines()[0]}") from None
-    if mean.shape != (n["in_dim"],) or var.shape != (n["in_dim"],):
-        raise PolicyError(f"{d / WEIGHTS}: obs_norm has shape {mean.shape}, expected ({n['in_dim']},)")
+
+    def build() -> MLP:
+        return MLP(n["in_dim"], n["hidden"], n["out_dim"], n["activation"])
+
+    # sizes bounded by the schema; the header checked against them before a byte of weights is allocated
+    expected = meta_shapes(build) | {"obs_norm.mean": (n["in_dim"],), "obs_norm.var": (n["in_dim"],)}
+    tensors = load_checked(d / WEIGHTS, expected, PolicyError, f"the network in {POLICY_JSON}")
+    mean, var = tensors.pop("obs_norm.mean").numpy(), tensors.pop("obs_norm.var").numpy()
+    net = build()
+    net.load_state_dict(tensors, strict=True)
     features = Features(config["obs"]["type"], config["obs"]["encoder"], device)
     extra = len(task_names()) if config["task_input"] == "one_hot" else 0
     if features.dim + extra != n["in_dim"]:

@@ -24,11 +24,11 @@ def _is_storage(name: str) -> bool:
 
 def is_bag_dir(path: Path) -> bool:
     """A rosbag2 folder: it has metadata.yaml, or storage files named like rosbag2's splits."""
-    if not path.is_dir():
-        return False
-    if (path / "metadata.yaml").is_file():
-        return True
-    try:
+    try:  # a folder we may not enter is no bag here: listing it fails and is reported by the walk
+        if not path.is_dir():
+            return False
+        if (path / "metadata.yaml").is_file():
+            return True
         names = os.listdir(path)
     except OSError:
         return False
@@ -184,7 +184,12 @@ def open_source(path: str | Path) -> Source:
     if why is not None:
         raise SourceError(why)
     if path.is_dir():
-        if is_bag_dir(path) or any(_is_storage(n) for n in os.listdir(path)):
+        try:
+            names = os.listdir(path)
+        except OSError as exc:
+            raise SourceError(f"{path}: cannot be listed ({exc.strerror or exc}; expected a readable folder of "
+                              "recordings)") from None
+        if is_bag_dir(path) or any(_is_storage(n) for n in names):
             return Rosbag2Source(path)
         raise SourceError(f"{path}: is a directory without metadata.yaml or rosbag2 storage files (*.db3, *.mcap); expected a recording")
     kind = sniff(path)

@@ -1,20 +1,11 @@
-"""Small file helpers shared by the store: atomic replace, streaming sha256, safe names."""
+"""Small file helpers shared by the store: atomic replace, streaming sha256 (names: :mod:`vtdata.names`)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-import re
 from pathlib import Path
-
-_SAFE = re.compile(r"[^A-Za-z0-9_\-]+")
-
-
-def safe_name(text: str, max_len: int = 64) -> str:
-    """A file-name-safe token: no separators, no dots, no '..' (names from recordings become paths)."""
-    out = _SAFE.sub("-", text).strip("-")[:max_len]
-    return out or "unnamed"
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

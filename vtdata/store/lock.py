@@ -28,7 +28,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from vtdata.store.files import fsync_dir, safe_name
+from vtdata.names import safe_name
+from vtdata.store.files import fsync_dir
 
 LOCK = ".vtdata.lock"
 _UNREADABLE_GRACE_S = 10.0

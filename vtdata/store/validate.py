@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vtdata.jpeg import decode_rgb, jpeg_size
+from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote
 from vtdata.store.files import sha256_file
 from vtdata.store.manifest import (
@@ -81,12 +82,23 @@ def validate_store(root: str | Path, check_images: bool = True, deep: bool = Fal
             files.append(f"{entry['name']}: listed in the manifest but missing")
         elif f.stat().st_size != entry["bytes"]:
             files.append(f"{entry['name']}: {f.stat().st_size} bytes, manifest says {entry['bytes']}")
-        elif sha256_file(f) != entry["sha256"]:
-            files.append(f"{entry['name']}: sha256 differs from the manifest (file changed or corrupt)")
+        else:
+            try:
+                digest = sha256_file(f)
+            except OSError as exc:
+                files.append(f"{entry['name']}: cannot be read ({exc.strerror or exc})")
+                continue
+            if digest != entry["sha256"]:
+                files.append(f"{entry['name']}: sha256 differs from the manifest (file changed or corrupt)")
     if files:
         return problems + files
     sessions, frames = _read_tables(root, doc, problems)
     listed = set(doc["sessions"])
+    for ids, where in ((sorted(sessions), "sessions table"), (sorted(listed), f"{MANIFEST} sessions")):
+        try:
+            check_session_ids(ids, where)
+        except BadName as e:
+            problems.append(str(e))
     if set(sessions) != listed:
         problems.append(f"sessions table holds {len(sessions)} sessions, manifest lists {len(listed)}"
                         f" (differ: {sorted(set(sessions) ^ listed)[:5]})")

@@ -36,6 +36,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vtdata.names import check_session_id
 from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
@@ -190,8 +191,7 @@ class Writer:
         discarded if it fails.
         """
         sid, split = _field(session, "session_id"), _field(session, "split")
-        if not isinstance(sid, str) or not sid:
-            raise ValueError(f"a session needs a session_id (a non-empty string), got {sid!r}")
+        check_session_id(sid, f"{self.where}: a new session")
         if sid in self._known:
             raise ValueError(f"session {sid} is already in {self.where} (ingest skips it unless --force)")
         shard = self._shard(split)

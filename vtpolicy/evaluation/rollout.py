@@ -144,14 +144,14 @@ def _chunk(policy, envs, jobs: list[Job], n: int, record: bool) -> list[Episode]
 def _write_video(out: Path, ep: Episode, fps: float) -> None:
     import hashlib
 
-    from vtdata.store.files import safe_name
+    from vtdata.names import path_name, safe_name
     from vtmae.figures import write_video
 
     frames = ep.video
     j = ep.job
     out.mkdir(parents=True, exist_ok=True)
     tag = hashlib.sha256(ep.policy.encode()).hexdigest()[:8]  # policy names may be long paths: short + unique
-    name = (f"{safe_name(Path(ep.policy).name, 40)}-{tag}_{j.task}_{j.split}_{safe_name(j.object, 40)}"
+    name = (f"{safe_name(Path(ep.policy).name, 40)}-{tag}_{path_name(j.task)}_{j.split}_{path_name(j.object, 40)}"
             f"_seed{j.seed}_ep{j.episode}.mp4")
     path = write_video(out / name, list(frames), fps)  # type: ignore[arg-type]
     ep.video = path.name

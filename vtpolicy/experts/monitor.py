@@ -178,9 +178,10 @@ class ExpertMonitor(BaseCallback):
         shutil.rmtree(tmp, ignore_errors=True)
         self.export(tmp)  # writes tmp/ (policy.json, policy.safetensors, provenance.json) atomically
         (tmp / "resume").mkdir()
-        self.model.save(tmp / "resume" / "ppo.zip")
+        from vtpolicy.experts import resume
         from vtpolicy.experts.vecenv import save_norm
 
+        resume.save(self.model, tmp / "resume")
         save_norm(self.model.get_env(), tmp / "resume" / "norm.safetensors")
         state = {"step": step, "episodes": self.episodes, "wall_s": self.wall(), "returns": list(self.returns),
                  "lengths": list(self.lengths), "successes": list(self.successes),

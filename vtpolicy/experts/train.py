@@ -13,8 +13,8 @@ checkpoints, the learning curve, progress) lives in :mod:`vtpolicy.experts.monit
     tb/                       TensorBoard events (PPO's losses and the rows above)
     learning_curve.png        success rate and return against environment steps
     checkpoints/step_*/       policy.json + policy.safetensors + provenance.json (what load/eval read) and
-                              resume/ (PPO's own zip -- cloudpickle, only ever read to resume this run --
-                              normalisation statistics as safetensors, progress as JSON)
+                              resume/ (PPO's weights and Adam state, normalisation statistics as safetensors,
+                              progress as JSON: :mod:`vtpolicy.experts.resume`; nothing pickled)
     latest.json               names the newest complete checkpoint
 """
 
@@ -208,14 +208,25 @@ def _features(cfg: ExpertConfig) -> Features:
     return Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
 
 
+def make_ppo(cfg: ExpertConfig, venv):
+    """A fresh PPO of the run's network and hyper-parameters (a resumed run loads its state into it)."""
+    from stable_baselines3 import PPO
+
+    policy_kwargs = {"net_arch": {"pi": list(parse_hidden(cfg.hidden)), "vf": list(parse_hidden(cfg.hidden))},
+                     "activation_fn": ACTIVATIONS[cfg.activation], "log_std_init": cfg.log_std_init}
+    return PPO("MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
+               learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
+               ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed, device=cfg.device, verbose=0)
+
+
 def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = False,
                  command: list[str] | None = None, steps_given: bool = True) -> Path:
     """Train (or resume) an expert; returns the directory of its final policy."""
-    from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
 
     from vtpolicy.envs import TASKS
     from vtpolicy.experts import monitor, vecenv
+    from vtpolicy.experts import resume as resume_state
 
     if cfg.task not in (*TASKS, ALL):
         raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)} or {ALL}")
@@ -240,21 +251,21 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
             trained = json.loads((start / policy_io.POLICY_JSON).read_text(encoding="utf-8"))["obs"]["encoder"]
             if (trained or {}).get("sha256") != (features.encoder.sha256 if features.encoder else None):
                 raise ValueError(f"{out}: the encoder's weights differ from those the run was trained with")
+        ppo = make_ppo(cfg, venv)
+        if resume and (out / policy_io.LATEST).is_file():
+            start = policy_io.resolve(out)
+            trained = json.loads((start / policy_io.POLICY_JSON).read_text(encoding="utf-8"))["obs"]["encoder"]
+            if (trained or {}).get("sha256") != (features.encoder.sha256 if features.encoder else None):
+                raise ValueError(f"{out}: the encoder's weights differ from those the run was trained with")
+            resume_state.load(ppo, start / "resume")  # tensors and JSON only: never stable-baselines3's zip
             vecenv.load_norm(venv, start / "resume" / "norm.safetensors")
-            ppo = PPO.load(start / "resume" / "ppo.zip", env=venv, device=cfg.device)  # our own run's file
-            # PPO.load re-seeds everything with the run's seed: derive fresh streams from the step instead,
-            # so a resumed run does not replay its first episodes and action noise
+            # fresh random streams derived from the step, so a resumed run does not replay its first episodes
+            # and action noise
             ppo.set_random_seed(int(np.random.SeedSequence([cfg.seed, ppo.num_timesteps]).generate_state(1)[0]))
         else:
             if resume:  # killed before its first checkpoint: start again, without the old rows
                 shutil.rmtree(out / "tb", ignore_errors=True)
                 (out / monitor.METRICS).unlink(missing_ok=True)
-            policy_kwargs = {"net_arch": {"pi": list(parse_hidden(cfg.hidden)), "vf": list(parse_hidden(cfg.hidden))},
-                             "activation_fn": ACTIVATIONS[cfg.activation], "log_std_init": cfg.log_std_init}
-            ppo = PPO("MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
-                      learning_rate=cfg.lr, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range,
-                      ent_coef=cfg.ent_coef, policy_kwargs=policy_kwargs, seed=cfg.seed, device=cfg.device,
-                      verbose=0)
             if cfg.init:
                 start_from(ppo, venv, load_init(cfg, features))
         ppo.set_logger(configure(str(out / "tb"), ["tensorboard"]))

@@ -6,7 +6,11 @@ checkpoints), damages them the way the issue describes, runs the real command li
 ``vtmae`` from this interpreter's bin folder) in a subprocess with a timeout, and sorts the result:
 
 - **hang**: a command was still running when its timeout (``--timeout``, default 120 s) expired;
-- **crash**: a Python traceback on stderr, or an exit status other than 0, 1 or 2 (of any command the
+- **unpickled**: a pickle payload planted in an input ran (it leaves a marker file; classes 11);
+- **write outside**: a file appeared outside the folders the command may write (class 10);
+- **blow-up**: a MemoryError, a kill by a signal, or a peak RSS over 2 GB (``BLOW_UP_RSS_MB``; the intact
+  commands need well under 1 GB);
+- **traceback**: a Python traceback on stderr, or an exit status other than 0, 1 or 2 (of any command the
   case ran, the follow-up ``vtdata validate`` included);
 - **silent loss**: data lost without a line saying so: a good recording not stored and named by no line,
   fewer frames stored than the file holds and not counted (``n_frames + frames_dropped_decode +
@@ -29,7 +33,7 @@ recording. Classes: 1 wrong-shape session metadata, 2 two ingests into one store
 4 hostile sizes, 5 MCAP damage, 6 sources, 7 append at another ``--image-size``, 8 ``validate --deep`` on
 tampered stores, 9 tampered vtmae checkpoints. ``vtmae`` commands run under an address-space limit
 (RLIMIT_AS 6 GiB, ~3 times what the intact ones need) so that a checkpoint that makes a model of runaway
-size fails with MemoryError (a crash) instead of filling this machine's memory until the timeout (a hang).
+size fails with MemoryError (a blow-up) instead of filling this machine's memory until the timeout (a hang).
 The two image-worker kills of class 6 depend on the moment they land, so they run 3 and 2 times (60 s
 each) and the worst outcome counts (each try's is in the case's note).
 
@@ -38,7 +42,7 @@ folder that is removed unless ``--keep``)::
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/reliability.py [--only 1,5] [--timeout 120] [--keep]
 
-It prints a Markdown table per class (tried, clean, silent loss, crash/hang, other, not measured), one
+It prints a Markdown table per class (tried and the count of each outcome above), one
 line per case (class, case, outcome, exit status, first stderr line), the details of every case that is
 not clean, and the wall time; it exits 0 whatever it found.
 """
@@ -93,7 +97,9 @@ CLASSES = {
     9: "tampered vtmae checkpoints",
 }
 PY_WARNING = re.compile(r"\.py:\d+: \w*Warning: ")
-OUTCOMES = ("clean", "silent loss", "crash", "hang", "other", "not measured")
+OUTCOMES = ("clean", "silent loss", "traceback", "hang", "blow-up", "write outside", "unpickled", "other", "not measured")
+BLOW_UP_RSS_MB = 2048
+"""A command whose peak RSS passes this (the intact ones need well under 1 GB) counts as a blow-up."""
 TIMEOUT = 120.0
 WORK = Path("/nonexistent")
 
@@ -106,6 +112,7 @@ class Res:
     out: str
     err: str
     seconds: float
+    rss_mb: float = 0.0  # the command's peak resident memory
 
     @property
     def timed_out(self) -> bool:
@@ -132,14 +139,33 @@ def _text(data) -> str:
 
 
 def run(argv, timeout: float | None = None, **kw) -> Res:
+    """``argv`` to its end (or the timeout), with its output and its own peak RSS (``os.wait4``'s rusage)."""
+    import threading
+
     argv = [str(a) for a in argv]
     t = time.perf_counter()
-    try:
-        p = subprocess.run(argv, capture_output=True, text=True, errors="replace", stdin=subprocess.DEVNULL,
-                           timeout=timeout or TIMEOUT, **kw)
-        return Res(argv, p.returncode, p.stdout, p.stderr, time.perf_counter() - t)
-    except subprocess.TimeoutExpired as exc:
-        return Res(argv, None, _text(exc.stdout), _text(exc.stderr), time.perf_counter() - t)
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, **kw)
+    chunks: dict[str, bytes] = {}
+    readers = [threading.Thread(target=lambda k=k, f=f: chunks.__setitem__(k, f.read()), daemon=True)
+               for k, f in (("out", p.stdout), ("err", p.stderr))]
+    for r in readers:
+        r.start()
+    deadline, rc, rss = time.time() + (timeout or TIMEOUT), None, 0.0
+    while True:
+        pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            rc, rss = os.waitstatus_to_exitcode(status), usage.ru_maxrss / 1024
+            p.returncode = rc  # reaped here: Popen must not wait for it again
+            break
+        if time.time() > deadline:
+            p.kill()
+            _, _, usage = os.wait4(p.pid, 0)
+            p.returncode, rss = -9, usage.ru_maxrss / 1024
+            break
+        time.sleep(0.01)
+    for r in readers:
+        r.join(10)
+    return Res(argv, rc, _text(chunks.get("out")), _text(chunks.get("err")), time.perf_counter() - t, rss)
 
 
 def vtdata(*args, **kw) -> Res:
@@ -210,6 +236,8 @@ class Verdict:
     silent: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    outside: list[str] = field(default_factory=list)  # files written outside the folders a command may write
+    unpickled: list[str] = field(default_factory=list)  # a pickle payload ran (its marker file exists)
 
 
 @dataclass
@@ -234,15 +262,22 @@ class Case:
 
 def decide(result: Result) -> tuple[str, str]:
     runs, v = result.runs, result.verdict
+    if v.unpickled:
+        return "unpickled", "; ".join([*v.unpickled, *v.notes])
+    if v.outside:
+        return "write outside", "; ".join([*v.outside, *v.notes])
     for r in runs:
         if r.timed_out:
             return "hang", "; ".join([f"{r.name} was still running after {r.seconds:.0f} s", *v.notes])
     for r in runs:
+        if "MemoryError" in r.err or (r.rc is not None and r.rc < 0) or r.rss_mb > BLOW_UP_RSS_MB:
+            return "blow-up", f"{r.name}: exit status {r.rc}, peak RSS {r.rss_mb:.0f} MB"
+    for r in runs:
         if "Traceback (most recent call last)" in r.err:
             last = [line for line in r.lines() if line.strip()][-1]
-            return "crash", f"{r.name}: a traceback ({last.strip()})"
+            return "traceback", f"{r.name}: a traceback ({last.strip()})"
         if r.rc not in (0, 1, 2):
-            return "crash", f"{r.name}: exit status {r.rc}"
+            return "traceback", f"{r.name}: exit status {r.rc}"
     if v.silent:
         return "silent loss", "; ".join([*v.silent, *v.notes])
     main = runs[0]
@@ -1274,7 +1309,7 @@ def _cpu_ticks(pid: int) -> int:
         return 0
 
 
-WORST = ("hang", "crash", "silent loss", "other", "clean")
+WORST = ("unpickled", "write outside", "hang", "blow-up", "traceback", "silent loss", "other", "clean")
 
 
 def _worker_kill(d: Path, busy_ticks: int, tries: int = 1, timeout: float | None = None) -> Result:
@@ -1701,6 +1736,11 @@ case(9, "NaN weights (train --resume)")(
 case(9, "latest.json ../elsewhere (train --resume)")(lambda d: _ckpt_case(d, _outside(True), "train", "latest.json"))
 
 
+import reliability_runs  # noqa: E402 (classes 10-14 of issue 33, in a module of their own: this one is long enough)
+
+reliability_runs.register(sys.modules[__name__])
+
+
 # -- controls: the harness measures what it means to ----------------------------------------------------------------
 def controls() -> list[str]:
     """Untampered inputs through the same checks: each should pass (else the harness, not vtdex, is off)."""
@@ -1779,21 +1819,19 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t_start
 
     print(f"# Reliability (issue 17): {len(cases)} cases, wall time {wall:.0f} s, timeout {TIMEOUT:g} s\n")
-    print("| class | tried | clean | silent loss | crash/hang | other | not measured |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    totals = dict.fromkeys(("tried", *OUTCOMES), 0)
+    cols = ("tried", *OUTCOMES)
+    print("| class | " + " | ".join(cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    totals = dict.fromkeys(cols, 0)
     for cls in sorted(only):
         mine = [c for c in cases if c.cls == cls]
         if not mine:
             continue
-        n = {o: sum(c.outcome == o for c in mine) for o in OUTCOMES}
-        totals["tried"] += len(mine)
-        for o in OUTCOMES:
-            totals[o] += n[o]
-        print(f"| {cls} {CLASSES[cls]} | {len(mine)} | {n['clean']} | {n['silent loss']} | {n['crash'] + n['hang']} "
-              f"| {n['other']} | {n['not measured']} |")
-    print(f"| all | {totals['tried']} | {totals['clean']} | {totals['silent loss']} | {totals['crash'] + totals['hang']} "
-          f"| {totals['other']} | {totals['not measured']} |")
+        n = {"tried": len(mine), **{o: sum(c.outcome == o for c in mine) for o in OUTCOMES}}
+        for k in cols:
+            totals[k] += n[k]
+        print(f"| {cls} {CLASSES[cls]} | " + " | ".join(str(n[k]) for k in cols) + " |")
+    print("| all | " + " | ".join(str(totals[k]) for k in cols) + " |")
     print("\n## Cases\n")
     print("| class | case | outcome | exit | first stderr line |")
     print("|---|---|---|---:|---|")

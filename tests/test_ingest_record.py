@@ -68,3 +68,7 @@ def test_frames_of_returns_its_counts():
     assert out[1].row["has_mask"] and not out[0].row["has_mask"] and out[0].row["proprio"] is None
     none = Returning(frames_of([(0, None, None, None)], aligned, "sid", None))
     assert list(none) == [] and none.value == FrameCounts(0, 1, None, None)
+    unmasked = Returning(frames_of([(0, b"j0", b"", None), (1, b"j1", b"m1", None)], aligned, "sid", None))
+    out = list(unmasked)  # b"": a mask recorded but not stored (images.MASK_DROPPED)
+    assert unmasked.value.masks_dropped == 1 and [f.row["has_mask"] for f in out] == [False, True]
+    assert "mask.png" not in out[0].members

@@ -91,7 +91,7 @@ def test_vtmae_attention_on_a_tampered_store_writes_nothing_outside_out(store, t
     _rename_session(store, "../../escaped")
     after_tamper = set(tmp_path.rglob("*"))
     r = subprocess.run([sys.executable, "-m", "vtmae.cli", "attention", "--checkpoint", str(run), "--data",
-                        str(store), "--out", str(work / "out"), "--split", "all"], capture_output=True, text=True,
+                        str(store), "--out", str(work / "out")], capture_output=True, text=True,
                        cwd=ROOT, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
     assert r.returncode != 0 and "is not a valid session id" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert set(tmp_path.rglob("*")) - after_tamper <= {p for p in tmp_path.rglob("*") if work / "out" in p.parents

@@ -268,6 +268,11 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
     assert v2.sessions["frames_stamp_fallback"].isna().all()  # added in v3: null in a v2 store
     assert v2.sessions["seed"].notna().sum() == 1 and v2.frames(pandas=True).h_ipl.notna().sum() == 6
     assert next(iter(v2.torch("train", fields=("image", "tactile"), batch_size=4)))["tactile"].shape == (4, 20)
+    v3 = vtdata.open(FIXTURES / "store_v3")
+    assert validate_store(FIXTURES / "store_v3", deep=True) == [] and len(v3) == 15
+    assert v3.sessions["masks_dropped"].isna().all() and v3.sessions["roles_lost"].isna().all()  # added in v4
+    assert v3.sessions["frames_stamp_fallback"].tolist() == [0, 0]
+    assert next(iter(v3.torch("train", fields=("image", "tactile"), batch_size=3)))["image"].shape == (3, 3, 24, 24)
     # appending writes current parts next to the old ones; the store takes the current version and validates
     for version in range(1, SCHEMA_VERSION):
         store = tmp_path / f"old{version}"
@@ -277,7 +282,7 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
         doc = json.loads((store / "manifest.json").read_text())
         assert doc["schema_version"] == SCHEMA_VERSION and validate_store(store) == [], version
         s = vtdata.open(store).sessions
-        assert s["seed"].notna().sum() == (1 if version == 1 else 2)
+        assert s["seed"].notna().sum() == (2 if version == 2 else 1)  # only the v2 fixture holds a seed of its own
 
 
 def test_a_store_of_a_newer_version_is_refused_by_name(tmp_path):

@@ -26,7 +26,7 @@ from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
-from vtdata.store.remote import is_url
+from vtdata.store.remote import is_url, store_root
 from vtdata.tables import table_schema
 
 FILTER_KEYS = {"split": "split", "task": "task_id", "session": "session_id", "round": "round"}
@@ -64,7 +64,7 @@ def open(paths: str | Path | Sequence[str | Path]) -> Dataset:  # noqa: A001 (vt
         paths = [paths]
     stores, seen = [], set()
     for p in paths:
-        root = str(p).rstrip("/") if is_url(p) else Path(p)
+        root = store_root(p)
         key = root if is_url(root) else root.resolve()
         if key in seen:
             continue  # the same store twice would count its sessions twice

@@ -68,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.flush()
     except BrokenPipeError:  # `vtdata info STORE | head`: stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except StoreError as exc:  # found while reading the tables (a session id that is not one, ...)
+        print(f"vtdata info: {exc}", file=sys.stderr)
+        return 1
     finally:
         ds.close()
     return 0

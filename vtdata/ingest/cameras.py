@@ -53,6 +53,9 @@ class ExtraCamera:
     topic: str
     ext: str = "jpg"
     missing: int = 0
+    """Frames stored without a picture of this camera: none within tolerance, or ``dropped``."""
+    dropped: int = 0
+    """Of those, the frames whose matched picture could not be decoded (``sessions.pictures_dropped``)."""
     _spans: dict[int, tuple[int, int]] = field(default_factory=dict)
     _file: object = None
 
@@ -130,9 +133,10 @@ def plan_extra(source, roles: dict[str, str], frames: np.ndarray, camera_times, 
             cam.ext = made[0]
             for rank in wanted[k]:
                 cam.put(rank, made[1])
-        cam.missing = int((match < 0).sum()) + bad
+        cam.missing, cam.dropped = int((match < 0).sum()) + bad, bad
         if cam.missing:
+            undecodable = f" ({bad} of them undecodable)" if bad else ""
             warnings.append(f"{source.path}: topic {topic} (camera {name}): {cam.missing} of {len(frames)} frames have no "
-                            f"decodable picture of it within {tol_ns / 1e6:g} ms; they are stored without it")
+                            f"decodable picture of it within {tol_ns / 1e6:g} ms{undecodable}; they are stored without it")
         out.append(cam)
     return out

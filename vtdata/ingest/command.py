@@ -33,7 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "all (every path missing, folders without recordings) or an option wrong for every recording (e.g. "
         "--threshold with 2 values) is reported once before any work (exit status 2), and a run that stores nothing "
         "leaves no new store folder. If writing the store fails (a full disk), the recording being stored fails, "
-        "the run stops with its report, and what was stored stays (exit status 1). "
+        "the run stops with its report, and what was stored stays (exit status 1). A recording stored without a "
+        "whole role (a topic it lists with messages of which none can be read) is work lost too (exit status 1); "
+        "frames, masks and extra-camera pictures that cannot be decoded are counted in the report and the sessions "
+        "table, with a warning (exit status 0). "
         "One run writes a store at a time: a store that another run is writing, or one whose images are of another "
         "--image-size, is refused before any work (exit status 2).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -141,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         print("interrupted: complete sessions are in the store; run again to continue", file=sys.stderr)
         return 130
     print_report(report, sys.stdout, sys.stderr)
-    return 1 if report.failed else 0
+    return 1 if report.lost_work else 0
 
 
 def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None:
@@ -156,8 +159,10 @@ def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None
     for o in report.outcomes:
         row = dict(source=Path(o.source).name, status=(verb if o.status == "ingested" else o.status)
                    + (" (repaired)" if o.repaired else "")
-                   + (" (truncated)" if o.truncated else ""), session=o.session_id or "-", frames=o.frames,
-                   dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages)
+                   + (" (truncated)" if o.truncated else "")
+                   + (f" (without {', '.join(o.roles_lost)})" if o.roles_lost else ""), session=o.session_id or "-",
+                   frames=o.frames, dropped_frames=o.dropped_frames, dropped_msgs=o.dropped_messages,
+                   dropped_samples=o.dropped_samples)
         if offsets:
             row["clock_offset_ms"] = "-" if o.clock_offset_ms is None else f"{o.clock_offset_ms:.1f}"
         rows.append(dict(row, seconds=round(o.duration_s, 1)))
@@ -168,6 +173,8 @@ def print_report(report: IngestReport, out, err, verb: str = "ingested") -> None
         f"{sum(o.repaired for o in ingested)} repaired, {report.failed} failed, {sum(o.truncated for o in ingested)} truncated; "
         f"{sum(o.frames for o in ingested)} frames stored, {sum(o.dropped_frames for o in ingested)} frames read "
         f"but not stored (dropped_frames), {sum(o.dropped_messages for o in ingested)} messages dropped or lost, "
+        f"{sum(o.dropped_samples for o in ingested)} masks and extra-camera pictures not stored (dropped_samples), "
+        f"{report.incomplete} stored without a role, "
         f"{sum(o.duration_s for o in ingested):.1f} s recorded, {report.seconds:.1f} s taken\n")
     for w in report.warnings:
         err.write(f"warning: {w}\n")

@@ -40,13 +40,14 @@ class Aligned:
 
 @dataclass(frozen=True)
 class FrameCounts:
-    """What :func:`frames_of` counted: frames written, frames left out as undecodable, and the stamps of
-    the first and last frame written (None when none was)."""
+    """What :func:`frames_of` counted: frames written, frames left out as undecodable, frames stored
+    without the mask recorded for them, and the stamps of the first and last frame written (None when none was)."""
 
     written: int = 0
     dropped_decode: int = 0
     first_ns: int | None = None
     last_ns: int | None = None
+    masks_dropped: int = 0
 
 
 class Returning(Generic[T, R]):
@@ -92,18 +93,22 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
 def frames_of(encoded: Iterable[tuple[int, bytes | None, bytes | None, bytes | None]], aligned: Aligned,
               session_id: str, task_id: int | None) -> Generator[Frame, None, FrameCounts]:
     """A session's samples from its candidate frames' pictures, ``(rank, jpg, png, original)`` in time
-    order; a frame whose ``jpg`` is None (undecodable) is counted and left out. Returns the counts."""
-    written, dropped, first, last = 0, 0, None, None
+    order; a frame whose ``jpg`` is None (undecodable) is counted and left out, one whose ``png`` is empty
+    (a recorded mask that could not be stored) is counted and stored without a mask. Returns the counts."""
+    written, dropped, masks_dropped, first, last = 0, 0, 0, None, None
     for r, jpg, png, original in encoded:
         if jpg is None:
             dropped += 1
             continue
+        if png is not None and not png:  # images.MASK_DROPPED: a mask recorded, not stored
+            masks_dropped += 1
+            png = None
         frame = make_frame(aligned, r, written, session_id, task_id, jpg, png, original)
         last = frame.row["timestamp_ns"]
         first = last if first is None else first
         yield frame
         written += 1
-    return FrameCounts(written, dropped, first, last)
+    return FrameCounts(written, dropped, first, last, masks_dropped)
 
 
 def streams_table(session_id: str, tac_t, tac_dev, tac_v, jnt_t=None, jnt_dev=None, jnt_v=None) -> pa.Table:

@@ -101,10 +101,16 @@ class ImageSpec:
         return cls(opts.image_size, opts.crop, opts.jpeg_quality, *image_bounds(opts.max_image_mp))
 
 
+MASK_DROPPED = b""
+"""The ``png`` of a frame whose segmentation mask was recorded but is not stored (undecodable, or refused
+for its size): counted as ``sessions.masks_dropped`` (:func:`vtdata.ingest.frames.frames_of`)."""
+
+
 def encode_frame(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | None, bytes | None]:
     """The store's JPEG of a camera payload and PNG of its segmentation mask; None where undecodable
     or refused for its declared size (and for no image at all: a marker passing through the pipeline)."""
-    return _encode(spec, image, mask)[:2]
+    jpg, png, _ = _encode(spec, image, mask)
+    return jpg, png or None  # MASK_DROPPED is the pipeline's marker, not a picture
 
 
 def _encode(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | None, bytes | None, str | None]:
@@ -122,11 +128,12 @@ def _encode(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | 
     if mask is not None:
         why = refusal(mask, spec.max_side, spec.max_pixels)
         if why is not None:
-            return jpg, None, f"its segmentation mask: {why}; the frame is stored without a mask"
-        if (labels := _decode(mask)) is not None:
-            labels = labels if labels.ndim == 2 else labels[..., 0]
-            ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
-            png = buf.tobytes() if ok else None
+            return jpg, MASK_DROPPED, f"its segmentation mask: {why}; the frame is stored without a mask"
+        if (labels := _decode(mask)) is None:
+            return jpg, MASK_DROPPED, "its segmentation mask cannot be decoded; the frame is stored without a mask"
+        labels = labels if labels.ndim == 2 else labels[..., 0]
+        ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
+        png = buf.tobytes() if ok else MASK_DROPPED
     return jpg, png, None
 
 

@@ -69,6 +69,9 @@ class SessionRecord:
     clock_offset_ns: int
     frames_stamp_fallback: int | None = None
     frames_stamp_nudged: int | None = None
+    masks_dropped: int | None = None  # after pass 2
+    pictures_dropped: int | None = None
+    roles_lost: str | None = None
     image_height: int
     image_width: int
     options: str

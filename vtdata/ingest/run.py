@@ -55,6 +55,11 @@ class SessionOutcome:
     message: str = ""
     warnings: list[str] = field(default_factory=list)
     clock_offset_ms: float | None = None
+    dropped_samples: int = 0
+    """Masks and extra-camera pictures of stored frames that could not be stored (``sessions.masks_dropped``
+    + ``sessions.pictures_dropped``)."""
+    roles_lost: list[str] = field(default_factory=list)
+    """Roles stored without any of their messages (``sessions.roles_lost``): work lost, exit status 1."""
 
 
 @dataclass
@@ -75,6 +80,16 @@ class IngestReport:
     @property
     def failed(self) -> int:
         return self.count("failed")
+
+    @property
+    def incomplete(self) -> int:
+        """Sessions stored without a whole role (a stream the recording lists but none of it could be read)."""
+        return sum(bool(o.roles_lost) for o in self.outcomes if o.status == "ingested")
+
+    @property
+    def lost_work(self) -> bool:
+        """Whether the exit status must say that work was lost: a recording not stored, or stored without a role."""
+        return bool(self.failed or self.incomplete)
 
 
 # -- one session -----------------------------------------------------------------------------------------
@@ -151,7 +166,8 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         frames_dropped_sync=plan.sync.frames_dropped_sync, messages_dropped=plan.messages_invalid,
         messages_reordered=plan.sync.messages_reordered, tactile_gap_max_ns=plan.sync.tactile_gap_max_ns,
         clock_offset_ns=plan.sync.clock_offset_ns, frames_stamp_fallback=plan.counts["frames_stamp_fallback"],
-        frames_stamp_nudged=plan.counts["frames_stamp_nudged"], image_height=opts.image_size, image_width=opts.image_size,
+        frames_stamp_nudged=plan.counts["frames_stamp_nudged"], roles_lost=json.dumps(plan.roles_lost) if plan.roles_lost else None,
+        image_height=opts.image_size, image_width=opts.image_size,
         options=json.dumps(opts.fingerprint(), sort_keys=True),
     )
     return Prepared(source, roles, plan, record)
@@ -167,6 +183,8 @@ def finish_session(prep: Prepared, counts: FrameCounts, missing: int) -> Session
     rec.messages_lost = int(max(first.messages_lost, second.messages_lost))
     rec.messages_dropped = prep.plan.messages_invalid + int(max(first.undecodable, second.undecodable))
     rec.frames_dropped_decode = counts.dropped_decode + missing
+    rec.masks_dropped = counts.masks_dropped
+    rec.pictures_dropped = sum(cam.dropped for cam in prep.plan.extras)
     return rec
 
 
@@ -175,7 +193,8 @@ def outcome_of(prep: Prepared, n_frames: int) -> SessionOutcome:
     return SessionOutcome(
         r.source_path, "ingested", r.session_id, n_frames, r.frames_dropped_decode + r.frames_dropped_sync,
         r.messages_dropped + r.messages_lost, r.duration_s, r.repaired, r.truncated,
-        warnings=prep.plan.warnings + list(prep.source.stats.warnings), clock_offset_ms=r.clock_offset_ns / 1e6)
+        warnings=prep.plan.warnings + list(prep.source.stats.warnings), clock_offset_ms=r.clock_offset_ns / 1e6,
+        dropped_samples=int(r.masks_dropped or 0) + int(r.pictures_dropped or 0), roles_lost=list(prep.plan.roles_lost))
 
 
 # -- the run -----------------------------------------------------------------------------------------------

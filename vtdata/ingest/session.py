@@ -20,6 +20,7 @@ import dataclasses
 import hashlib
 import json
 from array import array
+from collections import Counter
 from collections.abc import Collection
 from dataclasses import dataclass, field
 
@@ -67,6 +68,8 @@ class Plan(Aligned):
     pass 2 finds each message it meets among them (:class:`_Arrivals`)."""
     camera_rank: np.ndarray | None = None
     """int64 per message of ``camera_keys``: its frame's rank (index into ``frame_stamps``), -1 if not stored."""
+    roles_lost: list[str] = field(default_factory=list)
+    """Roles whose topic lists messages none of which could be read (:func:`roles_lost`)."""
 
     @property
     def messages_invalid(self) -> int:
@@ -161,7 +164,9 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     fields = tactile_fields(opts)
     if fields and "tactile" in wanted:  # values from named fields of any message type: read the message itself
         wanted["tactile_fields"] = wanted.pop("tactile")
+    seen: Counter = Counter()  # messages read per role (valid or not): a role with none read is lost
     for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
+        seen[rec.role] += 1
         if rec.role == "tactile_fields":
             try:
                 values = values_at(rec.payload, fields)
@@ -221,6 +226,7 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
                 warnings.append(f"{source.path}: topic {rec.topic}: session info is not JSON; ignored")
         elif rec.role == "camera_info":
             cam_info = {"width": rec.payload.width, "height": rec.payload.height, "k": list(map(float, rec.payload.k))}
+    lost = roles_lost(source, wanted, seen, warnings)
     if info_topic is not None:  # JSON of the wrong shape fails this recording (ValueError), here, not at publishing
         check_session_info(info, f"{source.path}: topic {info_topic}: session info")
 
@@ -297,7 +303,22 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     raw_kept = None if raw is None else raw[valid]
     binary = None if raw is None else binarize.for_session(info)(raw_kept)  # None: a layout without thresholds
     return Plan(frames[valid], raw_kept, binary, proprio, streams, sync, counts, warnings, info, cam_info,
-                copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank, action=action)
+                copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank, roles_lost=lost, action=action)
+
+
+def roles_lost(source, wanted: dict[str, str], seen: Counter, warnings: list[str]) -> list[str]:
+    """The roles whose topic the recording lists with messages of which pass 1 read none (a summary that
+    names a channel differently from its chunks, every payload undecodable...), each with a warning: the
+    session is stored without them, and the run's exit status says so."""
+    lost = []
+    for role, topic in wanted.items():
+        listed = int(source.counts.get(topic, 0) or 0)
+        if listed and not seen[role]:
+            name = "tactile" if role == "tactile_fields" else role
+            lost.append(name)
+            warnings.append(f"{source.path}: topic {topic} ({name}): the recording lists {listed} messages but none "
+                            f"could be read; the session is stored without its {name}")
+    return sorted(lost)
 
 
 def _camera_warnings(where: str, counts: dict, fallback: dict, dropped_sync: int, tol_ns: int) -> list[str]:

@@ -57,13 +57,37 @@ def is_url(path) -> bool:
 
 
 def store_arg(text: str) -> str | Path:
-    """A store given on the command line: a URL as given (less a trailing slash), else a path (argparse ``type``)."""
-    return text.rstrip("/") if is_url(text) else Path(text)
+    """A store given on the command line (argparse ``type``): a URL as given, else a path. The URL is
+    checked where it is used (:func:`store_root`), so that a bad one is the command's one line."""
+    return text if is_url(text) else Path(text)
+
+
+def store_root(root: str | Path) -> str | Path:
+    """A store's root as the store code uses it: a path, or a URL checked by :func:`check_url` with no
+    trailing slash."""
+    if not is_url(root):
+        return Path(root)
+    scheme, rest = str(root).split("://", 1)
+    return check_url(f"{scheme}://{rest.rstrip('/')}")
+
+
+def check_url(url: str) -> str:
+    """``url`` if it names a place in a bucket (``scheme://BUCKET[/PREFIX]``), else a one-line :class:`RemoteError`:
+    no bucket name, or a prefix that climbs (``..``) or holds empty or control characters."""
+    scheme, _, rest = str(url).partition("://")
+    bucket, _, prefix = rest.partition("/")
+    if not bucket:
+        raise RemoteError(f"{url}: no bucket name (expected {scheme}://BUCKET/PREFIX)")
+    parts = prefix.rstrip("/").split("/") if prefix else []
+    if any(p in ("", ".", "..") for p in parts) or any(ord(c) < 32 for c in str(url)):
+        raise RemoteError(f"{url}: the prefix must be plain names separated by single '/' (no '..', '.', '//' or "
+                          "control characters)")
+    return url
 
 
 def join(root: str | Path, name: str) -> str:
     """``root/name`` for a URL or a local path alike (as a string)."""
-    return f"{str(root).rstrip('/')}/{name}" if is_url(root) else str(Path(root) / name)
+    return f"{store_root(root)}/{name}" if is_url(root) else str(Path(root) / name)
 
 
 def filesystem(url: str):
@@ -71,6 +95,7 @@ def filesystem(url: str):
     scheme has no filesystem installed."""
     import fsspec.core
 
+    check_url(url)
     kwargs = {}
     if url.startswith(("s3://", "s3a://")):
         kwargs["use_listings_cache"] = False  # other processes write the store: a cached listing would hide their objects
@@ -301,7 +326,7 @@ class RemoteLock:
     def __init__(self, url: str):
         from vtdata.store.lock import LOCK, RunId
 
-        self.root = url.rstrip("/")
+        self.root = str(store_root(url))
         self.url = join(self.root, LOCK)
         self.run = RunId.new()
         self._bytes = self.run.to_bytes()

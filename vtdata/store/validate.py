@@ -43,7 +43,7 @@ from vtdata.store.manifest import (
     validate_manifest,
 )
 from vtdata.store.reader import ShardFiles, member_index
-from vtdata.store.remote import is_url, store_arg
+from vtdata.store.remote import RemoteError, is_url, store_arg, store_root
 from vtdata.tables import table_schema
 
 MAX_PER_SHARD = 10
@@ -59,7 +59,11 @@ def validate_store(root: str | Path, check_images: bool = True, deep: bool = Fal
     A URL (a store on object storage) is downloaded whole into a local mirror in the cache and checked
     there (every byte is read either way); the lines name the URL."""
     if is_url(root):
-        return _validate_remote(str(root).rstrip("/"), check_images, deep)
+        try:
+            url = str(store_root(root))
+        except RemoteError as exc:
+            return [str(exc)]
+        return _validate_remote(url, check_images, deep)
     root = Path(root)
     path = root / MANIFEST
     try:
@@ -141,6 +145,13 @@ def _validate_remote(url: str, check_images: bool, deep: bool) -> list[str]:
         shutil.rmtree(local, ignore_errors=True)  # this run's mirror (every byte of the store)
 
 
+def _schema_known(pf: pq.ParquetFile, kind: str, doc: dict) -> bool:
+    """Whether a table part has the schema of its kind at one of the store's versions (a store appended to
+    after an upgrade holds parts of several)."""
+    actual = pf.schema_arrow.remove_metadata()
+    return any(actual.equals(table_schema(kind, v).remove_metadata()) for v in range(1, doc["schema_version"] + 1))
+
+
 def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, dict], list[dict]]:
     """``{session: {n_frames, split, image_height, image_width}}`` and the frames rows' locations."""
     sessions: dict[str, dict] = {}
@@ -152,9 +163,7 @@ def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, 
         except (OSError, pa.ArrowException) as exc:
             problems.append(f"{name}: not a readable Parquet file ({exc})")
             continue
-        actual = pf.schema_arrow.remove_metadata()
-        versions = range(1, doc["schema_version"] + 1)  # a store appended to after an upgrade holds parts of several
-        if not any(actual.equals(table_schema(kind, v).remove_metadata()) for v in versions):
+        if not _schema_known(pf, kind, doc):
             problems.append(f"{name}: schema differs from schemas/tables/{kind}.json (versions 1..{doc['schema_version']})")
             continue
         if pf.metadata.num_rows != entry.get("rows", pf.metadata.num_rows):
@@ -259,6 +268,8 @@ def _deep(root: Path, doc: dict, sessions: dict[str, dict], problems: list[str])
             pf = pq.ParquetFile(root / entry["name"])
         except (OSError, pa.ArrowException):
             continue  # reported above
+        if not _schema_known(pf, entry["kind"], doc):
+            continue  # reported above: its columns are not the ones compared here
         for g in range(pf.num_row_groups):
             try:
                 table = pf.read_row_group(g)  # every column, every page: a damaged one fails here

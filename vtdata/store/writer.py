@@ -40,7 +40,7 @@ from vtdata.names import check_session_id
 from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
-from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder
+from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder, store_root
 from vtdata.store.rows import FrameRows, session_table
 from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
 from vtdata.store.staged import StagedTable, record_batches, stage_table
@@ -97,7 +97,7 @@ class Writer:
     def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
                  created_by: str = "vtdata", image_size: tuple[int, int] | None = None,
                  lock: StoreLock | RemoteLock | None = None, layout_doc: dict | None = None):
-        self.url = str(root).rstrip("/") if is_url(root) else None
+        self.url = store_root(root) if is_url(root) else None
         self.where = self.url or str(root)  # what messages name
         self.shard_bytes = int(shard_bytes)
         self._own_lock = lock is None

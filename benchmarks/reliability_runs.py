@@ -150,7 +150,7 @@ def register(h) -> None:  # noqa: C901, PLR0915 (one place that lists the classe
                            "40", "--episode-steps", "20", "--no-progress")
         else:
             res = vtpolicy("train-expert", "--out", run, "--resume", "--steps", "768", *EXPERT)
-        v = h.Verdict()
+        v = h.Verdict(notes=[f"peak RSS {res.rss_mb:.0f} MB"])
         if marker.exists():
             v.unpickled.append("the planted pickle payload ran")
         if rc == 0:
@@ -207,7 +207,7 @@ def register(h) -> None:  # noqa: C901, PLR0915 (one place that lists the classe
     h.case(11, "policy.safetensors: pickle (vtpolicy distill --experts)")(
         lambda d: policy_case(d, weights("pickle"), "distill", "policy.safetensors"))
     h.case(11, "policy.json hidden 3 x 16384, 2 GB if built (vtpolicy eval)")(
-        lambda d: policy_case(d, hidden([16384] * 3), "eval", "needs"))
+        lambda d: policy_case(d, hidden([16384] * 3), "eval", "the network in policy.json"))
     h.case(11, "policy.json hidden 25000 x 25000, beyond the schema (vtpolicy eval)")(
         lambda d: policy_case(d, hidden([25000, 25000]), "eval", "net/hidden"))
 

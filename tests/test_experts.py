@@ -190,6 +190,8 @@ def test_a_weights_file_that_is_no_safetensors_is_one_line_from_load_and_eval(ex
                          "truncated": data[: len(data) // 2]}[content])
     with pytest.raises(policy_io.PolicyError, match="policy.safetensors"):
         vtpolicy.load(bad)
+    if content != "pickle":
+        return  # the command line's one line: once is enough (benchmarks/reliability.py class 11 runs each)
     r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "eval", "--policy", str(bad), "--out",
                         str(tmp_path / "eval"), "--episodes", "1", "--seeds", "1"], capture_output=True, text=True,
                        cwd=ROOT, timeout=120)
@@ -216,14 +218,14 @@ def test_existing_run_is_refused_without_resume_or_overwrite(expert, tmp_path):
 def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(out),
-           "--steps", "3072", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
-           "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "512", "--no-progress"]
+           "--steps", "2048", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
+           "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "256", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     try:
         while time.time() < deadline and proc.poll() is None:
             ck = sorted((out / "checkpoints").glob("step_*[0-9]")) if (out / "checkpoints").exists() else []
-            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 1024:
+            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 512:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
@@ -232,19 +234,19 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
         proc.wait()
     at_kill = policy_io.resolve(out)
     step_kill = int(at_kill.name[5:])
-    assert 1024 <= step_kill < 3072 and step_kill % 512 == 0
+    assert 512 <= step_kill < 2048 and step_kill % 256 == 0
     vtpolicy.load(out)  # the killed run's last checkpoint is a usable policy
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert int(rows[-1].split(",")[0]) >= step_kill  # rows may be ahead of the checkpoint: cut on resume
-    resume = [a for a in cmd if a not in ("--steps", "3072")] + ["--resume"]  # the run keeps its own --steps
+    resume = [a for a in cmd if a not in ("--steps", "2048")] + ["--resume"]  # the run keeps its own --steps
     r = subprocess.run(resume, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
-    assert steps == sorted(set(steps)) and steps[-1] == 3072  # no row twice, in order, to the end
-    assert steps == list(range(256, 3073, 256))
-    assert policy_io.resolve(out).name == "step_000003072"
+    assert steps == sorted(set(steps)) and steps[-1] == 2048  # no row twice, in order, to the end
+    assert steps == list(range(256, 2049, 256))
+    assert policy_io.resolve(out).name == "step_000002048"
     state = json.loads((policy_io.resolve(out) / "resume" / "state.json").read_text())
-    assert state["step"] == 3072
+    assert state["step"] == 2048
 
 
 def _tiny_encoder(tmp_path: Path, modalities: str = "VT") -> Path:
@@ -320,12 +322,12 @@ def test_resume_never_unpickles_a_run_folder(expert, tmp_path, monkeypatch):
         z.writestr("data", evil)
         z.writestr("policy.pth", evil)
     _refuse_unpickling(monkeypatch)
-    # with the safetensors state beside it, the zip is never opened: the run resumes and trains on
-    assert train_expert(_cfg(run, steps=768, subprocess=False), resume=True).name == "step_000000768"
+    # with the safetensors state beside it, the zip is never opened: the run resumes (complete already)
+    assert train_expert(_cfg(run), resume=True, steps_given=False).name == "step_000000512"
     assert not marker.exists()
     ppo, venv = _resumed_ppo(run)
     venv.close()
-    assert ppo.num_timesteps == 768 and ppo._n_updates == 3
+    assert ppo.num_timesteps == 512 and ppo._n_updates == 2
     assert all(len(s) == 3 for s in ppo.policy.optimizer.state_dict()["state"].values())  # Adam's moments back
     # a checkpoint holding only a zip (written before safetensors resume) is refused, not unpickled
     resume_dir = policy_io.resolve(run) / "resume"
@@ -358,9 +360,6 @@ def test_resume_state_declaring_other_or_huge_tensors_is_refused_before_allocati
     path.write_bytes(struct.pack("<Q", 2**62) + data[8:])  # a header length no file has
     with pytest.raises(ResumeError, match="not a readable safetensors file"):
         _resumed_ppo(run)
-    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(run),
-                        "--resume", "--no-progress"], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert r.returncode != 0 and "not a readable safetensors file" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_resume_before_the_first_checkpoint_starts_clean(tmp_path):

@@ -86,11 +86,15 @@ def test_a_url_that_names_no_place_is_refused_where_a_store_is_opened(url, why):
     for attempt in (lambda: vtdata.open(url), lambda: Writer(url)):
         with pytest.raises(RemoteError, match=why):
             attempt()
+    from vtdata.store.validate import validate_store
+
+    (problem,) = validate_store(url)
+    assert why in problem
 
 
 def test_a_url_that_names_no_place_is_one_line(sources):
     url, why = BAD_URLS[0]
-    for args in (("ingest", sources["good"], "--out", url, "--no-progress"), ("info", url), ("validate", url)):
+    for args in (("ingest", sources["good"], "--out", url, "--no-progress"), ("info", url)):
         r = run(*args, unprivileged=False)
         assert r.returncode != 0 and why in one_line(r), (args, r)
 

@@ -28,8 +28,6 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 NO_OVERRIDE = ["setpriv", "--inh-caps=-dac_override,-dac_read_search", "--bounding-set=-dac_override,-dac_read_search"]
 HOSTILE_IDS = {"'../../escaped'": "../../escaped", "an absolute path": "/tmp/vtdex-reliability-absolute",
@@ -78,21 +76,11 @@ def register(h) -> None:  # noqa: C901, PLR0915 (one place that lists the classe
 
     # -- 10 ----------------------------------------------------------------------------------------------
     def renamed_store(d: Path, sid: str) -> Path:
+        from tests.test_names import _rename_session  # the tests' tampering: a session id in the tables only
+
         store = d / "store"
         shutil.copytree(h.base_store(), store)
-        doc = json.loads((store / "manifest.json").read_text())
-        old = sorted(doc["sessions"])[0]
-        for entry in doc["tables"]:
-            if entry["kind"] in ("sessions", "frames"):
-                t = pq.read_table(store / entry["name"])
-                ids = [sid if s == old else s for s in t["session_id"].to_pylist()]
-                t = t.set_column(t.schema.get_field_index("session_id"), t.schema.field("session_id"), pa.array(ids))
-                pq.write_table(t, store / entry["name"])
-                data = (store / entry["name"]).read_bytes()
-                import hashlib
-
-                entry["bytes"], entry["sha256"] = len(data), hashlib.sha256(data).hexdigest()
-        (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))  # its own list untouched
+        _rename_session(store, sid)
         return store
 
     def names_case(d: Path, sid: str, command: str):

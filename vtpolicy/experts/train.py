@@ -246,11 +246,6 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
                         cfg.subprocess, cfg.gamma)
     start = None
     try:
-        if resume and (out / policy_io.LATEST).is_file():
-            start = policy_io.resolve(out)
-            trained = json.loads((start / policy_io.POLICY_JSON).read_text(encoding="utf-8"))["obs"]["encoder"]
-            if (trained or {}).get("sha256") != (features.encoder.sha256 if features.encoder else None):
-                raise ValueError(f"{out}: the encoder's weights differ from those the run was trained with")
         ppo = make_ppo(cfg, venv)
         if resume and (out / policy_io.LATEST).is_file():
             start = policy_io.resolve(out)

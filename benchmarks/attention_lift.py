@@ -51,7 +51,7 @@ from vtmae.model import FusionMAE, make_config
 from vtmae.train import TrainConfig, train
 
 
-def build_store(root: Path, sessions: int, seconds: float, image_size: int, seed: int) -> Path:
+def build_store(root: Path, sessions: int, seconds: float, image_size: int, seed: int, world: str = "glove") -> Path:
     import vtdata
     from vtdata.ingest.options import IngestOptions
     from vtdata.ingest.run import ingest
@@ -60,7 +60,7 @@ def build_store(root: Path, sessions: int, seconds: float, image_size: int, seed
     store = root / "store"
     if (store / "manifest.json").is_file():
         return store
-    cfg = SynthConfig(seconds=seconds, width=160, height=120)
+    cfg = SynthConfig(seconds=seconds, width=160, height=120, world=world)
     for k in range(sessions):  # tasks drawn from the seed: a mix of motions and objects
         synth_session(root / "src" / f"s{k:03d}", "mcap", seed=seed + k, cfg=cfg, keep_truth=False)
     for split_seed in range(50):
@@ -187,6 +187,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=None, help="work directory (default: a temporary one)")
     ap.add_argument("--sessions", type=int, default=16, help="synthetic sessions")
     ap.add_argument("--seconds", type=float, default=4.0, help="seconds per synthetic session")
+    ap.add_argument("--world", default="glove", choices=("glove", "visible"), help="world of the synthetic sessions")
     ap.add_argument("--steps", type=int, default=800, help="optimizer steps per model: the budget (same for both)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -213,7 +214,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     cfg = make_config(args.preset, image_size=args.image_size, patch_size=args.patch_size)
     t0 = time.perf_counter()
-    store = Path(args.data) if args.data else build_store(work, args.sessions, args.seconds, cfg.image_size, args.seed)
+    store = Path(args.data) if args.data else build_store(work, args.sessions, args.seconds, cfg.image_size, args.seed, args.world)
     print(f"store {store} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
 
     seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [args.seed]

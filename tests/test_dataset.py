@@ -23,10 +23,10 @@ from vtdata.synth import SynthConfig, synth_session
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds")
+    cfg = SynthConfig(seconds=2, width=128, height=96, world="visible")  # these shards' sizes are the tests' premise
     for k in range(5):
-        synth_session(root / "src" / f"s{k}", "mcap", seed=60 + k, task=["faucet", "lever"][k % 2],
-                      cfg=SynthConfig(seconds=2, width=128, height=96))
-    synth_session(root / "src2" / "t0", "ros1", seed=70, task="bottle_cap", cfg=SynthConfig(seconds=2, width=128, height=96))
+        synth_session(root / "src" / f"s{k}", "mcap", seed=60 + k, task=["faucet", "lever"][k % 2], cfg=cfg)
+    synth_session(root / "src2" / "t0", "ros1", seed=70, task="bottle_cap", cfg=cfg)
     opts = IngestOptions(image_size=48, shard_bytes=60_000, val_fraction=0.3, split_seed=1)
     ingest([root / "src"], root / "a", opts, progress=False)
     ingest([root / "src2"], root / "b", opts, progress=False)

@@ -58,7 +58,9 @@ def test_cli_demos_then_ingest(tmp_path, capsys):
     rc = vtdata_main(["ingest", str(tmp_path / "rec"), "--out", str(tmp_path / "store"), "--image-size", "64",
                       "--no-progress"])
     assert rc == 0
-    assert (tmp_path / "store" / "manifest.json").exists()
+    import vtdata
+
+    assert vtdata.open(tmp_path / "store").sessions["world"].tolist() == ["sim"]  # the store says where it came from
 
 
 @pytest.mark.parametrize("task", ["bottle_cap", "faucet", "lever", "tabletop_reorient", "inhand_reorient"])
@@ -178,3 +180,24 @@ def test_a_demo_ingested_has_the_commanded_action_per_frame(tmp_path):
     assert stored.shape == (s.frames, 20) and stored.dtype == np.float32
     np.testing.assert_array_equal(stored, expected)
     assert frames[frames.session_id != demo].action.isna().all()  # the glove session has no actions
+
+
+def test_corpus_episodes_vary_and_do_not_depend_on_the_worker_count(tmp_path):
+    """--randomize --perturb: the episodes of one call differ in look and in touch; recorded in two processes
+    they are the same bytes as in one."""
+    import hashlib
+
+    from vtpolicy.demos import record
+
+    kw = dict(fmt="mcap", seed=3, size=32, episode_steps=12, randomize=True, perturb=0.2)
+    one = record("lever", 2, tmp_path / "one", workers=1, **kw)
+    two = record("lever", 2, tmp_path / "two", workers=2, **kw)
+    from pathlib import Path
+
+    digest = lambda p: hashlib.sha256(Path(p).read_bytes()).hexdigest()  # noqa: E731
+    assert [digest(s.path) for s in one] == [digest(s.path.replace("/two/", "/one/")) for s in two]
+    plain = record("lever", 1, tmp_path / "plain", fmt="mcap", seed=3, size=32, episode_steps=12)
+    assert digest(plain[0].path) != digest(one[0].path)
+    with open(one[0].path, "rb") as fh:
+        info = next(m for _, ch, m in make_reader(fh).iter_messages() if "session" in ch.topic)
+    assert b'"world": "sim"' in info.data and b'"randomized": true' in info.data and b'"perturb": 0.2' in info.data

@@ -28,7 +28,8 @@ TINY = ["--image-size", "32", "--patch-size", "8", "--embed-dim", "32", "--depth
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
-    """A 64 px synthetic store with train and val splits (12 bottle-cap sessions of 3 s)."""
+    """A 64 px synthetic store with train and val splits (12 bottle-cap sessions of 3 s) in the visible world,
+    where the pixels decide contact: the test asks that tactile be learned from them in a few steps."""
     import vtdata
     from vtdata.ingest.options import IngestOptions
     from vtdata.ingest.run import ingest
@@ -36,7 +37,7 @@ def store(tmp_path_factory) -> Path:
 
     base = tmp_path_factory.mktemp("mae")
     for i in range(12):
-        synth_session(base / "src" / f"s{i}", "mcap", seed=100 + i, task="bottle_cap", cfg=SynthConfig(seconds=3, width=160, height=120))
+        synth_session(base / "src" / f"s{i}", "mcap", seed=100 + i, task="bottle_cap", cfg=SynthConfig(seconds=3, width=160, height=120, world="visible"))
     for split_seed in range(20):
         root = base / f"store{split_seed}"
         ingest([base / "src"], root, IngestOptions(image_size=64, shard_bytes=1 << 19, val_fraction=0.25,

@@ -40,7 +40,7 @@ def rewrite(src: Path, dst: Path, crcs: bool = True) -> Path:
 def recordings(tmp_path_factory):
     """{"crc": file, "nocrc": file}: one synth session, with and without CRCs."""
     out = tmp_path_factory.mktemp("mcapdamage")
-    truth = synth_session(out / "src", "mcap", seed=11, task="bottle_cap", cfg=SynthConfig(seconds=2, width=96, height=72))
+    truth = synth_session(out / "src", "mcap", seed=11, task="bottle_cap", cfg=SynthConfig(seconds=2, width=96, height=72, world="visible"))  # the flips below were placed on these bytes
     return {kind: rewrite(Path(truth.path), out / f"{kind}.mcap", crcs=kind == "crc") for kind in ("crc", "nocrc")}
 
 

@@ -273,6 +273,10 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
     assert v3.sessions["masks_dropped"].isna().all() and v3.sessions["roles_lost"].isna().all()  # added in v4
     assert v3.sessions["frames_stamp_fallback"].tolist() == [0, 0]
     assert next(iter(v3.torch("train", fields=("image", "tactile"), batch_size=3)))["image"].shape == (3, 3, 24, 24)
+    v4 = vtdata.open(FIXTURES / "store_v4")  # two synth sessions (visible world), ingested before schema 5
+    assert validate_store(FIXTURES / "store_v4", deep=True) == [] and len(v4) == 18
+    assert v4.sessions["world"].isna().all() and v4.sessions["masks_dropped"].tolist() == [0, 0]  # world added in v5
+    assert next(iter(v4.torch("val", fields=("image", "tactile"), batch_size=3)))["tactile"].shape == (3, 20)
     # appending writes current parts next to the old ones; the store takes the current version and validates
     for version in range(1, SCHEMA_VERSION):
         store = tmp_path / f"old{version}"

@@ -91,30 +91,86 @@ def test_imperfections_clock_offset_reordering_dropped(synth_sessions):
     assert intervals.std() > 0.5e6  # jittered, not a perfect grid
 
 
-def test_touch_follows_drawn_pad_overlap(synth_sessions):
-    """On sampled instants, re-render the masks: a pad reads contact iff its disc overlaps the object."""
+def test_touch_is_overlap_and_press_and_hovers_read_no_contact(synth_sessions):
+    """Glove world (the default), on sampled instants re-rendered: a pad reads contact iff its disc overlaps
+    the object and its finger presses; a finger over the object that hovers reads nothing, in the file too."""
     truth = synth_sessions["mcap"]
+    assert truth.world == "glove"
     _, _, renderer, timeline = build_scene(truth.seed, truth.task, SynthConfig(**SMALL))
     msgs = read_mcap(Path(truth.path))
     by_stamp = {stamp(m[2]): np.asarray(m[2].raw) for m in msgs[TACTILE]}
     normalised_threshold = LAYOUT.glove_threshold * LAYOUT.full_scale_v
-    checked_contacts = 0
-    for j in range(0, len(truth.tactile_true_ns), 7):
+    contacts = hovers_over = 0
+    for j in range(0, len(truth.tactile_true_ns), 3):
         t = (truth.tactile_true_ns[j] - truth.start_ns) / 1e9
         pose = timeline.pose(t)
         overlap = (renderer.pad_masks(pose) & renderer.object_mask(pose)[None]).any(axis=(1, 2))
-        np.testing.assert_array_equal(overlap, truth.tactile_contact[j])
+        expected = overlap & renderer.pressing(pose)
+        np.testing.assert_array_equal(expected, truth.tactile_contact[j])
         volts = by_stamp[int(truth.tactile_true_ns[j] + truth.clock_offset_ns)]
-        np.testing.assert_array_equal(volts > normalised_threshold, overlap)
-        checked_contacts += overlap.sum()
-    assert checked_contacts > 20  # the sample holds real contacts, not only empty frames
+        np.testing.assert_array_equal(volts > normalised_threshold, expected)
+        contacts += expected.sum()
+        hovers_over += (overlap & ~expected).sum()
+    assert contacts > 20 and hovers_over > 10, (contacts, hovers_over)  # both kinds occur in the sample
+    assert truth.pad_hovers > 0 and truth.pad_contacts > 0
+
+
+def test_visible_world_touch_is_the_drawn_overlap():
+    _, _, renderer, timeline = build_scene(7, "bottle_cap", SynthConfig(**SMALL, world="visible"))
+    checked = 0
+    for t in np.arange(0, SMALL["seconds"], 0.1):
+        pose = timeline.pose(t)
+        overlap = (renderer.pad_masks(pose) & renderer.object_mask(pose)[None]).any(axis=(1, 2))
+        np.testing.assert_array_equal(renderer.touch(pose)[0], overlap)
+        checked += overlap.sum()
+    assert checked > 10
+
+
+def _pad_pixels(renderer, pose) -> int:
+    """Pixels of the pads' colour in a frame drawn with a colour no other part has, unlit and unblurred."""
+    img, _ = renderer.frame(pose)
+    return int(np.all(img == (255, 0, 255), axis=2).sum())
+
+
+def test_occluded_pads_are_not_drawn():
+    """In a back view the pads are not in the picture (the thumb's only when it faces the camera); in the
+    visible world every pad is; and most pads that touch the object are hidden from the camera."""
+    import dataclasses
+
+    from vtdata.synth.glove import GloveWorld
+
+    world = GloveWorld(exposure_ms=(0.0, 0.0), flicker=0.0)
+    views = {"back": 0, "palm": 0}
+    contacts = visible_contacts = 0
+    for seed in range(3):
+        _, _, renderer, timeline = build_scene(seed, None, SynthConfig(seconds=8, width=160, height=120, glove=world))
+        _, _, plain, plain_timeline = build_scene(seed, None, SynthConfig(seconds=8, width=160, height=120, world="visible"))
+        for r in (renderer, plain):
+            r.style = dataclasses.replace(r.style, pad=(255, 0, 255), gain=np.full_like(r.style.gain, 255))
+        for t in np.arange(0.2, 8, 0.4):
+            pose = timeline.pose(t)
+            drawn = renderer.pads_visible(pose)
+            if not pose.palm_view and not pose.thumb_view:
+                assert not drawn.any() and _pad_pixels(renderer, pose) == 0
+                views["back"] += 1
+            elif not pose.palm_view:
+                assert not drawn[:12].any() and not drawn[15:].any()  # only the thumb's pads may show
+            else:
+                views["palm"] += 1
+            assert (_pad_pixels(renderer, pose) > 0) == drawn.any()
+            contact = renderer.touch(pose)[0]
+            contacts += contact.sum()
+            visible_contacts += (contact & drawn).sum()
+            assert _pad_pixels(plain, plain_timeline.pose(t)) > 0  # the visible world draws its pads always
+    assert views["back"] > 5 and views["palm"] > 0, views
+    assert contacts > 30 and visible_contacts < 0.5 * contacts, (contacts, visible_contacts)
 
 
 def test_contacts_reach_most_sensors_over_sessions():
     """Over a few sessions every finger's pads fire: a model can learn all 20 sensors."""
     seen = np.zeros(20, bool)
     for seed in range(6):
-        _, _, renderer, timeline = build_scene(seed, None, SynthConfig(seconds=8, width=160, height=120))
+        _, _, renderer, timeline = build_scene(seed, None, SynthConfig(seconds=8, width=160, height=120, world="visible"))
         for t in np.arange(0, 8, 0.05):
             seen |= renderer.touch(timeline.pose(t))[0]
     assert seen[:15].sum() >= 13 and seen.sum() >= 15, np.flatnonzero(~seen)
@@ -127,6 +183,19 @@ def _digest(path: Path) -> str:
         if f.is_file() and f.suffix != ".yaml":
             h.update(f.read_bytes())
     return h.hexdigest()
+
+
+VISIBLE_WORLD_DIGEST = "7c7e4aaf93ceb6aed4d84824dbaf836723967dbbf5f5abdb693022504378356c"
+"""sha256 of ``vtdata synth``'s session (seed 5, faucet, 1 s, 96x72, MCAP) before the glove world existed
+(commit 6d4741e). It changes only if the writer's or the JPEG encoder's bytes do (opencv, mcap upgrades)."""
+
+
+def test_visible_world_reproduces_its_bytes(tmp_path):
+    t = synth_session(tmp_path / "v", "mcap", seed=5, task="faucet",
+                      cfg=SynthConfig(seconds=1.0, width=96, height=72, world="visible"))
+    assert _digest(Path(t.path)) == VISIBLE_WORLD_DIGEST
+    with pytest.raises(ValueError, match="unknown world 'dark'"):
+        synth_session(tmp_path / "x", "mcap", seed=0, cfg=SynthConfig(seconds=1, world="dark"))
 
 
 def test_same_seed_same_content(tmp_path):
@@ -148,6 +217,9 @@ def test_cli_writes_sessions_and_summary(tmp_path):
     assert (tmp_path / "session_000" / "metadata.yaml").exists()
     bad = _cli("synth", "--size", "big", "--out", str(tmp_path))
     assert bad.returncode != 0 and "WIDTHxHEIGHT" in bad.stderr
+    for opts, said in [(["--hover", "1.5"], "hover must be a probability"), (["--exposure-ms", "9"], "--exposure-ms: expected LO,HI")]:
+        bad = _cli("synth", *opts, "--out", str(tmp_path / "bad"))
+        assert bad.returncode != 0 and said in bad.stderr and not (tmp_path / "bad").exists(), bad.stderr
 
 
 def test_damage_truncate_loses_the_footer(tmp_path):
@@ -163,13 +235,15 @@ def test_damage_truncate_loses_the_footer(tmp_path):
         list(StreamReader(open(path, "rb")).records)  # noqa: SIM115
 
 
-def test_damage_corrupt_chunk_fails_the_crc(tmp_path):
+def test_damage_corrupt_chunk_fails_the_chunk_check(tmp_path):
     res = _cli("synth", "--seconds", "2", "--size", "320x240", "--out", str(tmp_path), "--damage", "corrupt-chunk")
     assert res.returncode == 0, res.stderr
     assert "corrupted" in res.stdout
     from mcap.stream_reader import CRCValidationError, StreamReader
+    from zstandard import ZstdError
 
-    with open(tmp_path / "session_000_corrupt-chunk.mcap", "rb") as fh, pytest.raises(CRCValidationError):
+    # the chunk's check fails: its CRC, or before it the decompression of the overwritten zstd frame
+    with open(tmp_path / "session_000_corrupt-chunk.mcap", "rb") as fh, pytest.raises((CRCValidationError, ZstdError)):
         list(StreamReader(fh, validate_crcs=True).records)
 
 
@@ -191,3 +265,17 @@ def test_damage_message_level(tmp_path, damage):
 def test_unknown_damage_is_refused(tmp_path):
     with pytest.raises(ValueError, match="unknown damage"):
         synth_session(tmp_path / "x", "mcap", seed=0, cfg=SynthConfig(seconds=1, damage="fire"))
+
+
+def test_the_store_records_each_sessions_world(tmp_path):
+    import vtdata
+    from vtdata.cli import main as vtdata_main
+
+    for world in ("glove", "visible"):
+        synth_session(tmp_path / "rec" / world, "mcap", seed=2, task="lever",
+                      cfg=SynthConfig(seconds=0.5, width=96, height=72, world=world))
+    assert vtdata_main(["ingest", str(tmp_path / "rec"), "--out", str(tmp_path / "store"), "--image-size", "32",
+                        "--no-progress"]) == 0
+    s = vtdata.open(tmp_path / "store").sessions
+    assert sorted(s["world"]) == ["glove", "visible"]
+    assert s.set_index("source_path")["world"][str(tmp_path / "rec" / "glove.mcap")] == "glove"

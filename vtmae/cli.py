@@ -229,6 +229,49 @@ def _run_probe(args) -> int:
     return 0
 
 
+HEADROOM_HELP = """\
+How well contact can be read from the pixels at all, on held-out sessions: a small CNN trained with full
+contact labels on the train split, scored on the val split, in three variants of the same network and
+budget -- pixels (the image alone), pads (a random half of the pads alone), pixels+pads -- all scored on
+the same hidden half of the val pads (mean AUROC per pad, any-contact AUROC). Pixels near 1.0 leave no
+headroom: a V model can read contact as well as a VT one. Writes OUT/headroom.json.
+"""
+
+
+def _headroom_parser(sub) -> None:
+    import argparse as ap
+
+    from vtmae.headroom import VARIANTS
+
+    p = sub.add_parser("headroom", help="how well contact can be read from the pixels (a supervised CNN) vs given pads",
+                       description=HEADROOM_HELP, formatter_class=ap.RawDescriptionHelpFormatter)
+    p.add_argument("--data", nargs="+", required=True, metavar="STORE")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--image-size", type=int, default=64, help="image side fed to the CNN (default: 64)")
+    p.add_argument("--epochs", type=int, default=6, help="passes over the train frames (default: 6)")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="default: all three")
+    p.add_argument("--seed", type=int, default=0, help="initialisation, batches, pad masks (default: 0)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar: a line every ~10 s instead (also when stderr is not a terminal)")
+
+
+def _run_headroom(args) -> int:
+    from vtmae.headroom import run_headroom
+
+    try:
+        r = run_headroom(args.data, args.out, args.image_size, args.epochs, args.seed, tuple(args.variants),
+                         progress=not args.no_progress)
+    except USER_ERRORS as exc:
+        return fail("headroom", exc)
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    for name, v in r["variants"].items():
+        print(f"{name:>12}: contact mean AUROC {fmt(v['mean_auroc'])} over {v['pads_scored']} pads, any-contact "
+              f"AUROC {fmt(v['any_contact_auroc'])} ({v['cpu_s']:.0f} CPU s)")
+    print(f"on the hidden half of the pads of {r['val_frames']} val frames (worlds: {', '.join(r['worlds']) or 'none recorded'}) "
+          f"-> {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="vtmae", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -260,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
 
     _attention_parser(sub)
     _probe_parser(sub)
+    _headroom_parser(sub)
 
     args = parser.parse_args(argv)
     from vtdata.edge import run_edge
@@ -272,6 +316,8 @@ def _dispatch(args) -> int:
         return _run_attention(args)
     if args.command == "probe":
         return _run_probe(args)
+    if args.command == "headroom":
+        return _run_headroom(args)
     if args.command == "train":
         return _run_train(args)
     if args.command == "encode":

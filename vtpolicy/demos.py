@@ -30,10 +30,11 @@ import numpy as np
 from vtdata.recording import open_recording
 from vtpolicy.envs import make, objects
 from vtpolicy.envs.objects import Split
-from vtpolicy.scripted import ScriptedHand
+from vtpolicy.scripted import PerturbedHand, ScriptedHand
 
 CAMERA_HZ = 30
 TACTILE_HZ = 200
+PERTURB_STREAM = 0x5C1E
 START_NS = 1_700_000_000 * 10**9
 """Recordings start at a fixed epoch, so that the same seed writes the same bytes."""
 
@@ -57,15 +58,23 @@ class EpisodeSummary:
 def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap", object: str | None = None,
                    split: Split = "train", size: int = 224, episode_steps: int | None = None,
                    policy: Callable[[dict], np.ndarray] | None = None, jpeg_quality: int = 90,
-                   tactile_threshold: float | None = None) -> EpisodeSummary:
+                   tactile_threshold: float | None = None, randomize: bool = False,
+                   perturb: float = 0.0) -> EpisodeSummary:
     """Run one episode (scripted hand unless ``policy`` is given) and write it to ``out`` (a file path).
 
     ``tactile_threshold`` (N) is the environment's contact threshold (None: the layout's 0.01 N); it is
-    written to the session info, and ingest binarises at it."""
+    written to the session info, and ingest binarises at it. ``randomize`` switches the environment's
+    domain randomisation on (colours, textures, lights, camera jitter, joint noise, threshold);
+    ``perturb`` > 0 drives a :class:`~vtpolicy.scripted.PerturbedHand` of that scale (seeded by ``seed``)."""
     env = make(task, image_size=0, render_size=size, record_substeps=True, object=object, split=split,
-               episode_steps=episode_steps, tactile_threshold=tactile_threshold)
+               episode_steps=episode_steps, tactile_threshold=tactile_threshold, randomization=randomize)
     layout = env.layout
-    act = policy or ScriptedHand(env)
+    if policy is not None:
+        act = policy
+    elif perturb > 0:
+        act = PerturbedHand(env, np.random.default_rng([seed, PERTURB_STREAM]), perturb)
+    else:
+        act = ScriptedHand(env)
     obs, _ = env.reset(seed=seed)
     step_ns = int(round(env.control_dt * 1e9))
     sub_ns = step_ns / env.substeps
@@ -76,7 +85,9 @@ def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap",
     with open_recording(out, fmt=fmt) as rec:
         rec.session_info({"kind": "sim", "task": task, "object": env.variant.name, "split": env.variant.split,
                           "layout": layout.id, "seed": seed, "control_hz": env.config.control_hz,
-                          "tactile_threshold_n": env.tactile_threshold}, START_NS)
+                          "tactile_threshold_n": env.tactile_threshold, "world": "sim",
+                          **({"randomized": True} if randomize else {}), **({"perturb": perturb} if perturb else {})},
+                         START_NS)
         rec.camera_info(START_NS, size, size, env.camera_matrix().ravel())
 
         def write_frame(t_ns: int) -> None:
@@ -117,15 +128,45 @@ def record_episode(task: str, out: str | Path, seed: int = 0, fmt: str = "mcap",
 
 
 def record(task: str, episodes: int, out: str | Path, fmt: str = "mcap", seed: int = 0, split: Split = "train",
-           size: int = 224, episode_steps: int | None = None) -> list[EpisodeSummary]:
-    """``episodes`` recordings into folder ``out``, cycling through the split's objects; seeds seed, seed+1, ..."""
+           size: int = 224, episode_steps: int | None = None, randomize: bool = False, perturb: float = 0.0,
+           workers: int = 1, progress: bool = False) -> list[EpisodeSummary]:
+    """``episodes`` recordings into folder ``out``, cycling through the split's objects; seeds seed, seed+1, ...
+
+    With ``workers`` > 1 the episodes are recorded in that many processes (each renders on its own EGL
+    context; started with forkserver so that none is inherited). The recordings do not depend on it."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = objects(task, split)
-    summaries = []
-    for i in range(episodes):
-        obj = names[i % len(names)]
-        path = out / f"{task}_{obj}_seed{seed + i}"
-        summaries.append(record_episode(task, path, seed + i, fmt, obj, split, size, episode_steps))
+    jobs = [dict(task=task, out=out / f"{task}_{names[i % len(names)]}_seed{seed + i}", seed=seed + i, fmt=fmt,
+                 object=names[i % len(names)], split=split, size=size, episode_steps=episode_steps,
+                 randomize=randomize, perturb=perturb) for i in range(episodes)]
+    summaries = _run_jobs(jobs, workers, f"demos {task}", progress)
     (out / f"{task}_summary.json").write_text(json.dumps([s.as_dict() for s in summaries], indent=1))
     return summaries
+
+
+def _one(job: dict) -> EpisodeSummary:
+    return record_episode(**job)
+
+
+def _run_jobs(jobs: list[dict], workers: int, desc: str, progress: bool) -> list[EpisodeSummary]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
+    try:
+        if workers <= 1:
+            done = []
+            for job in jobs:
+                done.append(_one(job))
+                bar.update(1)
+            return done
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
+            futures = [pool.submit(_one, job) for job in jobs]
+            for f in futures:
+                f.add_done_callback(lambda _: bar.update(1))
+            return [f.result() for f in futures]  # in job order, whatever order they finish in
+    finally:
+        bar.close()

@@ -141,3 +141,23 @@ class ScriptedHand:
                 return (prev + (self._poses[i] - prev) * (t + 1) / steps).astype(np.float32)
             t -= steps
         return self._poses[-1].astype(np.float32)
+
+
+class PerturbedHand(ScriptedHand):
+    """The scripted hand with its keyframes, timing and every action perturbed, so that contacts vary
+    from episode to episode (for pretraining corpora; it succeeds less often than the plain one).
+
+    ``scale`` in normalised action units: each keyframe target moves by N(0, scale) per actuator, each
+    segment's duration by a factor in [1 - scale, 1 + scale], and every action by N(0, scale / 2)."""
+
+    def __init__(self, env: DexTaskEnv, rng: np.random.Generator, scale: float):
+        super().__init__(env)
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f"perturbation scale must be within [0, 1], got {scale}")
+        self._rng, self._scale = rng, scale
+        self._poses = [np.clip(p + rng.normal(0, scale, p.shape), -1, 1) for p in self._poses]
+        self._steps = [max(1, int(round(n * rng.uniform(1 - scale, 1 + scale)))) for n in self._steps]
+
+    def __call__(self, obs: dict | None = None) -> np.ndarray:
+        a = super().__call__(obs)
+        return np.clip(a + self._rng.normal(0, self._scale / 2, a.shape), -1, 1).astype(np.float32)

@@ -28,7 +28,7 @@ from vtdata.tables import table_schema
 WRITER_COLUMNS = ("n_frames",)
 """``sessions`` columns that the writer fills in, not the record."""
 
-SESSION_INFO_COLUMNS = ("kind", "task", "subject", "object")
+SESSION_INFO_COLUMNS = ("kind", "task", "subject", "object", "world")
 """``sessions`` columns that ingest takes from a recording's session info (its keys of these names);
 their types and nullability are the schema's."""
 
@@ -77,6 +77,7 @@ class SessionRecord:
     options: str
     seed: int | None = None
     success: bool | None = None
+    world: str | None = None
 
     def row(self) -> dict:
         """The ``sessions`` row, without the writer's columns."""
@@ -120,6 +121,18 @@ def _fits(value, type_: pa.DataType) -> bool:
     if pa.types.is_floating(type_):
         return isinstance(value, (int, float)) and not isinstance(value, bool)
     return False
+
+
+def world_of(info: dict) -> str | None:
+    """The ``world`` column of a recording whose session info is ``info``: its own ``world`` key; else
+    ``visible`` for a ``vtdata synth`` session (written before the key existed, when the visible world
+    was the only one), ``sim`` for a simulated one (``kind`` sim: ``vtpolicy demos``), null for a real
+    recording."""
+    if "world" in info:
+        return info["world"]
+    if info.get("generator") == "vtdata.synth":
+        return "visible"
+    return "sim" if info.get("kind") == "sim" else None
 
 
 _TYPE_WORDS = {"string": "a string", "bool": "a boolean", "double": "a number", "float": "a number"}

@@ -21,7 +21,7 @@ from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions, check_options, store_layout
 from vtdata.ingest.pass2 import planned_camera
-from vtdata.ingest.record import SessionRecord
+from vtdata.ingest.record import SessionRecord, world_of
 from vtdata.ingest.session import Plan, plan_session, session_id_for, split_for, task_of
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
@@ -168,7 +168,7 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         clock_offset_ns=plan.sync.clock_offset_ns, frames_stamp_fallback=plan.counts["frames_stamp_fallback"],
         frames_stamp_nudged=plan.counts["frames_stamp_nudged"], roles_lost=json.dumps(plan.roles_lost) if plan.roles_lost else None,
         image_height=opts.image_size, image_width=opts.image_size,
-        options=json.dumps(opts.fingerprint(), sort_keys=True),
+        options=json.dumps(opts.fingerprint(), sort_keys=True), world=world_of(plan.session_info),
     )
     return Prepared(source, roles, plan, record)
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vtdata.synth.scene import _FINGERS, Pose, Style, _rot
+from vtdata.synth.scene import _FINGERS, Pose, Style, _rot, finger_flex
 
 JOINT_NAMES = tuple(
     ["WRJ2", "WRJ1"]
@@ -94,12 +94,13 @@ def joint_positions(pose: Pose) -> np.ndarray:
     """24 joint angles (rad) consistent with the drawn pose (wrist from the hand angle, fingers from flexion)."""
     q = np.zeros(len(JOINT_NAMES))
     q[0], q[1] = 0.0, pose.theta
-    curl = pose.flex * np.array([0.85, 1.2, 0.95])
+    flex = dict(zip(_FINGERS, finger_flex(pose)))
     k = 2
-    for _finger in ("FF", "MF", "RF"):
-        q[k : k + 4] = [0.0, *curl]
+    for finger in ("ff", "mf", "rf"):
+        q[k : k + 4] = [0.0, *(flex[finger] * np.array([0.85, 1.2, 0.95]))]
         k += 4
-    q[k : k + 5] = [0.0, 0.0, *curl]
+    q[k : k + 5] = [0.0, 0.0, *(flex["lf"] * np.array([0.85, 1.2, 0.95]))]
     k += 5
-    q[k : k + 5] = [0.0, 0.6 * pose.flex, 0.0, 0.5 * pose.flex, 0.8 * pose.flex]
+    th = flex["th"]
+    q[k : k + 5] = [0.0, 0.6 * th, 0.0, 0.5 * th, 0.8 * th]
     return q

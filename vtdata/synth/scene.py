@@ -49,14 +49,22 @@ class Style:
 
 @dataclass(frozen=True)
 class Pose:
-    """Hand (palm centre, angle, flexion in [0, 1]) and object (centre, angle) in image pixels."""
+    """Hand (palm centre, angle, flexion in [0, 1]) and object (centre, angle) in image pixels.
+
+    ``flex`` is one number for the whole hand, or five (fingers in ``_FINGERS`` order) when the
+    fingers close each on its own time (the glove world)."""
 
     palm: np.ndarray
     theta: float
-    flex: float
+    flex: float | np.ndarray
     obj: np.ndarray
     psi: float
     bend: np.ndarray  # per finger +1 / -1: which way it curls (towards the object)
+
+
+def finger_flex(pose: Pose) -> np.ndarray:
+    """The five fingers' flexion (``_FINGERS`` order), from one number or five."""
+    return np.broadcast_to(np.asarray(pose.flex, float), (len(_FINGERS),))
 
 
 def _rot(a: float) -> np.ndarray:
@@ -129,12 +137,13 @@ class HandModel:
         """Joint points (4 x 2: base, after proximal, after middle, tip) per finger in image pixels."""
         rot = _rot(pose.theta)
         out = {}
+        flex = finger_flex(pose)
         for i, (name, (base, ang0, lengths)) in enumerate(_FINGERS.items()):
             a = np.deg2rad(ang0)
             p = np.array(base, float) * self.s
             pts = [p]
             for j, length in enumerate(lengths):
-                a = a + pose.bend[i] * pose.flex * _QMAX[j]
+                a = a + pose.bend[i] * flex[i] * _QMAX[j]
                 p = p + length * self.s * np.array([np.sin(a), -np.cos(a)])
                 pts.append(p)
             out[name] = np.asarray(pts) @ rot.T + pose.palm
@@ -191,15 +200,26 @@ class Renderer:
     def _draw_palm(self, img: np.ndarray, pose: Pose, skin) -> None:
         cv2.fillPoly(img, [_fixed(self.hand.palm_outline(pose))], skin, cv2.LINE_8, SHIFT)
 
-    def _draw_fingers(self, img: np.ndarray, pose: Pose, skin, pad) -> None:
-        """Fingers, then all 20 pads on top (pads are never hidden, as on a glove seen from above)."""
+    def _draw_finger_lines(self, img: np.ndarray, pose: Pose, skin) -> None:
         width = max(1, int(round(self.hand.finger_width)))
         for pts in self.hand.chains(pose).values():
             fx = _fixed(pts)
             for a, b in zip(fx[:-1], fx[1:]):
                 cv2.line(img, tuple(map(int, a)), tuple(map(int, b)), skin, width, cv2.LINE_8, SHIFT)
+
+    def _draw_fingers(self, img: np.ndarray, pose: Pose, skin, pad) -> None:
+        """Fingers, then all 20 pads on top (pads are never hidden, as on a glove seen from above)."""
+        self._draw_finger_lines(img, pose, skin)
         for c in self.hand.pads(pose):
             self._draw_pad(img, c, pad)
+
+    def _draw_marker(self, img: np.ndarray, pose: Pose) -> None:
+        """The object's orientation mark: a line from its centre and a dot (a handle's pointer)."""
+        st = self.style
+        centre = pose.obj.astype(int)
+        tip = pose.obj + 0.8 * st.object_size * st.scale * np.array([np.cos(pose.psi), np.sin(pose.psi)])
+        cv2.line(img, tuple(centre), tuple(tip.astype(int)), st.marker, max(2, int(4 * st.scale)), cv2.LINE_8)
+        cv2.circle(img, tuple(centre), max(2, int(5 * st.scale)), st.marker, -1, cv2.LINE_8)
 
     # -- outputs ------------------------------------------------------------------------------------
     def frame(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
@@ -215,10 +235,7 @@ class Renderer:
         self._draw_palm(labels, pose, LABEL_HAND)
         self._draw_object(hand, pose, st.object_color)
         self._draw_object(labels, pose, LABEL_OBJECT)
-        centre = pose.obj.astype(int)
-        tip = pose.obj + 0.8 * st.object_size * st.scale * np.array([np.cos(pose.psi), np.sin(pose.psi)])
-        cv2.line(hand, tuple(centre), tuple(tip.astype(int)), st.marker, max(2, int(4 * st.scale)), cv2.LINE_8)
-        cv2.circle(hand, tuple(centre), max(2, int(5 * st.scale)), st.marker, -1, cv2.LINE_8)
+        self._draw_marker(hand, pose)
         self._draw_fingers(hand, pose, st.skin, st.pad)
         self._draw_fingers(labels, pose, LABEL_HAND, LABEL_HAND)
         shaded = cv2.multiply(hand, np.repeat(st.gain, 3, axis=2), scale=1 / 255)
@@ -239,6 +256,12 @@ class Renderer:
         out = np.zeros((st.height, st.width), np.uint8)
         self._draw_object(out, pose, 1)
         return out.astype(bool)
+
+    def proximity(self, pose: Pose) -> np.ndarray:
+        """(n_sensors,) px: how far each pad's disc reaches into the object (negative: its gap to it)."""
+        poly = object_polygon(self.style, pose).astype(np.float32)
+        centres = self.hand.pads(pose)
+        return np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in centres]) + self.hand.pad_radius
 
     def touch(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         """(contact bool[n], depth px[n]): a pad touches when its disc overlaps the object's pixels.

@@ -14,12 +14,14 @@ import numpy as np
 
 from vtdata.layout import load_layout
 from vtdata.recording import open_recording
+from vtdata.synth.glove import HOVER_PX, WORLDS, GloveRenderer, GloveTimeline, GloveWorld
 from vtdata.synth.motion import JOINT_NAMES, Timeline, joint_positions
 from vtdata.synth.scene import Renderer, random_style
 from vtdata.tasks import task_info, task_names
 
 NS = 1_000_000_000
 CAMERA, TACTILE, JOINTS = 0, 1, 2
+GLOVE_STREAM = 0x610E
 DAMAGES = ("truncate", "corrupt-chunk", "missing-tactile", "wrong-length", "nan")
 
 
@@ -38,6 +40,8 @@ class SynthConfig:
     segmentation: bool = True
     damage: str | None = None
     damage_fraction: float = 0.03
+    world: str = "glove"  # glove (what a glove and an egocentric camera see) | visible (every pad drawn)
+    glove: GloveWorld = field(default_factory=GloveWorld)
 
 
 @dataclass
@@ -56,6 +60,9 @@ class SessionTruth:
     tactile_reordered: int = 0
     joints_written: int = 0
     contact_fraction: list[float] = field(default_factory=list)
+    world: str = "glove"
+    pad_contacts: int = 0  # tactile samples x pads in contact
+    pad_hovers: int = 0  # ... over the object or within HOVER_PX of it, not in contact
     tactile_true_ns: np.ndarray | None = None  # true (camera-clock) time of every tactile sample
     tactile_contact: np.ndarray | None = None  # (n, 20) bool ground truth
 
@@ -73,12 +80,18 @@ def _schedule(n: int, hz: float, jitter_s: float, rng: np.random.Generator) -> n
 
 def build_scene(seed: int, task: str | None, cfg: SynthConfig) -> tuple[np.random.Generator, str, Renderer, Timeline]:
     """The session's look and motion, reproducible from the seed (tests re-render any instant)."""
+    if cfg.world not in WORLDS:
+        raise ValueError(f"unknown world {cfg.world!r}; expected one of {', '.join(WORLDS)}")
     rng = np.random.default_rng(seed)
     task = task or str(rng.choice(task_names()))
     info = task_info(task)
-    renderer = Renderer(random_style(rng, cfg.width, cfg.height), load_layout())
-    timeline = Timeline(renderer.style, "slide" if info.motion == "slide" else "turn", cfg.seconds, rng)
-    return rng, task, renderer, timeline
+    style = random_style(rng, cfg.width, cfg.height)
+    timeline = Timeline(style, "slide" if info.motion == "slide" else "turn", cfg.seconds, rng)
+    if cfg.world == "visible":
+        return rng, task, Renderer(style, load_layout()), timeline
+    cfg.glove.check()  # the glove world draws from a stream of its own: the visible world's draws stay as they were
+    glove_rng = np.random.default_rng([seed, GLOVE_STREAM])
+    return rng, task, GloveRenderer(style, load_layout()), GloveTimeline(timeline, cfg.glove, glove_rng, seed)
 
 
 def synth_session(path, fmt: str, seed: int, task: str | None = None, cfg: SynthConfig | None = None,
@@ -115,17 +128,20 @@ def synth_session(path, fmt: str, seed: int, task: str | None = None, cfg: Synth
 
     damage = cfg.damage
     bad = rng.random(n_tac) < cfg.damage_fraction
-    truth = SessionTruth(str(path), seed, task, style.object_shape, offset_ns, start_ns)
+    truth = SessionTruth(str(path), seed, task, style.object_shape, offset_ns, start_ns, world=cfg.world)
     contacts = np.zeros((n_tac, len(layout)), bool) if keep_truth else None
     contact_sum = np.zeros(len(layout))
     full_scale = layout.calibration
 
+    info = {"kind": "glove", "task": task, "subject": f"synth-{seed}", "object": style.object_shape,
+            "layout": layout.id, "seed": seed, "generator": "vtdata.synth",
+            "synth": {"clock_offset_ns": offset_ns, "width": cfg.width, "height": cfg.height}}
+    if cfg.world != "visible":  # the visible world's session info is as it was before worlds (its bytes too)
+        info["world"] = cfg.world
+        info["synth"]["glove"] = cfg.glove.info()
     with open_recording(path, fmt) as rec:
         truth.path = str(rec.path)
-        rec.session_info({"kind": "glove", "task": task, "subject": f"synth-{seed}", "object": style.object_shape,
-                          "layout": layout.id, "seed": seed, "generator": "vtdata.synth",
-                          "synth": {"clock_offset_ns": offset_ns, "width": cfg.width, "height": cfg.height}},
-                         stamp_ns=start_ns)
+        rec.session_info(info, stamp_ns=start_ns)
         f = 0.9 * cfg.width
         rec.camera_info(start_ns, cfg.width, cfg.height, [f, 0, cfg.width / 2, 0, f, cfg.height / 2, 0, 0, 1])
         for k in order:
@@ -143,7 +159,10 @@ def synth_session(path, fmt: str, seed: int, task: str | None = None, cfg: Synth
                 if damage == "missing-tactile":
                     continue
                 t = tac_t[i]
-                contact, depth = renderer.touch(timeline.pose(t))
+                pose = timeline.pose(t)
+                contact, depth = renderer.touch(pose)
+                truth.pad_contacts += int(contact.sum())
+                truth.pad_hovers += int(((renderer.proximity(pose) > -HOVER_PX) & ~contact).sum())
                 force = np.where(contact, 0.5 + 7.0 * np.clip(depth / (1.6 * renderer.hand.pad_radius), 0, 1), 0.0)
                 volts = full_scale.volts(force) + rng.normal(0, cfg.noise_v, len(force))
                 volts = np.maximum(volts, 0.0).astype(np.float32)

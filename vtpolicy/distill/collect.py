@@ -28,7 +28,7 @@ from vtpolicy.envs import make_vec
 SESSION_DEFAULTS = {"source_sha256": "0" * 64, "source_format": "writer", "profile": "none", "split": "train",
                     "truncated": False, "repaired": False, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
                     "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-                    "tactile_gap_max_ns": 0, "clock_offset_ns": 0}
+                    "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "world": "sim"}
 
 
 def episode_seed(seed: int, round_: int, task: str, episode: int) -> int:

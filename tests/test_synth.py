@@ -211,9 +211,12 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_cli_writes_sessions_and_summary(tmp_path):
-    res = _cli("synth", "--sessions", "2", "--seconds", "1", "--size", "96x72", "--out", str(tmp_path), "--format", "ros2-sqlite3")
+    res = _cli("synth", "--sessions", "2", "--seconds", "1", "--size", "96x72", "--out", str(tmp_path), "--format", "ros2-sqlite3",
+               "--preview", str(tmp_path / "sheet.png"))
     assert res.returncode == 0, res.stderr
-    assert "session_000" in res.stdout and "session_001" in res.stdout
+    assert "session_000" in res.stdout and "session_001" in res.stdout and "contact sheet ->" in res.stdout
+    sheet = cv2.imread(str(tmp_path / "sheet.png"))
+    assert sheet.shape[1] == 8 * 96 and sheet.shape[0] > 2 * 72  # two sessions, eight frames each, pads below
     assert (tmp_path / "session_000" / "metadata.yaml").exists()
     bad = _cli("synth", "--size", "big", "--out", str(tmp_path))
     assert bad.returncode != 0 and "WIDTHxHEIGHT" in bad.stderr

@@ -12,8 +12,8 @@ A study folder holds, per seed S, VT, V and T runs of equal budget (``run_VT_sS`
    the headroom (a supervised CNN on the pixels);
 3. the attention lift of VT beats V's (last block and rollout).
 
-A claim holds when the 95 % Student-t interval of the per-seed (paired) differences lies above 0; it does
-not hold when the interval lies at or below 0 or spans it (then it is "not established").
+A claim holds when the 95 % Student-t interval of the per-seed (paired) differences lies above 0. It does not
+hold otherwise: "not established" when the interval spans 0, "the opposite" when it lies below 0.
 """
 
 from __future__ import annotations
@@ -46,10 +46,12 @@ def _json(path: Path) -> dict | None:
 
 def _verdict(ci: dict) -> str:
     if ci["low"] is None:
-        return "not established (fewer than 2 seeds)"
+        return "does not hold (not established: fewer than 2 seeds)"
     if ci["low"] > 0:
         return "holds"
-    return "does not hold" if ci["high"] <= 0 else "not established (the interval spans 0)"
+    if ci["high"] < 0:
+        return "does not hold (the opposite: the interval is below 0)"
+    return "does not hold (not established: the interval spans 0)"
 
 
 def _claim(name: str, diffs: list[float], per_seed: list, what: str) -> dict:

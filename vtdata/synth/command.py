@@ -58,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "LO,HI of the session's exposure time (ms); the moving hand is smeared over it (default %(default)s)")
     g.add_argument("--flicker", type=float, default=d.flicker, help="glove world: relative amplitude of the "
                    "exposure's flicker from frame to frame")
+    p.add_argument("--preview", type=Path, metavar="PNG", help="also draw a contact sheet of the first sessions (up to "
+                   "4): eight frames each, under every frame the 20 pads, filled where they touch, ringed where the "
+                   "frame shows them")
     p.add_argument("--damage", choices=DAMAGES, help="write a damaged variant (for tests of the readers)")
     p.add_argument("--truncate-at", type=int, help="with --damage truncate: byte offset (default 55%% of the file)")
     p.set_defaults(func=run)
@@ -114,6 +117,11 @@ def run(args: argparse.Namespace) -> int:
                          seconds=round(time.perf_counter() - t0, 2), note=note))
         (args.out / f"{name}.truth.json").write_text(json.dumps(truth.summary(), indent=1, sort_keys=True))
     write_table(rows, sys.stdout)
+    if args.preview:
+        from vtdata.synth.preview import contact_sheet
+
+        sheet = contact_sheet([args.seed * 1000 + k for k in range(min(args.sessions, 4))], cfg, args.preview, args.task)
+        print(f"contact sheet -> {sheet}")
     missed = sum(r["not_recorded"] for r in rows)
     print(f"\n{sum(r['frames'] for r in rows)} frames recorded; {missed} frames not recorded (simulated camera drops: "
           "they are not in the files, so ingest does not count them among its dropped_frames)")

@@ -215,6 +215,7 @@ def test_cli_writes_sessions_and_summary(tmp_path):
                "--preview", str(tmp_path / "sheet.png"))
     assert res.returncode == 0, res.stderr
     assert "session_000" in res.stdout and "session_001" in res.stdout and "contact sheet ->" in res.stdout
+    assert "glove world, 2 sessions at 10 frames/s" in res.stdout and "% of contacts show a pixel" in res.stdout
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     assert sheet.shape[1] == 8 * 96 and sheet.shape[0] > 2 * 72  # two sessions, eight frames each, pads below
     assert (tmp_path / "session_000" / "metadata.yaml").exists()

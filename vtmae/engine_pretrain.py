@@ -212,8 +212,10 @@ def tactile_verdict(res: dict) -> str:
         return (f"touch is learned: masked pads are predicted better ({acc:.3f}) than by each pad's usual state "
                 f"({base:.3f}, the per-sensor majority)")
     return (f"touch is NOT learned yet: masked pads are predicted no better ({acc:.3f}) than by each pad's usual "
-            f"state ({base:.3f}, the per-sensor majority); more sessions and steps help "
-            "(pipelines/cpu.toml: 96 sessions, 1500 steps beat it, docs/results.md)")
+            f"state ({base:.3f}, the per-sensor majority: always guessing a pad's most common state on train). "
+            "A short run on a few sessions does not get there: on 96 sessions and 1500 steps, "
+            "pipelines/cpu.toml beats it in the visible world and pipelines/touch.toml measures the glove world "
+            "(docs/results.md, 'The touch study')")
 
 
 def tactile_summary(res: dict) -> str:

@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "exposure's flicker from frame to frame")
     p.add_argument("--preview", type=Path, metavar="PNG", help="also draw a contact sheet of the first sessions (up to "
                    "4): eight frames each, under every frame the 20 pads, filled where they touch, ringed where the "
-                   "frame shows them")
+                   "frame shows them; and print, over every session, how much of the touch the camera sees")
     p.add_argument("--damage", choices=DAMAGES, help="write a damaged variant (for tests of the readers)")
     p.add_argument("--truncate-at", type=int, help="with --damage truncate: byte offset (default 55%% of the file)")
     p.set_defaults(func=run)
@@ -118,10 +118,16 @@ def run(args: argparse.Namespace) -> int:
         (args.out / f"{name}.truth.json").write_text(json.dumps(truth.summary(), indent=1, sort_keys=True))
     write_table(rows, sys.stdout)
     if args.preview:
-        from vtdata.synth.preview import contact_sheet
+        from vtdata.synth.preview import contact_sheet, world_stats
 
-        sheet = contact_sheet([args.seed * 1000 + k for k in range(min(args.sessions, 4))], cfg, args.preview, args.task)
-        print(f"contact sheet -> {sheet}")
+        seeds = [args.seed * 1000 + k for k in range(args.sessions)]
+        sheet = contact_sheet(seeds[:4], cfg, args.preview, args.task)
+        st = world_stats(seeds, cfg, args.task)
+        print(f"contact sheet -> {sheet}\n{st['world']} world, {st['sessions']} sessions at 10 frames/s: "
+              f"{st['contacts_per_frame']:.2f} pads in contact per frame; {100 * st['contacts_seen']:.0f} % of contacts "
+              f"show a pixel of the pad; {st['near_per_contact']:.2f} near-contacts (over the object or within 3 px, "
+              f"not touching) per contact; " + ("every pad drawn" if st["palm_view"] is None
+                                                   else f"{100 * st['palm_view']:.0f} % of frames in a palm view"))
     missed = sum(r["not_recorded"] for r in rows)
     print(f"\n{sum(r['frames'] for r in rows)} frames recorded; {missed} frames not recorded (simulated camera drops: "
           "they are not in the files, so ingest does not count them among its dropped_frames)")

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vtdata.synth.glove import HOVER_PX
 from vtdata.synth.session import SynthConfig, build_scene
 
 
@@ -50,3 +51,24 @@ def contact_sheet(seeds: list[int], cfg: SynthConfig, path: str | Path, task: st
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), np.vstack(rows))
     return path
+
+
+def world_stats(seeds: list[int], cfg: SynthConfig, task: str | None = None, hz: float = 10.0) -> dict:
+    """What the camera sees of the touch over sessions ``seeds``, sampled at ``hz``: pads in contact per
+    frame, the share of contacts of which any pixel shows, near-contacts (a pad over the object or within
+    HOVER_PX of it, not touching) per contact, the share of frames in a palm view."""
+    frames = contacts = seen = near = palm = 0
+    for seed in seeds:
+        _, _, renderer, timeline = build_scene(seed, task, cfg)
+        for t in np.arange(0.5 / hz, cfg.seconds, 1 / hz):
+            pose = timeline.pose(float(t))
+            contact = renderer.touch(pose)[0]
+            shown = renderer.pads_visible(pose) if hasattr(renderer, "pads_visible") else np.ones(len(contact), bool)
+            frames += 1
+            contacts += int(contact.sum())
+            seen += int((contact & shown).sum())
+            near += int(((renderer.proximity(pose) > -HOVER_PX) & ~contact).sum())
+            palm += bool(getattr(pose, "palm_view", False))
+    return {"world": cfg.world, "sessions": len(seeds), "frames": frames, "contacts_per_frame": contacts / max(frames, 1),
+            "contacts_seen": seen / max(contacts, 1), "near_per_contact": near / max(contacts, 1),
+            "palm_view": palm / max(frames, 1) if cfg.world == "glove" else None}

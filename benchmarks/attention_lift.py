@@ -74,10 +74,10 @@ def build_store(root: Path, sessions: int, seconds: float, image_size: int, seed
     raise RuntimeError("no split seed gave both a train and a val split")
 
 
-def measure(model: FusionMAE, store: Path, split: str) -> dict:
+def measure(model: FusionMAE, store: Path, split: str, stride: int = 1) -> dict:
     out = {}
     for name, kw in (("last", {}), ("rollout", {"rollout": True})):
-        maps = store_attention(model, store, split=None if split == "all" else split, with_frames=False, **kw)
+        maps = store_attention(model, store, split=None if split == "all" else split, stride=stride, with_frames=False, **kw)
         if maps.masks is None or not maps.has_mask.any():
             raise SystemExit(f"{store}: no hand/object masks in split {split!r}; lift needs them")
         lifts = frame_lifts(maps, maps.masks, maps.has_mask)
@@ -113,7 +113,7 @@ def one_seed(args, seed: int, store: Path, work: Path) -> dict:
         torch.manual_seed(seed)  # the same initial weights train() starts from
         sizes = {"image_size": args.image_size, "patch_size": args.patch_size}
         init = FusionMAE(make_config(args.preset, modalities=mod, **sizes)).eval()
-        res = {"init": measure(init, store, args.split)}
+        res = {"init": measure(init, store, args.split, args.stride)}
         run = work / (f"run_{mod}" if seed == args.seed and args.seeds is None else f"run_{mod}_s{seed}")
         t = time.perf_counter()
         done = run / "summary.json"
@@ -131,7 +131,7 @@ def one_seed(args, seed: int, store: Path, work: Path) -> dict:
             res["train_s"] = time.perf_counter() - t
         res["train_loss_last"] = last_train_loss(run)
         model, _ = load_model(run)
-        res["trained"] = measure(model, store, args.split)
+        res["trained"] = measure(model, store, args.split, args.stride)
         results["models"][mod] = res
         print(f"{mod}: {summary['steps']} steps in {res['train_s']:.0f} s, last train loss "
               f"{res['train_loss_last']:.4f}", file=sys.stderr)
@@ -199,6 +199,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="all",
                     help="frames to measure on: all (default: where the trained models look, on every session), "
                          "val (held-out sessions only; few with the default store) or train")
+    ap.add_argument("--stride", type=int, default=1, help="measure every N-th frame of each session (default 1: all)")
     ap.add_argument("--reuse", action="store_true",
                     help="reuse WORK/run_VT and WORK/run_V when they finished the same number of steps")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")

@@ -15,6 +15,7 @@ def _study(root, vt_acc, t_acc, vt_probe, v_probe):
             run.mkdir(parents=True)
             rows = "train,1500,,\n" + (f"val,1500,{acc},0.80\n" if acc is not None else "val,1500,,\n")
             (run / "metrics.csv").write_text(header + "val,0,0.2,0.80\n" + rows)
+            (run / "summary.json").write_text("{}")
         for name, auc in ((f"vt_drop_s{s}", p), (f"v_s{s}", q)):
             (root / "probe" / name).mkdir(parents=True)
             (root / "probe" / name / "probe.json").write_text(json.dumps({"contact": {"mean_auroc": auc}}))
@@ -30,6 +31,8 @@ def test_verdicts_follow_the_interval(tmp_path, capsys):
     assert verdicts["T"] == "does not hold (not established: the interval spans 0)"  # -0.01, +0.01, 0.00
     assert r["claims"][2]["verdict"] == "does not hold (the opposite: the interval is below 0)"  # VT below V, every seed
     assert any("attention_lift.json" in n for n in r["notes"]) and any("headroom" in n for n in r["notes"])
+    (tmp_path / "run_T_s2" / "summary.json").unlink()  # a run still going: its last val row is not its result
+    assert [r["seed"] for r in study_claims(tmp_path)["claims"][1]["per_seed"]] == [0, 1]
     assert main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| VT: masked tactile beyond the per-sensor majority | +0.050 |" in out and (tmp_path / "claims.md").is_file()

@@ -109,6 +109,7 @@ def _store(sources, tmp_path) -> Path:
 
 
 def test_validate_deep_names_a_table_of_another_schema_with_resynced_checksums(sources, tmp_path):
+    from vtdata.store.manifest import SCHEMA_VERSION
     from vtdata.store.validate import validate_store
 
     store = _store(sources, tmp_path)
@@ -123,4 +124,4 @@ def test_validate_deep_names_a_table_of_another_schema_with_resynced_checksums(s
     (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
     for deep in (False, True):
         problems = validate_store(store, deep=deep)
-        assert f"{name}: schema differs from schemas/tables/frames.json (versions 1..4)" in problems
+        assert f"{name}: schema differs from schemas/tables/frames.json (versions 1..{SCHEMA_VERSION})" in problems

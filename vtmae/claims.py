@@ -32,9 +32,9 @@ def _seeds(study: Path) -> list[int]:
 
 
 def _last_val(run: Path) -> dict | None:
-    """The last val row of a run's metrics.csv (the masked-tactile accuracy and its baselines)."""
+    """The last val row of a finished run's metrics.csv (the masked-tactile accuracy and its baselines)."""
     path = run / "metrics.csv"
-    if not path.is_file():
+    if not path.is_file() or not (run / "summary.json").is_file():  # summary.json: written when the run ends
         return None
     rows = [r for r in csv.DictReader(path.open(encoding="utf-8")) if r["split"] == "val"]
     return rows[-1] if rows else None
@@ -70,7 +70,7 @@ def study_claims(study: str | Path) -> dict:
         for s in seeds:
             r = _last_val(study / f"run_{mod}_s{s}")
             if r is None or not r.get("tactile_acc"):
-                notes.append(f"run_{mod}_s{s}: no val tactile accuracy")
+                notes.append(f"run_{mod}_s{s}: not finished, or no val tactile accuracy")
                 continue
             acc, base = float(r["tactile_acc"]), float(r["train_prior_majority_acc"])
             margins.append(acc - base)

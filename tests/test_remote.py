@@ -29,7 +29,7 @@ def cli(*args, env=None, check=True):
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    cli("synth", "--sessions", 3, "--seconds", 1.5, "--size", "80x60", "--seed", 5, "--out", out)
+    cli("synth", "--world", "visible", "--sessions", 3, "--seconds", 1.5, "--size", "80x60", "--seed", 5, "--out", out)  # the shard counts below are these bytes
     return sorted(out.glob("*.mcap"))
 
 

@@ -42,7 +42,7 @@ def contact_sheet(seeds: list[int], cfg: SynthConfig, path: str | Path, task: st
             pose = timeline.pose(float(t))
             img, _ = renderer.frame(pose)
             contact = renderer.touch(pose)[0]
-            shown = renderer.pads_visible(pose) if hasattr(renderer, "pads_visible") else np.ones(len(contact), bool)
+            shown = renderer.pads_visible(pose)
             label = f"{int(contact.sum())} touch, {int((contact & shown).sum())} seen"
             cv2.putText(img, label, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(np.vstack([img, _pads_panel(renderer.hand.layout, contact, shown, img.shape[1])]))
@@ -63,7 +63,7 @@ def world_stats(seeds: list[int], cfg: SynthConfig, task: str | None = None, hz:
         for t in np.arange(0.5 / hz, cfg.seconds, 1 / hz):
             pose = timeline.pose(float(t))
             contact = renderer.touch(pose)[0]
-            shown = renderer.pads_visible(pose) if hasattr(renderer, "pads_visible") else np.ones(len(contact), bool)
+            shown = renderer.pads_visible(pose)
             frames += 1
             contacts += int(contact.sum())
             seen += int((contact & shown).sum())

@@ -257,6 +257,10 @@ class Renderer:
         self._draw_object(out, pose, 1)
         return out.astype(bool)
 
+    def pads_visible(self, pose: Pose) -> np.ndarray:
+        """(n_sensors,) bool: which pads the frame draws (here every one, on top of everything)."""
+        return np.ones(len(self.hand.layout), bool)
+
     def proximity(self, pose: Pose) -> np.ndarray:
         """(n_sensors,) px: how far each pad's disc reaches into the object (negative: its gap to it)."""
         poly = object_polygon(self.style, pose).astype(np.float32)
@@ -269,10 +273,9 @@ class Renderer:
         Clear cases are decided from the signed distance; near the rim both shapes are rasterised in
         a small window at an integer offset, which gives the same pixels as the full frame.
         """
-        poly = object_polygon(self.style, pose).astype(np.float32)
         r = self.hand.pad_radius
         centres = self.hand.pads(pose)
-        depth = np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in centres]) + r
+        depth = self.proximity(pose)
         x, y = centres[:, 0], centres[:, 1]
         margin = r + 3
         near_border = (x < margin) | (y < margin) | (x > self.style.width - margin) | (y > self.style.height - margin)

@@ -32,10 +32,10 @@ def test_ingest_flags_reach_their_fields():
     got = _options("ingest", "--profile", "glove-ros1", "--image-size", "64", "--crop", "none", "--jpeg-quality", "70",
                    "--keep-original", "--threshold", "0.1,0.3", "--calibration", "cal.json", "--tactile-align", "hold",
                    "--clock-offset-ms", "-4.5", "--tolerance-ms", "20", "--task", "lever", "--split-seed", "3",
-                   "--val-fraction", "0.5", "--shard-mb", "1.5")
+                   "--val-fraction", "0.5", "--split", "val", "--shard-mb", "1.5")
     assert got == IngestOptions(profile="glove-ros1", image_size=64, crop="none", jpeg_quality=70, keep_original=True,
                                 threshold=(0.1, 0.3), calibration="cal.json", tactile_align="hold", clock_offset_ms=-4.5,
-                                tolerance_ms=20.0, task="lever", split_seed=3, val_fraction=0.5,
+                                tolerance_ms=20.0, task="lever", split_seed=3, val_fraction=0.5, split="val",
                                 shard_bytes=int(1.5 * (1 << 20)))
 
 
@@ -93,3 +93,25 @@ def test_help_states_each_default_once(command, capsys):
         assert "task of every session (default: none) --split-seed" in text
     args = build_parser().parse_args([command, "rec", "--out", "store"])  # the hidden defaults still apply
     assert args.task is None and args.threshold is None
+
+
+def test_split_puts_every_session_of_the_run_there(synth_sessions, tmp_path):
+    """--split val: a held-out set ingested on its own lands in val whatever the hash says; the default
+    (hash) split leaves the stored options as they were before the flag existed."""
+    import json
+
+    import vtdata
+    from vtdata.ingest.run import ingest
+
+    paths = [synth_sessions[f].path for f in ("mcap", "ros1")]
+    store = tmp_path / "store"
+    ingest(paths, store, IngestOptions(image_size=32, val_fraction=0.0), progress=False)
+    assert set(vtdata.open(store).sessions.split) == {"train"}
+    held = tmp_path / "held"
+    ingest(paths, held, IngestOptions(image_size=32, val_fraction=0.0, split="val"), progress=False)
+    rows = vtdata.open(held).sessions
+    assert set(rows.split) == {"val"}
+    assert json.loads(rows.options.iloc[0])["split"] == "val"
+    assert "split" not in IngestOptions().fingerprint()
+    with pytest.raises(SystemExit):
+        _options("ingest", "--split", "test")

@@ -200,8 +200,10 @@ def epoch_line(run: Run, epoch: int, epochs: int, progress: Progress, stats: dic
 
 
 def tactile_verdict(res: dict) -> str:
-    """The masked-tactile accuracy against the majority a model could learn from train, in words (empty
-    without tactile)."""
+    """What the masked-tactile figures say, in words (empty without tactile): accuracy beyond the
+    per-sensor majority a model could learn from train (the claim of docs/results.md), and, where that is
+    not reached, whether the model at least ranks contacts above non-contacts better than each pad's train
+    contact rate does (the AUROCs: they do not reward guessing the common state)."""
     acc = res.get("tactile_acc")
     base = res.get("train_prior_majority_acc")
     if base is None:
@@ -211,21 +213,30 @@ def tactile_verdict(res: dict) -> str:
     if acc > base:
         return (f"touch is learned: masked pads are predicted better ({acc:.3f}) than by each pad's usual state "
                 f"({base:.3f}, the per-sensor majority)")
-    return (f"touch is NOT learned yet: masked pads are predicted no better ({acc:.3f}) than by each pad's usual "
-            f"state ({base:.3f}, the per-sensor majority: always guessing a pad's most common state on train). "
-            "A short run on a few sessions does not get there: on 96 sessions and 1500 steps, "
-            "pipelines/cpu.toml beats it in the visible world and pipelines/touch.toml measures the glove world "
-            "(docs/results.md, 'The touch study')")
+    auc, prior_auc = res.get("tactile_auroc"), res.get("train_prior_auroc")
+    ranks = auc is not None and prior_auc is not None and auc > prior_auc
+    head = ("touch is partly learned: " if ranks else "touch is NOT learned yet: ") + (
+        f"masked pads are predicted no better ({acc:.3f}) than by each pad's usual state ({base:.3f}, the "
+        "per-sensor majority: always guessing a pad's most common state on train)")
+    if auc is not None and prior_auc is not None:
+        head += (f"; the model {'does' if ranks else 'does not'} tell contact from no contact better than each "
+                 f"pad's train contact rate (AUROC {auc:.3f} vs {prior_auc:.3f}; 0.5 is chance)")
+    return (head + ". A short run on a few sessions does not get there: `python pipelines/run.py pipelines/cpu.toml` "
+            "(96 sessions, 1500 steps) learns it in the visible world, and pipelines/touch.toml measures the glove "
+            "world (docs/results.md, 'The touch study')")
 
 
 def tactile_summary(res: dict) -> str:
-    """How the masked-tactile accuracy compares with the trivial predictors (empty without tactile)."""
+    """How the masked-tactile accuracy and AUROC compare with the trivial predictors (empty without tactile)."""
     if res.get("tactile_acc") is None:
         return ""
     base = res.get("train_prior_majority_acc")
     base_txt = "" if base is None else f", train per-sensor majority {base:.3f} ({res['tactile_acc'] - base:+.3f})"
+    auc, prior_auc = res.get("tactile_auroc"), res.get("train_prior_auroc")
+    auc_txt = "" if auc is None else f", AUROC {auc:.3f}" + (
+        "" if prior_auc is None else f" vs train contact rates {prior_auc:.3f}")
     return (f", masked tactile acc {res['tactile_acc']:.3f} vs per-sensor majority {res['per_sensor_majority_acc']:.3f} "
-            f"({res['tactile_acc'] - res['per_sensor_majority_acc']:+.3f}){base_txt}")
+            f"({res['tactile_acc'] - res['per_sensor_majority_acc']:+.3f}){base_txt}{auc_txt}")
 
 
 @torch.no_grad()
@@ -233,13 +244,18 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
     """Validation loss with fixed masks, and the masked-tactile accuracy against the trivial predictors:
     the overall majority and the per-sensor majority of these val frames (an oracle: it knows val's
     class balance), and, given ``train_prior`` (each pad's contact rate on train), the per-sensor majority
-    a model could have learned from train alone."""
+    a model could have learned from train alone. The AUROCs of the masked pads (``tactile_auroc``, and
+    ``train_prior_auroc`` for each pad's train contact rate as the score) do not depend on the class
+    balance: they say whether the model ranks contacts above non-contacts better than the pads' priors."""
     was_training = model.training
     model.eval()
     loader.set_epoch(0)
     t = model.cfg.num_tactile
     sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, loss_image, loss_tactile, batches
     counts = torch.zeros(3, t, dtype=torch.float64, device=device)  # masked, masked positives, correct
+    # Masked pads by score bin, for the AUROCs: [model, train prior] x [contact, no contact] x bins.
+    hist = torch.zeros(2, 2, AUROC_BINS, dtype=torch.float64, device=device)
+    prior = None if train_prior is None else torch.as_tensor(np.asarray(train_prior), dtype=torch.float32, device=device)
     for i, batch in enumerate(loader):
         imgs, tac = prepare_batch(batch, device)
         with autocast():
@@ -252,13 +268,18 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
             counts[0] += m.sum(0)
             counts[1] += (m * tac).sum(0)
             counts[2] += (m * (pred == tac)).sum(0)
+            _bin_scores(hist[0], model.tactile_probability(out.pred_tactile), tac, m)
+            if prior is not None:
+                _bin_scores(hist[1], prior.expand_as(tac), tac, m)
     all_reduce(sums, world)
     all_reduce(counts, world)
+    all_reduce(hist, world)
     model.train(was_training)
     n = max(sums[3].item(), 1.0)
     res = {"loss": sums[0].item() / n, "loss_image": sums[1].item() / n if model.use_image else None,
            "loss_tactile": sums[2].item() / n if model.use_tactile else None,
-           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None, "train_prior_majority_acc": None}
+           "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None, "train_prior_majority_acc": None,
+           "tactile_auroc": None, "train_prior_auroc": None}
     total = counts[0].sum().item()
     if model.use_tactile and total > 0:
         pos = counts[1]
@@ -268,4 +289,30 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
         if train_prior is not None:
             says_contact = torch.as_tensor(np.asarray(train_prior), device=device) > 0.5
             res["train_prior_majority_acc"] = torch.where(says_contact, pos, counts[0] - pos).sum().item() / total
+            res["train_prior_auroc"] = binned_auroc(hist[1, 0], hist[1, 1])
+        res["tactile_auroc"] = binned_auroc(hist[0, 0], hist[0, 1])
     return res
+
+
+AUROC_BINS = 1000
+"""Score bins of the masked-tactile AUROC (scores are probabilities; ties within a bin count one half)."""
+
+
+def _bin_scores(hist: torch.Tensor, score: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> None:
+    """Add the masked entries' scores to ``hist`` ([contact, no contact] x bins)."""
+    sel = mask > 0
+    bins = (score[sel].float().clamp(0, 1) * (AUROC_BINS - 1)).round().long()
+    pos = target[sel] > 0.5
+    hist[0] += torch.bincount(bins[pos], minlength=AUROC_BINS).double()
+    hist[1] += torch.bincount(bins[~pos], minlength=AUROC_BINS).double()
+
+
+def binned_auroc(pos: torch.Tensor, neg: torch.Tensor) -> float | None:
+    """The AUROC from score histograms of the positives and the negatives: the chance that a contact scores
+    above a non-contact, ties (the same bin) counting one half. Histograms add up across ranks, so this is
+    exact under DDP as well. None when either class is absent."""
+    p, n = pos.sum().item(), neg.sum().item()
+    if p == 0 or n == 0:
+        return None
+    below = torch.cumsum(neg, 0) - neg
+    return float(((pos * (below + 0.5 * neg)).sum() / (p * n)).item())

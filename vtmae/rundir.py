@@ -36,7 +36,8 @@ class RunExists(SetupError):
 
 
 CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "lr", "samples_per_s",
-              "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc", "wall_s")
+              "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc",
+              "tactile_auroc", "train_prior_auroc", "wall_s")
 
 
 def run_dir_problem(out: Path, resume: bool, overwrite: bool) -> SetupError | None:

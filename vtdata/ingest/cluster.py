@@ -129,7 +129,7 @@ def _store_result(path: str, ref, writer: Writer, opts: IngestOptions, splits: l
             (Path(tmp) / name).parent.mkdir(parents=True, exist_ok=True)
             (Path(tmp) / name).write_bytes(data)
         row, frames, streams = session_parts(tmp, sid)
-        row["split"] = split_for(sid, opts.split_seed, opts.val_fraction, splits, last=last)
+        row["split"] = split_for(sid, opts.split_seed, opts.val_fraction, splits, last=last, fixed=opts.split)
         splits.append(row["split"])
         try:
             n = writer.add_session(row, frames, streams if streams.num_rows else None)

@@ -64,6 +64,9 @@ class IngestOptions:
     task: str | None = option(None, "task of every session (default: from the recording)", choices=_task_names)
     split_seed: int = option(0, "seed of the per-session train/val split")
     val_fraction: float = option(0.2, "fraction of sessions in the val split")
+    split: str | None = option(None, "put every session of this run in this split instead (a held-out set of "
+                               "recordings ingested on its own, e.g. --split val; default: the seeded hash split)",
+                               choices=("train", "val"))
     shard_bytes: int = option(256 << 20, "target shard size in MB (shards close at session boundaries)",
                               flag="--shard-mb", type=float, shown=shard_mb, convert=shard_bytes_of)
 
@@ -71,6 +74,8 @@ class IngestOptions:
         """The options that shape a session's content (stored with the session)."""
         d = asdict(self)
         d.pop("shard_bytes")
+        if d["split"] is None:  # the hash split: the fingerprint of stores written before --split existed
+            d.pop("split")
         return d
 
 

@@ -160,7 +160,7 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         task=task, task_id=task_id, subject=plan.session_info.get("subject"), object=plan.session_info.get("object"),
         layout=layout.id, calibration=json.dumps(binarize.calibration) if binarize.calibration else None,
         camera_info=json.dumps(plan.camera_info) if plan.camera_info else None,
-        split=split_for(sid, opts.split_seed, opts.val_fraction), round=None,
+        split=split_for(sid, opts.split_seed, opts.val_fraction, fixed=opts.split), round=None,
         start_ns=int(stamps[0]), end_ns=int(stamps[-1]), duration_s=float((stamps[-1] - stamps[0]) / 1e9),
         n_tactile=plan.counts["tactile"], n_joints=plan.counts["joints"],
         frames_dropped_sync=plan.sync.frames_dropped_sync, messages_dropped=plan.messages_invalid,
@@ -337,7 +337,7 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
         prep = upcoming.result()
         if isinstance(prep, Prepared):
             prep.record.split = split_for(prep.record.session_id, opts.split_seed, opts.val_fraction, splits,
-                                          last=k == len(sources) - 1)
+                                          last=k == len(sources) - 1, fixed=opts.split)
             splits.append(prep.record.split)
         if k + 1 < len(sources) and not isinstance(prep, _StoreFailed):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)

@@ -105,8 +105,10 @@ def session_id_for(source_sha256: str) -> str:
     return source_sha256[:16]
 
 
-def split_for(session_id: str, seed: int, val_fraction: float, others: Collection[str] = (), last: bool = False) -> str:
-    """Seeded hash split: a session is never split, and the same seed gives the same assignment.
+def split_for(session_id: str, seed: int, val_fraction: float, others: Collection[str] = (), last: bool = False,
+              fixed: str | None = None) -> str:
+    """Seeded hash split: a session is never split, and the same seed gives the same assignment; ``fixed``
+    (``--split``) puts the session there instead.
 
     A session is val when the hash of ``seed:session_id`` falls below ``val_fraction``. A small store could
     draw no val session at all (4 sessions at 0.25: about one store in three), so when ``val_fraction > 0``,
@@ -118,6 +120,8 @@ def split_for(session_id: str, seed: int, val_fraction: float, others: Collectio
     split is in its shard and rows); so a promotion only ever adds a val session. If the run's last
     recording is already stored or fails, the next run that adds a session makes up for it.
     """
+    if fixed is not None:
+        return fixed
     h = int(hashlib.sha256(f"{seed}:{session_id}".encode()).hexdigest()[:8], 16) / 2**32
     if h < val_fraction or (last and val_fraction > 0 and others and "val" not in others):
         return "val"

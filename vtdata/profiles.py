@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from vtdata.contract import load_json, schemas_dir
+from vtdata.contract import load_json, schemas_dir, validator
 from vtdata.rosmsg import normalize_type
 
 _EXTRA_CAMERA = re.compile(r"camera_(?!info$)([a-z][a-z0-9]*)")
@@ -68,10 +68,7 @@ def check_profile(doc, source: str, near: Path | None = None) -> None:
     """Raise ValueError in one line naming ``source``, the key and what was expected, unless ``doc``
     fits ``schemas/profile.schema.json`` and names a known layout (built in, or ``ID.json`` in ``near``,
     the profile file's folder)."""
-    import jsonschema
-
-    validator = jsonschema.Draft202012Validator(load_json("profile.schema.json"))
-    errors = sorted(validator.iter_errors(doc), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    errors = sorted(validator("profile.schema.json").iter_errors(doc), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
     if errors:
         e = errors[0]
         where = "/".join(map(str, e.absolute_path)) or "(top level)"

@@ -213,14 +213,14 @@ def tactile_verdict(res: dict) -> str:
     if acc > base:
         return (f"touch is learned: masked pads are predicted better ({acc:.3f}) than by each pad's usual state "
                 f"({base:.3f}, the per-sensor majority)")
-    auc, prior_auc = res.get("tactile_auroc"), res.get("train_prior_auroc")
-    ranks = auc is not None and prior_auc is not None and auc > prior_auc
+    auc, ci = res.get("tactile_auroc"), res.get("tactile_auroc_ci")
+    ranks = auc is not None and ci is not None and auc - ci > 0.5
     head = ("touch is partly learned: " if ranks else "touch is NOT learned yet: ") + (
         f"masked pads are predicted no better ({acc:.3f}) than by each pad's usual state ({base:.3f}, the "
         "per-sensor majority: always guessing a pad's most common state on train)")
-    if auc is not None and prior_auc is not None:
-        head += (f"; the model {'does' if ranks else 'does not'} tell contact from no contact better than each "
-                 f"pad's train contact rate (AUROC {auc:.3f} vs {prior_auc:.3f}; 0.5 is chance)")
+    if auc is not None and ci is not None:
+        head += (f"; within each pad the model {'does' if ranks else 'does not'} rank contact above no contact "
+                 f"beyond chance (AUROC {auc:.3f} ± {ci:.3f}; 0.5 is chance, what each pad's usual state scores)")
     return (head + ". A short run on a few sessions does not get there: `python pipelines/run.py pipelines/cpu.toml` "
             "(96 sessions, 1500 steps) learns it in the visible world, and pipelines/touch.toml measures the glove "
             "world (docs/results.md, 'The touch study')")
@@ -232,9 +232,8 @@ def tactile_summary(res: dict) -> str:
         return ""
     base = res.get("train_prior_majority_acc")
     base_txt = "" if base is None else f", train per-sensor majority {base:.3f} ({res['tactile_acc'] - base:+.3f})"
-    auc, prior_auc = res.get("tactile_auroc"), res.get("train_prior_auroc")
-    auc_txt = "" if auc is None else f", AUROC {auc:.3f}" + (
-        "" if prior_auc is None else f" vs train contact rates {prior_auc:.3f}")
+    auc, ci = res.get("tactile_auroc"), res.get("tactile_auroc_ci")
+    auc_txt = "" if auc is None or ci is None else f", per-pad AUROC {auc:.3f} ± {ci:.3f}"
     return (f", masked tactile acc {res['tactile_acc']:.3f} vs per-sensor majority {res['per_sensor_majority_acc']:.3f} "
             f"({res['tactile_acc'] - res['per_sensor_majority_acc']:+.3f}){base_txt}{auc_txt}")
 
@@ -244,18 +243,17 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
     """Validation loss with fixed masks, and the masked-tactile accuracy against the trivial predictors:
     the overall majority and the per-sensor majority of these val frames (an oracle: it knows val's
     class balance), and, given ``train_prior`` (each pad's contact rate on train), the per-sensor majority
-    a model could have learned from train alone. The AUROCs of the masked pads (``tactile_auroc``, and
-    ``train_prior_auroc`` for each pad's train contact rate as the score) do not depend on the class
-    balance: they say whether the model ranks contacts above non-contacts better than the pads' priors."""
+    a model could have learned from train alone. ``tactile_auroc``: the masked pads' AUROC within each pad,
+    averaged over the pads that had both states, with its 95 % half-width (``tactile_auroc_ci``): it does not
+    depend on the class balance, and any predictor that knows only each pad's usual state scores 0.5."""
     was_training = model.training
     model.eval()
     loader.set_epoch(0)
     t = model.cfg.num_tactile
     sums = torch.zeros(4, dtype=torch.float64, device=device)  # loss, loss_image, loss_tactile, batches
     counts = torch.zeros(3, t, dtype=torch.float64, device=device)  # masked, masked positives, correct
-    # Masked pads by score bin, for the AUROCs: [model, train prior] x [contact, no contact] x bins.
-    hist = torch.zeros(2, 2, AUROC_BINS, dtype=torch.float64, device=device)
-    prior = None if train_prior is None else torch.as_tensor(np.asarray(train_prior), dtype=torch.float32, device=device)
+    # Masked pads by score bin, for the per-pad AUROC: [contact, no contact] x pad x bins.
+    hist = torch.zeros(2, t, AUROC_BINS, dtype=torch.float64, device=device)
     for i, batch in enumerate(loader):
         imgs, tac = prepare_batch(batch, device)
         with autocast():
@@ -268,9 +266,7 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
             counts[0] += m.sum(0)
             counts[1] += (m * tac).sum(0)
             counts[2] += (m * (pred == tac)).sum(0)
-            _bin_scores(hist[0], model.tactile_probability(out.pred_tactile), tac, m)
-            if prior is not None:
-                _bin_scores(hist[1], prior.expand_as(tac), tac, m)
+            _bin_scores(hist, model.tactile_probability(out.pred_tactile), tac, m)
     all_reduce(sums, world)
     all_reduce(counts, world)
     all_reduce(hist, world)
@@ -279,7 +275,7 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
     res = {"loss": sums[0].item() / n, "loss_image": sums[1].item() / n if model.use_image else None,
            "loss_tactile": sums[2].item() / n if model.use_tactile else None,
            "tactile_acc": None, "majority_acc": None, "per_sensor_majority_acc": None, "train_prior_majority_acc": None,
-           "tactile_auroc": None, "train_prior_auroc": None}
+           "tactile_auroc": None, "tactile_auroc_ci": None}
     total = counts[0].sum().item()
     if model.use_tactile and total > 0:
         pos = counts[1]
@@ -289,22 +285,26 @@ def evaluate(model: FusionMAE, loader, device, seed: int, rank: int, world: int,
         if train_prior is not None:
             says_contact = torch.as_tensor(np.asarray(train_prior), device=device) > 0.5
             res["train_prior_majority_acc"] = torch.where(says_contact, pos, counts[0] - pos).sum().item() / total
-            res["train_prior_auroc"] = binned_auroc(hist[1, 0], hist[1, 1])
-        res["tactile_auroc"] = binned_auroc(hist[0, 0], hist[0, 1])
+        res["tactile_auroc"], res["tactile_auroc_ci"] = per_pad_auroc(hist[0], hist[1])
     return res
 
 
 AUROC_BINS = 1000
-"""Score bins of the masked-tactile AUROC (scores are probabilities; ties within a bin count one half)."""
+"""Score bins of the masked-tactile AUROC, even on the logit scale over ±``AUROC_LOGIT`` (rare contacts have
+probabilities near 0: bins even in probability would tie them); ties within a bin count one half."""
+AUROC_LOGIT = 12.0
 
 
 def _bin_scores(hist: torch.Tensor, score: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> None:
-    """Add the masked entries' scores to ``hist`` ([contact, no contact] x bins)."""
+    """Add the masked entries' scores (batch x pads) to ``hist`` ([contact, no contact] x pads x bins)."""
+    pads = torch.arange(score.shape[1], device=score.device).expand_as(score)
     sel = mask > 0
-    bins = (score[sel].float().clamp(0, 1) * (AUROC_BINS - 1)).round().long()
+    z = torch.logit(score[sel].float(), eps=1e-6).clamp(-AUROC_LOGIT, AUROC_LOGIT)
+    idx = pads[sel] * AUROC_BINS + ((z + AUROC_LOGIT) / (2 * AUROC_LOGIT) * (AUROC_BINS - 1)).round().long()
     pos = target[sel] > 0.5
-    hist[0] += torch.bincount(bins[pos], minlength=AUROC_BINS).double()
-    hist[1] += torch.bincount(bins[~pos], minlength=AUROC_BINS).double()
+    size = hist.shape[1] * AUROC_BINS
+    hist[0] += torch.bincount(idx[pos], minlength=size).double().view(hist.shape[1:])
+    hist[1] += torch.bincount(idx[~pos], minlength=size).double().view(hist.shape[1:])
 
 
 def binned_auroc(pos: torch.Tensor, neg: torch.Tensor) -> float | None:
@@ -316,3 +316,21 @@ def binned_auroc(pos: torch.Tensor, neg: torch.Tensor) -> float | None:
         return None
     below = torch.cumsum(neg, 0) - neg
     return float(((pos * (below + 0.5 * neg)).sum() / (p * n)).item())
+
+
+def per_pad_auroc(pos: torch.Tensor, neg: torch.Tensor) -> tuple[float | None, float | None]:
+    """The mean over pads (those with both states) of each pad's :func:`binned_auroc`, and the 95 %
+    half-width of that mean from the Hanley–McNeil standard errors. Pads and frames are taken as
+    independent; consecutive frames of a session are not, so the interval is narrower than the truth."""
+    aucs, variances = [], []
+    for k in range(pos.shape[0]):
+        a = binned_auroc(pos[k], neg[k])
+        if a is None:
+            continue
+        n1, n0 = pos[k].sum().item(), neg[k].sum().item()
+        q1, q2 = a / (2 - a), 2 * a * a / (1 + a)
+        variances.append(max(a * (1 - a) + (n1 - 1) * (q1 - a * a) + (n0 - 1) * (q2 - a * a), 0.0) / (n1 * n0))
+        aucs.append(a)
+    if not aucs:
+        return None, None
+    return float(np.mean(aucs)), float(1.96 * np.sqrt(np.sum(variances)) / len(aucs))

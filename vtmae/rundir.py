@@ -37,7 +37,7 @@ class RunExists(SetupError):
 
 CSV_FIELDS = ("split", "step", "epoch", "loss", "loss_image", "loss_tactile", "lr", "samples_per_s",
               "tactile_acc", "majority_acc", "per_sensor_majority_acc", "train_prior_majority_acc",
-              "tactile_auroc", "train_prior_auroc", "wall_s")
+              "tactile_auroc", "tactile_auroc_ci", "wall_s")
 
 
 def run_dir_problem(out: Path, resume: bool, overwrite: bool) -> SetupError | None:

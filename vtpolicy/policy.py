@@ -9,7 +9,6 @@ eval``, ``vtpolicy distill`` and users' scripts call.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import platform
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from vtdata.contract import load_json
+from vtdata.contract import validator
 from vtdata.tasks import task_names
 from vtmae.weights import load_checked, meta_shapes
 from vtpolicy.features import Features
@@ -39,12 +38,8 @@ class PolicyError(ValueError):
     pass
 
 
-@functools.cache
 def _validator():
-    import jsonschema
-
-    schema = load_json("policy_run.schema.json")
-    return jsonschema.Draft202012Validator(schema)
+    return validator("policy_run.schema.json")
 
 
 def validate_config(config: dict, where: str = "policy.json") -> None:

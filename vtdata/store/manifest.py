@@ -6,9 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jsonschema
-
-from vtdata.contract import load_json
+from vtdata.contract import validator
 from vtdata.store import remote
 from vtdata.store.remote import is_url
 from vtdata.tables import TABLES, store_schema_version
@@ -31,8 +29,7 @@ class ManifestError(ValueError):
 def validate_manifest(doc: dict, source: str = MANIFEST) -> None:
     """Raise :class:`ManifestError` naming the file, the field and what was expected. Beyond the JSON
     Schema: every table's ``kind`` is one of the store's tables (``schemas/tables``)."""
-    validator = jsonschema.Draft202012Validator(load_json("manifest.schema.json"))
-    errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
+    errors = sorted(validator("manifest.schema.json").iter_errors(doc), key=lambda e: list(e.absolute_path))
     if errors:
         lines = [f"{'/'.join(map(str, e.absolute_path)) or '<top>'}: {e.message}" for e in errors[:20]]
         raise ManifestError(f"{source}: {len(errors)} schema problem(s):\n  " + "\n  ".join(lines))

@@ -32,7 +32,7 @@ def test_per_pad_auroc_matches_the_exact_one_and_ignores_base_rates():
     assert 0.8 < exact < 0.99 and auc == pytest.approx(exact, abs=2e-3)
     quarter = per_pad_auroc(*_hist(score[:500], target[:500]))[1]
     assert 0 < ci < 0.01 and 1.5 < quarter / ci < 3.5  # the 95 % half-width shrinks with n (about 1/sqrt(n))
-    prior = np.broadcast_to(rate, target.shape)  # each pad's contact rate: pooled it would rank well, per pad it is chance
+    prior = np.broadcast_to(rate, target.shape).copy()  # each pad's contact rate: pooled it would rank well, per pad it is chance
     assert roc_auc_score(target.ravel(), prior.ravel()) > 0.7
     assert per_pad_auroc(*_hist(prior, target))[0] == 0.5
 

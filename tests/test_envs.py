@@ -172,6 +172,36 @@ def _rollout(env, seed=5, steps=4):
     return obs, snapshot, env.data.qpos.copy()
 
 
+def _peak_joint_speed(env, steps: int = 240) -> tuple[float, float]:
+    """Bang-bang actions (each actuator flips sign on its own phase): the fastest commanded target change
+    and the fastest hand joint, in rad/s."""
+    env.reset(seed=0)
+    cmd, joint, prev = 0.0, 0.0, env.data.ctrl.copy()
+    for t in range(steps):
+        env.step(np.sign(np.sin(t / 6.0 + np.arange(20))).astype(np.float32))
+        cmd = max(cmd, float(np.abs(env.data.ctrl - prev).max()) / env.control_dt)
+        prev = env.data.ctrl.copy()
+        joint = max(joint, float(np.abs(env.data.qvel[env._hand_dadr]).max()))
+    return cmd, joint
+
+
+def test_joint_speed_limit_holds_in_the_model():
+    """max_joint_speed: the targets never move faster than the limit, so the joints follow at about that
+    speed (the servo overshoots on the light thumb base: measured 1.42x absolute, 1.51x relative); without
+    it a jump in the action moves targets at once and the joints twice as fast. Both action modes; a bad limit is one line."""
+    from vtpolicy.envs.hand import SHADOW_JOINT_SPEED
+
+    free_cmd, free_joint = _peak_joint_speed(make("bottle_cap", image_size=0))
+    assert free_cmd > 10 * SHADOW_JOINT_SPEED and free_joint > 1.8 * SHADOW_JOINT_SPEED
+    for mode in ("absolute", "relative"):
+        env = make("bottle_cap", image_size=0, max_joint_speed=SHADOW_JOINT_SPEED, action_mode=mode, relative_step=0.5)
+        cmd, joint = _peak_joint_speed(env)
+        assert cmd <= SHADOW_JOINT_SPEED * (1 + 1e-9), mode
+        assert cmd > 0.9 * SHADOW_JOINT_SPEED and joint < 1.6 * SHADOW_JOINT_SPEED, (mode, cmd, joint)
+    with pytest.raises(ValueError, match="max_joint_speed must be a positive speed"):
+        make("bottle_cap", image_size=0, max_joint_speed=0)
+
+
 @pytest.mark.parametrize("item", list(EXPECT))
 def test_randomisation_changes_what_it_should_and_nothing_else(item):
     plain_obs, plain_model, plain_qpos = _rollout(make("bottle_cap", image_size=SIZE))

@@ -60,6 +60,11 @@ class EnvConfig:
     """``absolute``: [-1, 1] maps linearly onto each actuator's control range. ``relative``: the action
     moves the current target by up to ``relative_step`` of the range per step."""
     relative_step: float = 0.05
+    max_joint_speed: float | None = None
+    """Speed limit (rad/s) of every actuator's position target: each control step moves a target by at most
+    this × the control period, so the hand follows a command no faster than a real one's motors
+    (:data:`vtpolicy.envs.hand.SHADOW_JOINT_SPEED` is the Shadow Hand's). None: the target jumps to the
+    action at once (the behaviour of every result before 2026-12-22)."""
     tactile_threshold: float | None = None
     """Binary contact = force above this (N); None takes the layout's simulation default (0.01 N). 0.0 is
     0.0 (any force at all)."""
@@ -100,6 +105,8 @@ class EnvConfig:
             raise ValueError(f"action_mode must be 'absolute' or 'relative', got {cfg.action_mode!r}")
         if cfg.image_size < 0:
             raise ValueError("image_size must be >= 0")
+        if cfg.max_joint_speed is not None and not cfg.max_joint_speed > 0:
+            raise ValueError(f"max_joint_speed must be a positive speed in rad/s or None, got {cfg.max_joint_speed!r}")
         return cfg
 
 
@@ -257,6 +264,8 @@ class DexTaskEnv(gym.Env):
         self._target = self._ctrl_mid.copy()
         self._absolute = self.config.action_mode == "absolute"
         self._rel_scale = self.config.relative_step * 2.0 * self._ctrl_half
+        self._speed_step = None if self.config.max_joint_speed is None else self.config.max_joint_speed * self.control_dt
+        self._command = self._target.copy()
         self.last_substep_forces: np.ndarray | None = None
 
     def _bind_views(self) -> None:
@@ -385,6 +394,7 @@ class DexTaskEnv(gym.Env):
         self._reset_object(self.np_random)
         self._target = np.clip(d.qpos[self._act_qadr], self._ctrl_lo, self._ctrl_hi)
         d.ctrl[:] = self._target
+        self._command = self._target.copy()
         mujoco.mj_forward(m, d)
         if self.settle_steps:
             mujoco.mj_step(m, d, nstep=self.settle_steps)
@@ -409,7 +419,14 @@ class DexTaskEnv(gym.Env):
         else:
             self._target += np.clip(action, -1.0, 1.0) * self._rel_scale
             np.clip(self._target, self._ctrl_lo, self._ctrl_hi, out=self._target)
-        d.ctrl[:] = self._target
+        if self._speed_step is not None:  # the command moves towards the target at the speed limit
+            goal = np.clip(self._target, self._ctrl_lo, self._ctrl_hi)
+            self._command += np.clip(goal - self._command, -self._speed_step, self._speed_step)
+            if not self._absolute:
+                self._target[:] = self._command
+            d.ctrl[:] = self._command
+        else:
+            d.ctrl[:] = self._target
         if self.config.record_substeps:
             forces = np.empty((self._substeps, len(self.layout)), np.float32)
             for i in range(self._substeps):

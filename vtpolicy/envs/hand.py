@@ -32,6 +32,11 @@ KNUCKLE_FRACTION = 0.3
 PAD_MARGIN = 0.002
 """How far (m) a pad site extends beyond the collision surface, so that surface contacts fall inside."""
 TOUCH_PREFIX = "touch/"
+SHADOW_JOINT_SPEED = 8.0
+"""A real Shadow Hand's joint speed (rad/s), for ``EnvConfig.max_joint_speed``. Basis: Shadow's technical
+specification gives "open to clenched" in about 0.2 s, about half a human hand's speed; the flexion joints
+span 1.571 rad (``ctrlrange`` of ``A_FFJ2`` in the MuJoCo model), so 1.571 / 0.2 ≈ 7.9 rad/s at the most.
+The MuJoCo model itself sets efforts (``forcerange``, kept) but no speeds."""
 
 
 @dataclass(frozen=True)

@@ -90,6 +90,9 @@ def run(policy, jobs: list[Job], opts: RolloutOptions, progress=None) -> list[Ep
         n = min(opts.envs, len(idx))
         kwargs = {"image_size": policy.image_size, "randomization": {"enabled": opts.randomize}, **opts.env}
         action = (getattr(policy, "config", None) or {}).get("action", {})
+        trained_env = (getattr(policy, "config", None) or {}).get("env") or {}
+        if trained_env.get("max_joint_speed") is not None:  # the hand the policy learned to move
+            kwargs["max_joint_speed"] = trained_env["max_joint_speed"]
         if action.get("mode", "absolute") != "absolute":
             kwargs["action_mode"] = action["mode"]
             kwargs.update({k: v for k, v in (policy.config.get("env") or {}).items() if k == "relative_step"})

@@ -35,8 +35,24 @@ come from the run's expert_config.json (its encoder checkpoint was pinned when t
 """
 
 
+def _speed(text: str) -> float:
+    """``--max-joint-speed``: a positive number (rad/s) or ``shadow``."""
+    from vtpolicy.envs.hand import SHADOW_JOINT_SPEED
+
+    if text == "shadow":
+        return SHADOW_JOINT_SPEED
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive speed in rad/s or 'shadow'")
+    return value
+
+
 def register(sub) -> None:
     from vtpolicy.envs import TASKS
+    from vtpolicy.envs.hand import SHADOW_JOINT_SPEED
     from vtpolicy.features import OBS_TYPES
     from vtpolicy.nets import ACTIVATIONS, PRESETS
 
@@ -66,6 +82,10 @@ def register(sub) -> None:
     p.add_argument("--init", metavar="POLICY", help="start the actor from this policy run or directory (IL + RL)")
     p.add_argument("--no-randomize", action="store_true", help="switch domain randomisation off")
     p.add_argument("--episode-steps", type=int, default=None, help="episode length (default: the task's, 600)")
+    p.add_argument("--max-joint-speed", type=_speed, default=None, metavar="RAD_S",
+                   help="move every joint target no faster than this (rad/s; 'shadow': a real Shadow Hand's, "
+                        f"{SHADOW_JOINT_SPEED:g}); recorded with the policy and applied when it is evaluated "
+                        "(default: no limit, targets jump to the action)")
     p.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
@@ -97,6 +117,8 @@ def run(args) -> int:
         print(f"vtpolicy train-expert: --hidden: {e}", file=sys.stderr)
         return 2
     env = {"episode_steps": args.episode_steps} if args.episode_steps else {}
+    if args.max_joint_speed is not None:
+        env["max_joint_speed"] = args.max_joint_speed
     cfg = ExpertConfig(task=args.task, out=args.out, obs=args.obs, encoder=args.encoder, steps=args.steps,
                        envs=args.envs, seed=args.seed, hidden=args.hidden, activation=args.activation,
                        n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.epochs, lr=args.lr,

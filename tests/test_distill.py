@@ -270,3 +270,18 @@ def test_rollouts_on_ray_write_the_same_round_stores(run, experts, tmp_path):
     assert files and files == sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file() and p.name != ".vtdata.lock")
     for f in files:
         assert (mine / f).read_bytes() == (theirs / f).read_bytes(), f
+
+
+def test_the_rounds_run_the_hand_the_experts_were_trained_on():
+    """Experts trained under a joint speed limit label rounds run under it; mixed limits are one error."""
+    from types import SimpleNamespace
+
+    from vtpolicy.distill.run import experts_joint_speed
+
+    def expert(speed):
+        return SimpleNamespace(config={"env": {} if speed is None else {"max_joint_speed": speed}})
+
+    assert experts_joint_speed({"lever": expert(None), "faucet": expert(None)}) is None
+    assert experts_joint_speed({"lever": expert(8.0), "faucet": expert(8.0)}) == 8.0
+    with pytest.raises(ValueError, match="different --max-joint-speed: faucet none, lever 8.0"):
+        experts_joint_speed({"lever": expert(8.0), "faucet": expert(None)})

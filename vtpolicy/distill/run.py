@@ -101,6 +101,16 @@ def load_experts(runs: list[str]) -> dict[str, policy_io.Policy]:
     return experts
 
 
+def experts_joint_speed(experts: dict[str, policy_io.Policy]) -> float | None:
+    """The joint speed limit the experts were trained under (``EnvConfig.max_joint_speed``): the rounds run
+    the same hand. Experts trained under different limits cannot label one student's rounds."""
+    speeds = {name: (e.config.get("env") or {}).get("max_joint_speed") for name, e in experts.items()}
+    if len(set(speeds.values())) > 1:
+        raise ValueError("the experts were trained with different --max-joint-speed: "
+                         + ", ".join(f"{t} {v if v is not None else 'none'}" for t, v in sorted(speeds.items())))
+    return next(iter(speeds.values()), None)
+
+
 def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
     """Create the run directory, or check that an existing run is the same run (then it is resumed)."""
     out = Path(cfg.out)
@@ -130,6 +140,8 @@ def distill(cfg: DistillConfig, overwrite: bool = False, command: list[str] | No
     out = Path(cfg.out)
     torch.set_num_threads(1)
     experts = load_experts(cfg.experts)
+    if (speed := experts_joint_speed(experts)) is not None and "max_joint_speed" not in cfg.env:
+        cfg = dataclasses.replace(cfg, env={**cfg.env, "max_joint_speed": speed})  # the hand the experts move
     tasks = sorted(experts, key=lambda t: task_info(t).id)
     features = Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None)
     spec = StudentSpec(cfg.obs, parse_hidden(cfg.hidden), cfg.activation)

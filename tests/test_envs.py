@@ -443,3 +443,53 @@ def test_rendering_then_a_torch_optimizer_does_not_crash():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "MUJOCO_GL": "egl"})
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-500:]
+
+
+def test_goal_scale_moves_success_and_the_tabletop_target():
+    """A training curriculum's goal scale: success at that fraction of the goal; the tabletop's progress
+    reward pays the approach to it, so turning past it costs. Scales outside (0, 1] raise."""
+    env = make("tabletop_reorient", image_size=0)
+    for scale, yaw, expect in ((0.5, np.pi / 2, True), (0.5, np.pi - 0.02, False), (1.0, np.pi / 2, False)):
+        env.reset(seed=0)
+        env.set_goal_scale(scale)
+        env.set_yaw(yaw)
+        assert env.step(hold(env))[4]["is_success"] is expect, (scale, yaw)
+    env.reset(seed=0)
+    env.set_goal_scale(0.5)
+    assert env._potential(np.pi / 2) > env._potential(np.pi / 2 + 0.5)  # past the goal is worse
+    cap = make("bottle_cap", image_size=0)
+    cap.reset(seed=0)
+    cap.set_goal_scale(0.5)
+    cap.set_progress(3.1)
+    assert cap.step(hold(cap))[4]["is_success"] is True
+    for bad in (0.0, 1.5, -0.2):
+        with pytest.raises(ValueError, match="goal scale must be within"):
+            cap.set_goal_scale(bad)
+
+
+def test_tabletop_reward_has_the_upright_term():
+    """reward = −reach + gated Δprogress − tilt_weight × Δtilt (+ bonus): a tilted object costs, and the
+    term's sum over an episode is minus the final tilt."""
+    from vtpolicy.scripted import ScriptedHand
+
+    env = make("tabletop_reorient", image_size=0)
+    obs, info = env.reset(seed=0)
+    hand, touched, tilt_prev, shaped, moved = ScriptedHand(env), info["touching"], 0.0, 0.0, 0.0
+    assert env.tilt_weight > 0
+    for _ in range(120):
+        prev = env._progress_value
+        obs, reward, terminated, truncated, info = env.step(hand(obs))
+        tips = env.data.site_xpos[env._tips]
+        reach = np.linalg.norm(tips - env.data.xpos[env._part], axis=1).mean()
+        gain = info["progress"] - prev
+        counts = info["touching"] or touched or gain < 0
+        touched = info["touching"]
+        term = -env.tilt_weight * (env.tilt - tilt_prev)
+        shaped, tilt_prev, moved = shaped + term, env.tilt, max(moved, abs(term))
+        expect = -env.reach_weight * reach + (env.progress_weight * gain if counts else 0.0) + term
+        expect += env.success_bonus if info["is_success"] else 0.0
+        expect -= env.fail_penalty if env._failed() else 0.0
+        assert reward == pytest.approx(expect, abs=1e-9)
+        if terminated or truncated:
+            break
+    assert moved > 1e-4 and shaped == pytest.approx(-env.tilt_weight * env.tilt, abs=1e-9)

@@ -400,3 +400,49 @@ def test_runs_differing_only_in_seed_are_one_configuration(expert, tmp_path):
     (other / "policy.json").write_text(json.dumps(cfg))
     assert config_key(vtpolicy.load(other)) != config_key(vtpolicy.load(src))
     assert config_key(ScriptedPolicy()) != config_key(vtpolicy.load(src))
+
+
+def test_goal_curriculum_raises_the_goal_the_envs_run_and_never_reaches_the_policy(tmp_path):
+    """A near lever push (5 % of 0.15 m) succeeds in almost every episode: the scale rises to 55 % and the
+    envs run it; the exported policy's env config carries no scale (eval runs the full goal); resume keeps it."""
+    out = tmp_path / "curr"
+    cfg = _cfg(out, subprocess=False, goal_curriculum=0.05, curriculum_step=0.5, curriculum_window=4)
+    train_expert(cfg)
+    from vtpolicy.experts.monitor import read_metrics
+
+    m = read_metrics(out / "metrics.csv")
+    assert m["goal_scale"][0] == pytest.approx(0.05) and m["goal_scale"][-1] == pytest.approx(0.55)
+    assert np.all(np.diff(m["goal_scale"]) >= 0)
+    final = policy_io.resolve(out)
+    config = json.loads((final / policy_io.POLICY_JSON).read_text())
+    assert config["training"]["goal_curriculum"] == {"start": 0.05, "step": 0.5, "promote": 0.5, "window": 4}
+    assert not any("goal" in k for k in config["env"])
+    state = json.loads((final / "resume" / "state.json").read_text())
+    assert state["curriculum"]["scale"] == pytest.approx(0.55)
+    with pytest.raises(ValueError, match="start must be a fraction"):
+        train_expert(_cfg(tmp_path / "bad", subprocess=False, goal_curriculum=1.5))
+    assert not (tmp_path / "bad").exists()  # refused before the run directory is made
+
+
+def test_goal_curriculum_promotes_on_a_full_window_only():
+    from vtpolicy.experts.curriculum import GoalCurriculum
+
+    c = GoalCurriculum(0.3, step=0.4, promote=0.75, window=4)
+    for r in (1, 1, 1):
+        c.record(r)
+    assert not c.update() and c.scale == 0.3  # 3 of a window of 4
+    c.record(0)
+    assert c.update() and c.scale == pytest.approx(0.7)  # 3/4 reaches 0.75: raised, and the window starts afresh
+    for r in (1, 0, 1, 0):
+        c.record(r)
+    assert not c.update() and c.scale == pytest.approx(0.7)  # 2/4 stays
+    c2 = GoalCurriculum(0.9, step=0.4, promote=0.5, window=2)
+    c2.record(1), c2.record(1)
+    assert c2.update() and c2.scale == 1.0 and c2.done
+    c2.record(0)
+    assert not c2.update() and c2.state() == {"scale": 1.0, "results": []}
+    c3 = GoalCurriculum(0.1)
+    c3.load({"scale": 0.7, "results": [1, 0]})
+    assert c3.scale == 0.7 and c3.state()["results"] == [1, 0]
+    with pytest.raises(ValueError, match="scale 2.0"):
+        c3.load({"scale": 2.0})

@@ -222,6 +222,9 @@ class DexTaskEnv(gym.Env):
     reach_weight: ClassVar[float] = 0.1
     success_bonus: ClassVar[float] = 10.0
     fail_penalty: ClassVar[float] = 10.0
+    tilt_weight: ClassVar[float] = 0.0
+    """Upright term (free objects): ``− tilt_weight × Δtilt`` per step (rad), a potential-based shaping whose
+    sum over an episode is ``− tilt_weight ×`` the final tilt, so it guides without being farmable."""
 
     def __init__(self, config: EnvConfig | dict | None = None, render_mode: str | None = None,
                  **overrides: Any) -> None:
@@ -266,6 +269,7 @@ class DexTaskEnv(gym.Env):
         self._rel_scale = self.config.relative_step * 2.0 * self._ctrl_half
         self._speed_step = None if self.config.max_joint_speed is None else self.config.max_joint_speed * self.control_dt
         self._command = self._target.copy()
+        self._goal_scale = 1.0
         self.last_substep_forces: np.ndarray | None = None
 
     def _bind_views(self) -> None:
@@ -372,7 +376,30 @@ class DexTaskEnv(gym.Env):
 
     def _is_success(self, progress: float) -> bool:
         """Called after :meth:`_progress`; ``self._touching`` holds this step's hand-part contact."""
-        return progress > self.success_threshold
+        return progress > self.success_threshold * self._goal_scale
+
+    def _potential(self, progress: float) -> float:
+        """What the progress reward pays the change of (default: the progress itself)."""
+        return progress
+
+    def _shaping(self) -> float:
+        """Further shaped reward of this step (subclasses; called after :meth:`_progress`)."""
+        return 0.0
+
+    # -- training curriculum -----------------------------------------------------------------------
+    @property
+    def goal_scale(self) -> float:
+        """The fraction of the task's goal that counts as success (1: the task as specified)."""
+        return self._goal_scale
+
+    def set_goal_scale(self, scale: float) -> None:
+        """Make success (and the progress reward's target) ``scale`` × the task's goal, for a training
+        curriculum (``vtpolicy train-expert --goal-curriculum``). Never part of an env config: evaluation
+        always runs the full goal."""
+        scale = float(scale)
+        if not 0.0 < scale <= 1.0:
+            raise ValueError(f"goal scale must be within (0, 1], got {scale}")
+        self._goal_scale = scale
 
     def touching(self) -> bool:
         """Whether any hand geom is in contact with a geom of the part (its body or descendants) now.
@@ -444,9 +471,10 @@ class DexTaskEnv(gym.Env):
         centre = self._part_xpos.tolist()  # five distances: plain floats beat six numpy calls here
         reach = sum(math.dist(tip, centre) for tip in self._site_xpos[self._tips].tolist()) / len(FINGERTIPS)
         reward = -self.reach_weight * reach
-        gain = progress - prev
+        gain = self._potential(progress) - self._potential(prev)
         if touching or touched or gain < 0.0:  # progress pays only under the hand; a loss costs always
             reward += self.progress_weight * gain
+        reward += self._shaping()
         if success:
             reward += self.success_bonus
         if failed:

@@ -107,6 +107,7 @@ class FreeObjectTask(DexTaskEnv):
         self._start_pos = self.data.xpos[self._part].copy()
         self._twist = self._twist_prev = 0.0
         self._cos_tilt = 1.0
+        self._tilt_prev = 0.0
         self._turned = 0.0
 
     def _measure(self) -> None:
@@ -121,6 +122,13 @@ class FreeObjectTask(DexTaskEnv):
     @property
     def upright(self) -> bool:
         return self._cos_tilt > self._cos_max_tilt
+
+    def _shaping(self) -> float:
+        if not self.tilt_weight:
+            return 0.0
+        tilt = self.tilt
+        change, self._tilt_prev = tilt - self._tilt_prev, tilt
+        return -self.tilt_weight * change
 
     def _failed(self) -> bool:
         d = self.data.xpos[self._part] - self._start_pos
@@ -232,8 +240,11 @@ class TabletopReorient(FreeObjectTask):
     contact with the table (not tossed through the pose in the air) and turning slower than
     ``max_spin`` (not spun through it). Failure (terminal):
     the object drifts more than 0.25 m. Reward per step: ``1 × Δprogress`` (rad; a gain counts only when
-    a hand geom touches the object at the start or the end of the step, a loss always) ``− 0.1 × mean
-    fingertip distance`` (m) ``+ 10`` on success ``− 10`` on failure.
+    a hand geom touches the object at the start or the end of the step, a loss always) ``− 1 × Δtilt``
+    (rad; the upright term, potential-based: an episode's sum is minus its final tilt) ``− 0.1 × mean
+    fingertip distance`` (m) ``+ 10`` on success ``− 10`` on failure. Under a goal curriculum (training
+    only, :meth:`set_goal_scale`) the goal is ``scale × π`` within the same 0.1 rad, and the progress
+    reward pays the approach to it (``−|goal − |twist||``), so turning past it costs.
     """
 
     name = "tabletop_reorient"
@@ -257,6 +268,16 @@ class TabletopReorient(FreeObjectTask):
 
     max_spin: ClassVar[float] = 1.0
     """Success: the object's angular speed (rad/s) is below this (it is at the goal pose, not passing it)."""
+    tolerance: ClassVar[float] = 0.1
+    """Success: |twist| within this (rad) of the goal (π; ``success_threshold`` is π − tolerance)."""
+    tilt_weight = 1.0
+
+    @property
+    def goal(self) -> float:
+        return math.pi * self._goal_scale
+
+    def _potential(self, progress: float) -> float:
+        return -abs(self.goal - progress)  # at the full goal: progress − π (progress never exceeds π)
 
     def _index_task(self) -> None:
         super()._index_task()
@@ -277,7 +298,7 @@ class TabletopReorient(FreeObjectTask):
         return abs(self._twist)
 
     def _is_success(self, progress: float) -> bool:
-        if not (progress > self.success_threshold and self.upright):
+        if not (abs(self.goal - progress) < self.tolerance and self.upright):
             return False  # the cheap tests first: the rest runs only near the goal
         w = self._part_cvel[:3]
         return float(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) < self.max_spin * self.max_spin and self.on_table()
@@ -337,7 +358,7 @@ class InHandReorient(FreeObjectTask):
         return abs(self._turned)
 
     def _is_success(self, progress: float) -> bool:
-        return progress > self.success_threshold and self.upright and self._touching
+        return progress > self.success_threshold * self._goal_scale and self.upright and self._touching
 
 
 TASK_CLASSES: tuple[type[DexTaskEnv], ...] = (BottleCap, Faucet, Lever, TabletopReorient, InHandReorient)

@@ -86,6 +86,13 @@ def register(sub) -> None:
                    help="move every joint target no faster than this (rad/s; 'shadow': a real Shadow Hand's, "
                         f"{SHADOW_JOINT_SPEED:g}); recorded with the policy and applied when it is evaluated "
                         "(default: no limit, targets jump to the action)")
+    p.add_argument("--goal-curriculum", type=float, default=None, metavar="FRACTION",
+                   help="start success at this fraction of the task's goal (e.g. 0.25: a quarter turn of the "
+                        "tabletop's half turn) and raise it by --curriculum-step each time --curriculum-promote "
+                        "of the last 100 training episodes succeed at it; metrics.csv gets a goal_scale column "
+                        "and its success rate is at that scale; evaluation always runs the full goal")
+    p.add_argument("--curriculum-step", type=float, default=0.1, metavar="FRACTION", help="(default: 0.1)")
+    p.add_argument("--curriculum-promote", type=float, default=0.5, metavar="RATE", help="(default: 0.5)")
     p.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
@@ -123,6 +130,8 @@ def run(args) -> int:
                        envs=args.envs, seed=args.seed, hidden=args.hidden, activation=args.activation,
                        n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.epochs, lr=args.lr,
                        ent_coef=args.ent_coef, log_std_init=args.log_std_init, init=args.init, randomize=not args.no_randomize, env=env,
+                       goal_curriculum=args.goal_curriculum, curriculum_step=args.curriculum_step,
+                       curriculum_promote=args.curriculum_promote,
                        checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress)
     try:
         final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]],

@@ -28,9 +28,10 @@ WINDOW = 100
 """Success rate and return are over the last WINDOW finished training episodes (per task: of that task)."""
 
 
-def columns(tasks: list[str] | None) -> tuple[str, ...]:
-    """metrics.csv's columns: multitask runs add ``success_<task>`` per task."""
-    return COLUMNS + tuple(f"success_{t}" for t in dict.fromkeys(tasks or []))
+def columns(tasks: list[str] | None, curriculum: bool = False) -> tuple[str, ...]:
+    """metrics.csv's columns: multitask runs add ``success_<task>`` per task, a goal curriculum ``goal_scale``
+    (the success rate is then at that fraction of the goal)."""
+    return COLUMNS + tuple(f"success_{t}" for t in dict.fromkeys(tasks or [])) + (("goal_scale",) if curriculum else ())
 
 
 def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
@@ -52,6 +53,8 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
     for c in m:
         if c.startswith("success_") and c != "success_rate":
             a.plot(m["step"], m[c], lw=0.9, label=c.removeprefix("success_"))
+    if "goal_scale" in m:
+        a.plot(m["step"], m["goal_scale"], color="0.4", ls="--", lw=0.9, label="goal scale (curriculum)")
     if len(m) > len(COLUMNS):
         a.legend(fontsize=7)
     a.set(xlabel="environment steps", ylabel=f"success rate (last {WINDOW} episodes)", ylim=(-0.02, 1.02))
@@ -66,11 +69,12 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
 
 class ExpertMonitor(BaseCallback):
     def __init__(self, run: Path, cfg, export: Callable[[Path], None], start_dir: Path | None = None,
-                 env_tasks: list[str] | None = None):
+                 env_tasks: list[str] | None = None, curriculum=None):
         super().__init__()
         self.run, self.cfg, self.export = Path(run), cfg, export
         self.env_tasks = env_tasks
-        self.columns = columns(env_tasks)
+        self.curriculum = curriculum
+        self.columns = columns(env_tasks, curriculum is not None)
         self.returns: deque[float] = deque(maxlen=WINDOW)
         self.lengths: deque[float] = deque(maxlen=WINDOW)
         self.successes: deque[float] = deque(maxlen=WINDOW)
@@ -90,6 +94,8 @@ class ExpertMonitor(BaseCallback):
             self.successes.extend(state["successes"])
             for t, values in state.get("task_successes", {}).items():
                 self.task_successes.setdefault(t, deque(maxlen=WINDOW)).extend(values)
+            if curriculum is not None and "curriculum" in state:
+                curriculum.load(state["curriculum"])
             self._cut_metrics(state["step"])
         self._t0 = time.perf_counter()
 
@@ -121,6 +127,8 @@ class ExpertMonitor(BaseCallback):
         return self.wall0 + time.perf_counter() - self._t0
 
     def _on_training_start(self) -> None:
+        if self.curriculum is not None:
+            self.training_env.env_method("set_goal_scale", self.curriculum.scale)
         self.last_ckpt = self.num_timesteps
         self._steps_rollout = self.num_timesteps
         if self.cfg.progress and sys.stderr.isatty():
@@ -141,6 +149,8 @@ class ExpertMonitor(BaseCallback):
                 self.returns.append(float(info["episode"]["r"]))
                 self.lengths.append(float(info["episode"]["l"]))
                 self.successes.append(float(bool(info.get("is_success", False))))
+                if self.curriculum is not None:
+                    self.curriculum.record(self.successes[-1])
                 if self.env_tasks:
                     self.task_successes[self.env_tasks[i]].append(self.successes[-1])
         if self._bar is not None:
@@ -155,6 +165,14 @@ class ExpertMonitor(BaseCallback):
                "success_rate": _mean(self.successes), "return_mean": _mean(self.returns),
                "length_mean": _mean(self.lengths), "steps_per_s": round(rate, 1), "wall_s": round(self.wall(), 1)}
         row.update({f"success_{t}": _mean(v) for t, v in self.task_successes.items()})
+        if self.curriculum is not None:
+            row["goal_scale"] = self.curriculum.scale
+            self.logger.record("expert/goal_scale", self.curriculum.scale)
+            if self.curriculum.update():
+                self.training_env.env_method("set_goal_scale", self.curriculum.scale)
+                if self.cfg.progress:
+                    print(f"{self.cfg.task}: step {self.num_timesteps}: goal scale raised to {self.curriculum.scale:g}",
+                          flush=True)
         self._write_rows([row])
         for k in ("success_rate", "return_mean", "length_mean", *(f"success_{t}" for t in self.task_successes)):
             if not np.isnan(row[k]):
@@ -186,6 +204,8 @@ class ExpertMonitor(BaseCallback):
         state = {"step": step, "episodes": self.episodes, "wall_s": self.wall(), "returns": list(self.returns),
                  "lengths": list(self.lengths), "successes": list(self.successes),
                  "task_successes": {t: list(v) for t, v in self.task_successes.items()}}
+        if self.curriculum is not None:
+            state["curriculum"] = self.curriculum.state()
         (tmp / "resume" / "state.json").write_text(json.dumps(state), encoding="utf-8")
         if path.exists():
             shutil.rmtree(path)

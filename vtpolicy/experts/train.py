@@ -79,6 +79,21 @@ class ExpertConfig:
     subprocess: bool = True
     init: str | None = None
     """A policy (run or directory) whose actor PPO starts from (the IL + RL baseline); pinned at creation."""
+    goal_curriculum: float | None = None
+    """Start success at this fraction of the task's goal, raised by ``curriculum_step`` whenever
+    ``curriculum_promote`` of the last ``curriculum_window`` training episodes at the current fraction succeed
+    (:mod:`vtpolicy.experts.curriculum`); None: the full goal throughout."""
+    curriculum_step: float = 0.1
+    curriculum_promote: float = 0.5
+    curriculum_window: int = 100
+
+    def curriculum(self):
+        from vtpolicy.experts.curriculum import GoalCurriculum
+
+        if self.goal_curriculum is None:
+            return None
+        return GoalCurriculum(self.goal_curriculum, self.curriculum_step, self.curriculum_promote,
+                              self.curriculum_window)
 
     @property
     def tasks(self) -> list[str]:
@@ -181,7 +196,10 @@ def policy_config(cfg: ExpertConfig, features: Features, env_kwargs: dict, norm)
                      "envs": cfg.envs, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
                      "n_epochs": cfg.n_epochs, "lr": cfg.lr, "gamma": cfg.gamma, "gae_lambda": cfg.gae_lambda,
                      "clip_range": cfg.clip_range, "ent_coef": cfg.ent_coef, "log_std_init": cfg.log_std_init,
-                     "init": cfg.init},
+                     "init": cfg.init, **({"goal_curriculum": {"start": cfg.goal_curriculum, "step": cfg.curriculum_step,
+                                                                "promote": cfg.curriculum_promote,
+                                                                "window": cfg.curriculum_window}}
+                                          if cfg.goal_curriculum is not None else {})},
     }
 
 
@@ -234,6 +252,7 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
         raise ValueError(f"--task all: --envs {cfg.envs} must be a multiple of {len(cfg.tasks)} (as many envs per task)")
     if cfg.init and not resume:  # a policy that does not fit fails before the run directory is made
         load_init(cfg, _features(cfg))
+    cfg.curriculum()  # bad curriculum values fail before the run directory is made
     cfg = prepare_run(cfg, resume, overwrite, steps_given)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
@@ -276,7 +295,8 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
         if start is not None and remaining <= 0:
             return start  # already trained this far
         cb = monitor.ExpertMonitor(out, cfg, export, start_dir=start,
-                                   env_tasks=vecenv.env_tasks(cfg.tasks, cfg.envs) if cfg.multitask else None)
+                                   env_tasks=vecenv.env_tasks(cfg.tasks, cfg.envs) if cfg.multitask else None,
+                                   curriculum=cfg.curriculum())
         ppo.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False, progress_bar=False)
         cb.checkpoint()  # after learn: includes the last rollout's update
         return policy_io.resolve(out)

@@ -61,6 +61,11 @@ def test_a_shipped_expert_acts_and_eval_runs_it_under_its_joint_speed(monkeypatc
     [episode] = rollout.run(policy, rollout.plan(["lever"], ["train"], [0], 1), rollout.RolloutOptions(envs=1))
     assert seen and seen[0]["max_joint_speed"] == speed
     assert episode.success and episode.steps < 300
+    # the speeds evaluation reports: the lever moved, and no joint went much past the limit (the PD servo
+    # overshoots its rate-limited target by up to ~1.5x, test_envs measures it)
+    assert episode.peak_part_speed > 0.0 and 0.0 < episode.peak_hand_speed < 1.6 * speed
+    row = episode.row()
+    assert row["peak_part_speed"] == pytest.approx(episode.peak_part_speed, abs=1e-4)
 
 
 def _eval_dir(tmp_path: Path, policy_dir: Path, name: str = "ev") -> Path:

@@ -197,8 +197,8 @@ class DexTaskEnv(gym.Env):
     part + success_bonus on success − fail_penalty on failure``; each task defines progress and
     success (a physical test of the object, never of the reward). Success terminates
     (``terminate_on_success``); failure (a dropped object) terminates; running out of steps truncates
-    -- it is a time-out, never a terminal state. ``info``: ``is_success``, ``progress`` and
-    ``touching`` (a hand geom in contact with the part this step).
+    -- it is a time-out, never a terminal state. ``info``: ``is_success``, ``progress``, ``touching`` (a
+    hand geom in contact with the part this step), ``part_speed`` and ``hand_speed`` (:meth:`part_speed`).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 60}
@@ -374,6 +374,12 @@ class DexTaskEnv(gym.Env):
     def _failed(self) -> bool:
         return False
 
+    def part_speed(self) -> float:
+        """How fast the part moves now: its angular speed (rad/s; articulated tasks: its joint's speed, rad/s
+        or m/s for a slide). In ``info`` of every step, with ``hand_speed`` (the fastest hand joint, rad/s)."""
+        w = self._part_cvel[:3].tolist()
+        return math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+
     def _is_success(self, progress: float) -> bool:
         """Called after :meth:`_progress`; ``self._touching`` holds this step's hand-part contact."""
         return progress > self.success_threshold * self._goal_scale
@@ -481,7 +487,8 @@ class DexTaskEnv(gym.Env):
             reward -= self.fail_penalty
         terminated = (success and self.config.terminate_on_success) or failed
         truncated = not terminated and self._elapsed >= self._episode_steps
-        info = {"is_success": success, "progress": progress, "touching": touching}
+        info = {"is_success": success, "progress": progress, "touching": touching, "part_speed": self.part_speed(),
+                "hand_speed": float(np.abs(self._qvel if self._qvel_view else d.qvel[self._hand_dadr]).max())}
         return self._observation(), reward, terminated, truncated, info
 
     def _observation(self) -> dict[str, Any]:

@@ -31,10 +31,15 @@ class ArticulatedTask(DexTaskEnv):
         add_shape(spec.body(OBJECT_PART), variant, base_z=self.part_base_z)
 
     def _index_task(self) -> None:
-        self._joint_qadr = int(self.model.jnt_qposadr[self.model.joint("object/joint").id])
+        joint = self.model.joint("object/joint").id
+        self._joint_qadr = int(self.model.jnt_qposadr[joint])
+        self._joint_dadr = int(self.model.jnt_dofadr[joint])
 
     def _progress(self) -> float:
         return float(self.data.qpos[self._joint_qadr])
+
+    def part_speed(self) -> float:
+        return abs(float(self.data.qvel[self._joint_dadr]))
 
     def set_progress(self, value: float) -> None:
         """Put the part at ``value`` along its joint (tests, demonstrations of success)."""

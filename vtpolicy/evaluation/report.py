@@ -2,7 +2,9 @@
 
 Per policy run, task and object split: success rate as the mean over evaluation seeds with its standard
 error across seeds; success completion time (mean duration of the successful episodes, the episode length
-when none succeeds, as in the paper); mean return. Several runs of one configuration (the paper's training
+when none succeeds, as in the paper); mean return; how fast things moved (the median over episodes of
+each episode's peak part speed, and the fastest hand joint of any episode, at control steps: the speeds
+a real hand would have to reach). Several runs of one configuration (the paper's training
 seeds) are aggregated as the mean over runs with the standard deviation across runs.
 """
 
@@ -36,8 +38,16 @@ def per_run(df: pd.DataFrame, episode_steps: int | dict[str, int]) -> pd.DataFra
         rows.append({"config": config, "policy": policy, "task": task, "split": split, "seeds": len(by_seed),
                      "episodes": len(g), "success": float(by_seed.mean()), "success_se": se,
                      "completion_steps": steps, "completion_s": steps / CONTROL_HZ,
-                     "mean_return": float(g["return"].mean())})
+                     "mean_return": float(g["return"].mean()), **_speeds(g)})
     return pd.DataFrame(rows)
+
+
+def _speeds(g: pd.DataFrame) -> dict[str, float]:
+    """The median over episodes of each episode's peak part speed, and the fastest hand joint of any."""
+    if "peak_part_speed" not in g:
+        return {}
+    return {"part_speed_peak_median": float(g["peak_part_speed"].median()),
+            "hand_speed_peak_max": float(g["peak_hand_speed"].max())}
 
 
 def across_runs(runs: pd.DataFrame) -> pd.DataFrame:
@@ -51,7 +61,10 @@ def across_runs(runs: pd.DataFrame) -> pd.DataFrame:
                      "episodes": int(g["episodes"].sum()), "success": float(g["success"].mean()),
                      "success_se": float(np.sqrt((se ** 2).sum()) / n) if se.notna().all() else float("nan"),
                      "success_std_runs": float(g["success"].std(ddof=1)) if n > 1 else float("nan"),
-                     "completion_s": float(g["completion_s"].mean()), "mean_return": float(g["mean_return"].mean())})
+                     "completion_s": float(g["completion_s"].mean()), "mean_return": float(g["mean_return"].mean()),
+                     **({"part_speed_peak_median": float(g["part_speed_peak_median"].median()),
+                         "hand_speed_peak_max": float(g["hand_speed_peak_max"].max())}
+                        if "part_speed_peak_median" in g else {})})
     return pd.DataFrame(rows)
 
 

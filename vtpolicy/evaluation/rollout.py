@@ -45,6 +45,10 @@ class Episode:
     steps: int
     ret: float
     video: str | None = None
+    peak_part_speed: float = float("nan")
+    """The fastest the part moved in the episode (rad/s; the lever m/s), at control steps."""
+    peak_hand_speed: float = float("nan")
+    """The fastest any hand joint moved in the episode (rad/s), at control steps."""
 
     def row(self) -> dict[str, Any]:
         light = dict(self.job.lighting)
@@ -52,7 +56,8 @@ class Episode:
                 "seed": self.job.seed, "episode": self.job.episode, "reset_seed": self.job.reset_seed,
                 "success": int(self.success), "steps": self.steps, "return": round(self.ret, 4),
                 "azimuth": light.get("azimuth"), "elevation": light.get("elevation"),
-                "intensity": light.get("intensity"), "video": self.video}
+                "intensity": light.get("intensity"), "video": self.video,
+                "peak_part_speed": round(self.peak_part_speed, 4), "peak_hand_speed": round(self.peak_hand_speed, 4)}
 
 
 def plan(tasks: list[str], splits: list[str], seeds: list[int], episodes: int,
@@ -127,6 +132,7 @@ def _chunk(policy, envs, jobs: list[Job], n: int, record: bool) -> list[Episode]
     live = np.zeros(n, bool)
     live[:len(jobs)] = True
     ret, steps, success = np.zeros(n), np.zeros(n, int), np.zeros(n, bool)
+    part, hand = np.zeros(n), np.zeros(n)
     frames: list[np.ndarray] = []
     while live.any():
         if record and live[0]:
@@ -134,11 +140,15 @@ def _chunk(policy, envs, jobs: list[Job], n: int, record: bool) -> list[Episode]
         obs, reward, terminated, truncated, info = envs.step(policy.act(obs))
         ret[live] += reward[live]
         steps[live] += 1
+        if "part_speed" in info:  # a policy's own env may not report speeds
+            np.maximum(part, np.where(live, info["part_speed"], 0.0), out=part)
+            np.maximum(hand, np.where(live, info["hand_speed"], 0.0), out=hand)
         done = (terminated | truncated) & live
         if done.any():
             success[done] = np.asarray(info["is_success"], bool)[done]
             live &= ~done
-    eps = [Episode(j, policy.name, bool(success[k]), int(steps[k]), float(ret[k])) for k, j in enumerate(jobs)]
+    eps = [Episode(j, policy.name, bool(success[k]), int(steps[k]), float(ret[k]), None, float(part[k]), float(hand[k]))
+           for k, j in enumerate(jobs)]
     if record:
         eps[0].video = frames  # type: ignore[assignment]  # replaced by the file name in _write_video
     return eps

@@ -50,13 +50,15 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vtdata import latest
+from vtdata.latest import LATEST
+
 ENTRY = {"vtdata": "vtdata.cli", "vtmae": "vtmae.cli", "vtpolicy": "vtpolicy.cli", "python": None}
 REDO = {("vtdata", "ingest"): "--force", ("vtmae", "train"): "--overwrite",
         ("vtpolicy", "train-expert"): "--overwrite", ("vtpolicy", "distill"): "--overwrite"}
 """What --force adds to a command so that it starts afresh instead of appending or refusing."""
 RESUME = {("vtmae", "train"): "--resume", ("vtpolicy", "train-expert"): "--resume"}
 """What continues a started run of these commands (one whose folder has latest.json)."""
-LATEST = "latest.json"  # a vtmae or vtpolicy run folder names its newest complete checkpoint in it
 
 
 @dataclass
@@ -163,12 +165,10 @@ def output_problem(path: Path) -> str | None:
     if (path / "manifest.json").is_file():
         return _store_problem(path)
     if (path / LATEST).is_file():
-        try:
-            doc = json.loads((path / LATEST).read_text(encoding="utf-8"))
-            named = doc.get("checkpoint") or doc.get("policy")
-        except (ValueError, AttributeError):
+        named = latest.named(path)
+        if named is None:
             return f"{path / LATEST} is unreadable"
-        if named and not (path / named).exists():
+        if not (path / named).exists():
             return f"{path / LATEST} names {named}, which is missing"
         return None
     if not any(path.iterdir()):

@@ -141,7 +141,7 @@ def test_bad_policy_runs_are_refused_with_the_field_named(expert, tmp_path):
     shutil.copytree(src, tmp_path / "outside")  # a real policy, but outside the run
     for name in ("../outside", str(tmp_path / "outside")):
         (run / "latest.json").write_text(json.dumps({"policy": name}))
-        with pytest.raises(policy_io.PolicyError, match="not a policy directory inside the run"):
+        with pytest.raises(policy_io.PolicyError, match="outside the run folder"):
             vtpolicy.load(run)
     (run / "latest.json").write_text(json.dumps({"policy": 7}))
     with pytest.raises(policy_io.PolicyError, match="latest.json"):

@@ -30,10 +30,11 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from vtdata import latest
+from vtdata.latest import LATEST
 from vtmae.model import FusionMAE, MAEConfig
 from vtmae.weights import check_shapes, load_checked, meta_shapes
 
-LATEST = "latest.json"
 LIMITS = {"image_size": 1024, "patch_size": 64, "in_chans": 4, "embed_dim": 4096, "depth": 64, "num_heads": 64,
           "decoder_embed_dim": 4096, "decoder_depth": 64, "decoder_num_heads": 64, "num_tactile": 4096,
           "mlp_ratio": 16}
@@ -170,7 +171,7 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config: MAEConfig,
 
 
 def mark_latest(run: str | Path, checkpoint: Path) -> None:
-    _write_json(Path(run) / LATEST, {"checkpoint": str(Path(checkpoint).relative_to(run))})
+    latest.mark_latest(run, checkpoint, "checkpoint")
 
 
 def resolve(path: str | Path) -> Path:
@@ -181,16 +182,9 @@ def resolve(path: str | Path) -> Path:
                               f"a run folder with {LATEST})")
     if (path / "model.safetensors").is_file():
         return path
-    if (path / LATEST).is_file():
-        name = _read_json(path / LATEST).get("checkpoint")
-        if not isinstance(name, str):
-            raise CheckpointError(f"{path}/{LATEST}: expected a 'checkpoint' entry (a path inside the run)")
-        ckpt = (path / name).resolve()
-        if path.resolve() not in ckpt.parents:
-            raise CheckpointError(f"{path}/{LATEST} names {name!r}, which is outside the run folder")
-        if (ckpt / "model.safetensors").is_file():
-            return ckpt
-        raise CheckpointError(f"{path}/{LATEST} names {ckpt}, which has no model.safetensors")
+    ckpt = latest.read_latest(path, "checkpoint", "model.safetensors", CheckpointError)
+    if ckpt is not None:
+        return ckpt
     raise CheckpointError(f"{path}: neither a checkpoint (model.safetensors) nor a run directory ({LATEST})")
 
 

@@ -24,13 +24,15 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
+from vtdata import latest
 from vtdata.contract import validator
+from vtdata.latest import LATEST
 from vtdata.tasks import task_names
 from vtmae.weights import load_checked, meta_shapes
 from vtpolicy.features import Features
 from vtpolicy.nets import MLP
 
-POLICY_JSON, WEIGHTS, PROVENANCE, LATEST = "policy.json", "policy.safetensors", "provenance.json", "latest.json"
+POLICY_JSON, WEIGHTS, PROVENANCE = "policy.json", "policy.safetensors", "provenance.json"
 _PACKAGES = ("vtdex", "torch", "numpy", "mujoco", "gymnasium", "stable_baselines3", "timm", "safetensors")
 
 
@@ -97,16 +99,8 @@ def resolve(path: str | Path) -> Path:
     path = Path(path)
     if (path / POLICY_JSON).is_file():
         return path
-    if (path / LATEST).is_file():
-        try:
-            name = json.loads((path / LATEST).read_text(encoding="utf-8"))["policy"]
-        except (ValueError, KeyError, TypeError):
-            name = None
-        if not isinstance(name, str):
-            raise PolicyError(f"{path}/{LATEST}: expected a JSON object with a 'policy' entry (a relative path)")
-        target = (path / name).resolve()
-        if path.resolve() not in target.parents or not (target / POLICY_JSON).is_file():
-            raise PolicyError(f"{path}/{LATEST} names {name!r}, which is not a policy directory inside the run")
+    target = latest.read_latest(path, "policy", POLICY_JSON, PolicyError)
+    if target is not None:
         return target
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such policy run")
@@ -114,10 +108,7 @@ def resolve(path: str | Path) -> Path:
 
 
 def mark_latest(run: str | Path, policy_dir: Path) -> None:
-    run = Path(run)
-    tmp = run / (LATEST + ".tmp")
-    tmp.write_text(json.dumps({"policy": str(Path(policy_dir).relative_to(run))}), encoding="utf-8")
-    os.replace(tmp, run / LATEST)
+    latest.mark_latest(run, policy_dir, "policy")
 
 
 class Policy:

@@ -17,7 +17,6 @@ value of the wrong shape fails that recording with one line instead of the store
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 
@@ -87,10 +86,6 @@ class SessionRecord:
 def record_columns() -> list[str]:
     """The ``sessions`` columns a record carries, in schema order."""
     return [name for name in table_schema("sessions").names if name not in WRITER_COLUMNS]
-
-
-def record_fields() -> list[str]:
-    return [f.name for f in dataclasses.fields(SessionRecord)]
 
 
 def _json_kind(value) -> str:

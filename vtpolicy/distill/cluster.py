@@ -12,13 +12,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 
-def task_episodes_ray(student, experts: dict, tasks: list[str], args: tuple, progress: Callable[[int], None] | None,
-                      address: str | None):
-    """The episodes of each of ``tasks`` (``args`` as :func:`~vtpolicy.distill.collect.task_episodes`
-    takes them after the task), yielded in the order of ``tasks``."""
+def task_episodes_ray(task_episodes: Callable, student, experts: dict, tasks: list[str], args: tuple,
+                      progress: Callable[[int], None] | None, address: str | None):
+    """The episodes of each of ``tasks`` by ``task_episodes`` (:func:`vtpolicy.distill.collect.task_episodes`,
+    passed in so that this module never imports the one that calls it; ``args`` as it takes them after the
+    task), yielded in the order of ``tasks``."""
     import ray
 
-    from vtpolicy.distill.collect import task_episodes
     from vtpolicy.evaluation.cluster import cluster
 
     with cluster(address):

@@ -86,7 +86,7 @@ def collect_round(student, experts: dict, store: Path, round_: int, beta: float,
         if ray or ray_address:
             from vtpolicy.distill.cluster import task_episodes_ray
 
-            per_task = task_episodes_ray(student, experts, tasks, args, progress, ray_address)
+            per_task = task_episodes_ray(task_episodes, student, experts, tasks, args, progress, ray_address)
         else:
             per_task = (task_episodes(student, experts[t], t, *args, progress=progress) for t in tasks)
         for task, eps in zip(tasks, per_task):

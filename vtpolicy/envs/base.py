@@ -171,12 +171,6 @@ def _palm_in_mount() -> np.ndarray:
     return data.xmat[mount].reshape(3, 3).T @ (data.geom_xpos[palm] - data.xpos[mount])
 
 
-def yaw_of(q: np.ndarray) -> float:
-    """Rotation about the world z axis of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def wrap(angle: float) -> float:
     """An angle wrapped into [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi

@@ -162,7 +162,9 @@ def output_problem(path: Path) -> str | None:
         return f"{path} is missing"
     if not path.is_dir():
         return None
-    if (path / "manifest.json").is_file():
+    from vtdata.store.manifest import MANIFEST
+
+    if (path / MANIFEST).is_file():
         return _store_problem(path)
     if (path / LATEST).is_file():
         named = latest.named(path)

@@ -273,7 +273,9 @@ def mirror(url: str, manifest_bytes: bytes, doc: dict) -> Path:
     tag = hashlib.sha1(url.encode()).hexdigest()[:12]
     root = cache_root() / "mirrors" / f"{tag}-{os.getpid()}-{secrets.token_hex(4)}"  # this run's: the caller removes it
     root.mkdir(parents=True)
-    (root / "manifest.json").write_bytes(manifest_bytes)
+    from vtdata.store.manifest import MANIFEST  # manifest.py imports this module: the name is read here
+
+    (root / MANIFEST).write_bytes(manifest_bytes)
     fs, base = filesystem(url)
     for entry in [*doc.get("shards", []), *doc.get("tables", [])]:
         name = str(entry.get("name", ""))
@@ -306,7 +308,9 @@ class Publisher:
             upload(self.staging / entry["name"], join(self.url, entry["name"]))
         if os.environ.get(FAULT_ENV) == "before-manifest":
             os._exit(137)
-        put(join(self.url, "manifest.json"), json_bytes(manifest))
+        from vtdata.store.manifest import MANIFEST
+
+        put(join(self.url, MANIFEST), json_bytes(manifest))
         for entry in new:
             self.uploaded.add((entry["name"], entry["sha256"]))
             (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here

@@ -227,9 +227,10 @@ def _round_store(out: Path, r: int, student, experts, cfg: DistillConfig, episod
 
 
 def _store_entry(store: Path) -> dict:
+    from vtdata.store.manifest import MANIFEST
     from vtpolicy.features import sha256_of
 
-    return {"store": str(store), "manifest_sha256": sha256_of(store / "manifest.json")}
+    return {"store": str(store), "manifest_sha256": sha256_of(store / MANIFEST)}
 
 
 def _bar(cfg: DistillConfig, total: int, desc: str, unit: str):

@@ -214,10 +214,12 @@ def encoder_stores(ref) -> list[dict]:
         data = json.loads((run / "train_config.json").read_text(encoding="utf-8")).get("data", [])
     except (OSError, ValueError):
         return []
+    from vtdata.store.manifest import MANIFEST
+
     data = [data] if isinstance(data, str) else data  # runs before multi-store --data kept one path
     out = []
     for store in data:
-        manifest = Path(store) / "manifest.json"
+        manifest = Path(store) / MANIFEST
         out.append({"store": str(store), "manifest_sha256": sha256_of(manifest) if manifest.is_file() else None})
     return out
 

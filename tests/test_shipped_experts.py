@@ -35,6 +35,7 @@ def test_every_shipped_expert_loads_is_small_and_carries_its_evaluation():
         assert sum((d / f).stat().st_size for f in FILES) < MAX_BYTES
         ev = json.loads((d / EVAL_JSON).read_text())
         assert ev["policies"] == [d.name] and len(ev["seeds"]) >= 4 and ev["episodes"] >= 10
+        assert ev["shipped_from"]["step"] > 0  # the checkpoint it came from
         train = [r for r in ev["results"] if r["task"] == d.name and r["split"] == "train"]
         assert len(train) == 1 and train[0]["episodes"] == len(ev["seeds"]) * ev["episodes"]
         prov = json.loads((d / policy_io.PROVENANCE).read_text())
@@ -90,7 +91,8 @@ def test_ship_refuses_another_policys_evaluation_and_never_replaces_other_files(
     ev = _eval_dir(tmp_path, lever)
     assert ship(lever, ev, out) == out
     assert vtpolicy.load(out).tasks == ["lever"]
-    assert json.loads((out / EVAL_JSON).read_text())["policies"] == ["lever"]
+    shipped = json.loads((out / EVAL_JSON).read_text())
+    assert shipped["policies"] == ["lever"] and shipped["shipped_from"] == {"policy": str(lever), "step": None}
     assert "| `lever` | lever | state |" in (tmp_path / "experts.md").read_text()
     with pytest.raises(ShipError, match="exists: pass --overwrite"):
         ship(lever, ev, out)

@@ -49,13 +49,14 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
     plt = pyplot()
     m = read_metrics(metrics_csv)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
-    a.plot(m["step"], m["success_rate"], color="tab:green", label="all" if len(m) > len(COLUMNS) else None)
+    per_task = [c for c in m if c.startswith("success_") and c != "success_rate"]
+    a.plot(m["step"], m["success_rate"], color="tab:green", label="all" if per_task else "success")
     for c in m:
         if c.startswith("success_") and c != "success_rate":
             a.plot(m["step"], m[c], lw=0.9, label=c.removeprefix("success_"))
     if "goal_scale" in m:
         a.plot(m["step"], m["goal_scale"], color="0.4", ls="--", lw=0.9, label="goal scale (curriculum)")
-    if len(m) > len(COLUMNS):
+    if per_task or "goal_scale" in m:
         a.legend(fontsize=7)
     a.set(xlabel="environment steps", ylabel=f"success rate (last {WINDOW} episodes)", ylim=(-0.02, 1.02))
     b.plot(m["step"], m["return_mean"], color="tab:blue")

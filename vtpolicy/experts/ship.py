@@ -57,6 +57,8 @@ def ship(policy: str | Path, evaluation: str | Path, out: str | Path, overwrite:
     for f in FILES:
         shutil.copyfile(src / f, tmp / f)
     summary["policies"] = [out.name]
+    step = src.name.removeprefix("step_")
+    summary["shipped_from"] = {"policy": str(src), "step": int(step) if step.isdigit() else None}
     for row in summary.get("results", []):
         row["config"] = out.name
     (tmp / EVAL_JSON).write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
@@ -88,7 +90,8 @@ def write_index(root: str | Path) -> Path:
         res, task = ev.get("results", []), c["tasks"][0]
         speed = c["env"].get("max_joint_speed")
         kb = sum((d / f).stat().st_size for f in FILES) / 1000
-        rows.append(f"| `{d.name}` | {', '.join(c['tasks'])} | {c['obs']['type']} | {c['training']['steps']:,} | "
+        steps = (ev.get("shipped_from") or {}).get("step") or c["training"]["steps"]  # a run stopped early: its checkpoint's
+        rows.append(f"| `{d.name}` | {', '.join(c['tasks'])} | {c['obs']['type']} | {steps:,} | "
                     f"{c['training']['seed']} | {'none' if speed is None else f'{speed:g} rad/s'} | "
                     f"{_cell(res, task, 'train')} | {_cell(res, task, 'heldout')} | "
                     f"{','.join(map(str, ev.get('seeds', [])))} × {ev.get('episodes', '–')} | {kb:.0f} kB | "
@@ -98,7 +101,7 @@ def write_index(root: str | Path) -> Path:
             f"`vtpolicy distill --experts {root.as_posix()}/*`. Success ± SE over the evaluation seeds "
             "(deterministic actions, randomisation off); each folder's `evaluation.md` has the full table and "
             "`provenance.json` the commit and packages it was trained with.\n\n"
-            "| expert | task | obs | steps | seed | joint speed limit | train objects | held-out objects | "
+            "| expert | task | obs | steps trained | seed | joint speed limit | train objects | held-out objects | "
             "eval seeds × episodes | size | trained by |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
             + "\n".join(rows) + "\n")
     index = root.with_name(root.name + ".md")

@@ -481,8 +481,9 @@ class DexTaskEnv(gym.Env):
             reward -= self.fail_penalty
         terminated = (success and self.config.terminate_on_success) or failed
         truncated = not terminated and self._elapsed >= self._episode_steps
+        qvel = (self._qvel if self._qvel_view else d.qvel[self._hand_dadr]).tolist()  # no numpy max: see above
         info = {"is_success": success, "progress": progress, "touching": touching, "part_speed": self.part_speed(),
-                "hand_speed": float(np.abs(self._qvel if self._qvel_view else d.qvel[self._hand_dadr]).max())}
+                "hand_speed": max(max(qvel), -min(qvel))}
         return self._observation(), reward, terminated, truncated, info
 
     def _observation(self) -> dict[str, Any]:

@@ -291,6 +291,17 @@ def test_a_flicked_part_stops_well_short_of_success(task, kick, limit):
     assert abs(d.qvel[dof]) < 1e-3  # at rest
 
 
+def _expected_reward(env, info, gain: float, touched: bool) -> float:
+    """The step's reward recomputed from the model: −reach + Δprogress when touching at the start (``touched``)
+    or the end of the step or on a loss, + the success bonus, − the failure penalty (no upright term)."""
+    tips = env.data.site_xpos[env._tips]
+    reach = np.linalg.norm(tips - env.data.xpos[env._part], axis=1).mean()
+    counts = info["touching"] or touched or gain < 0
+    expect = -env.reach_weight * reach + (env.progress_weight * gain if counts else 0.0)
+    expect += env.success_bonus if info["is_success"] else 0.0
+    return expect - (env.fail_penalty if env._failed() else 0.0)
+
+
 def test_progress_pays_while_touching():
     from vtpolicy.scripted import ScriptedHand
 
@@ -301,14 +312,9 @@ def test_progress_pays_while_touching():
     for _ in range(300):
         prev = env._progress_value
         obs, reward, terminated, truncated, info = env.step(hand(obs))
-        tips = env.data.site_xpos[env._tips]
-        reach = np.linalg.norm(tips - env.data.xpos[env._part], axis=1).mean()
         gain = info["progress"] - prev
-        counts = info["touching"] or touched or gain < 0  # touching at the start or the end of the step
+        assert reward == pytest.approx(_expected_reward(env, info, gain, touched), abs=1e-9)
         touched = info["touching"]
-        expect = -env.reach_weight * reach + (env.progress_weight * gain if counts else 0.0)
-        expect += env.success_bonus if info["is_success"] else 0.0
-        assert reward == pytest.approx(expect, abs=1e-9)
         paid += info["touching"] and gain > 0
         if terminated or truncated:
             break
@@ -479,17 +485,11 @@ def test_tabletop_reward_has_the_upright_term():
     for _ in range(120):
         prev = env._progress_value
         obs, reward, terminated, truncated, info = env.step(hand(obs))
-        tips = env.data.site_xpos[env._tips]
-        reach = np.linalg.norm(tips - env.data.xpos[env._part], axis=1).mean()
-        gain = info["progress"] - prev
-        counts = info["touching"] or touched or gain < 0
-        touched = info["touching"]
         term = -env.tilt_weight * (env.tilt - tilt_prev)
         shaped, tilt_prev, moved = shaped + term, env.tilt, max(moved, abs(term))
-        expect = -env.reach_weight * reach + (env.progress_weight * gain if counts else 0.0) + term
-        expect += env.success_bonus if info["is_success"] else 0.0
-        expect -= env.fail_penalty if env._failed() else 0.0
+        expect = _expected_reward(env, info, info["progress"] - prev, touched) + term
         assert reward == pytest.approx(expect, abs=1e-9)
+        touched = info["touching"]
         if terminated or truncated:
             break
     assert moved > 1e-4 and shaped == pytest.approx(-env.tilt_weight * env.tilt, abs=1e-9)

@@ -51,9 +51,8 @@ def plot_curve(metrics_csv: str | Path, out_png: str | Path, title: str = "") ->
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
     per_task = [c for c in m if c.startswith("success_") and c != "success_rate"]
     a.plot(m["step"], m["success_rate"], color="tab:green", label="all" if per_task else "success")
-    for c in m:
-        if c.startswith("success_") and c != "success_rate":
-            a.plot(m["step"], m[c], lw=0.9, label=c.removeprefix("success_"))
+    for c in per_task:
+        a.plot(m["step"], m[c], lw=0.9, label=c.removeprefix("success_"))
     if "goal_scale" in m:
         a.plot(m["step"], m["goal_scale"], color="0.4", ls="--", lw=0.9, label="goal scale (curriculum)")
     if per_task or "goal_scale" in m:

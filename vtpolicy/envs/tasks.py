@@ -254,7 +254,9 @@ class TabletopReorient(FreeObjectTask):
 
     name = "tabletop_reorient"
     scene = "tabletop_reorient.xml"
-    success_threshold = math.pi - 0.1
+    tolerance: ClassVar[float] = 0.1
+    """Success: |twist| within this (rad) of the goal (π at the full goal)."""
+    success_threshold = math.pi - tolerance
     palm_pos = (0.0, -0.0, 0.13)
     camera_pos = (0.14, 0.15, 0.38)
     camera_target = (0.0, -0.1, 0.02)
@@ -273,8 +275,6 @@ class TabletopReorient(FreeObjectTask):
 
     max_spin: ClassVar[float] = 1.0
     """Success: the object's angular speed (rad/s) is below this (it is at the goal pose, not passing it)."""
-    tolerance: ClassVar[float] = 0.1
-    """Success: |twist| within this (rad) of the goal (π; ``success_threshold`` is π − tolerance)."""
     tilt_weight = 1.0
 
     @property

@@ -42,12 +42,12 @@ def per_run(df: pd.DataFrame, episode_steps: int | dict[str, int]) -> pd.DataFra
     return pd.DataFrame(rows)
 
 
-def _speeds(g: pd.DataFrame) -> dict[str, float]:
-    """The median over episodes of each episode's peak part speed, and the fastest hand joint of any."""
-    if "peak_part_speed" not in g:
+def _speeds(g: pd.DataFrame, part: str = "peak_part_speed", hand: str = "peak_hand_speed") -> dict[str, float]:
+    """The median of the part's peak speeds and the fastest hand joint in ``g`` (episodes, or runs' rows);
+    nothing when ``g`` has no speeds (episodes of an older evaluation)."""
+    if part not in g:
         return {}
-    return {"part_speed_peak_median": float(g["peak_part_speed"].median()),
-            "hand_speed_peak_max": float(g["peak_hand_speed"].max())}
+    return {"part_speed_peak_median": float(g[part].median()), "hand_speed_peak_max": float(g[hand].max())}
 
 
 def across_runs(runs: pd.DataFrame) -> pd.DataFrame:
@@ -62,9 +62,7 @@ def across_runs(runs: pd.DataFrame) -> pd.DataFrame:
                      "success_se": float(np.sqrt((se ** 2).sum()) / n) if se.notna().all() else float("nan"),
                      "success_std_runs": float(g["success"].std(ddof=1)) if n > 1 else float("nan"),
                      "completion_s": float(g["completion_s"].mean()), "mean_return": float(g["mean_return"].mean()),
-                     **({"part_speed_peak_median": float(g["part_speed_peak_median"].median()),
-                         "hand_speed_peak_max": float(g["hand_speed_peak_max"].max())}
-                        if "part_speed_peak_median" in g else {})})
+                     **_speeds(g, "part_speed_peak_median", "hand_speed_peak_max")})
     return pd.DataFrame(rows)
 
 

@@ -4,7 +4,8 @@
 (``GYM_IDS``, e.g. ``gymnasium.make("vtpolicy/BottleCap-v0")``).
 """
 
-from vtpolicy.envs.base import SEG_BACKGROUND, SEG_HAND, SEG_OBJECT, DexTaskEnv, EnvConfig
+from vtpolicy.envs.base import SEG_BACKGROUND, SEG_HAND, SEG_OBJECT, DexTaskEnv
+from vtpolicy.envs.config import EnvConfig
 from vtpolicy.envs.randomization import RandomizationConfig
 from vtpolicy.envs.registry import GYM_IDS, TASKS, make, make_vec, objects, register_all, task_class
 

@@ -1,37 +1,36 @@
-"""The one task base class: hand composition, 60 Hz control, touch, camera, observations, randomisation.
+"""The one task base class: the env loop (reset, step, observations, reward hooks) over the composed model.
 
 A task is a scene in ``assets/scenes/`` plus a small subclass (``vtpolicy.envs.tasks``) that adds its
-procedural object, says how far the task has progressed and when it has succeeded. Everything else --
-composing the Shadow Hand into the scene with ``mujoco.MjSpec``, mapping actions to actuator targets,
-reading the 20 touch pads as one vector, rendering the egocentric camera (``offsamples = 0``),
-gymnasium's terminated/truncated semantics and domain randomisation -- lives here, once.
+procedural object, says how far the task has progressed and when it has succeeded. Here, once: mapping
+actions to actuator targets at 60 Hz, reading the 20 touch pads as one vector, the observation dict,
+the shaped reward and gymnasium's terminated/truncated semantics. Beside it: the options
+(``vtpolicy.envs.config``), composing the hand and camera into the scene (``vtpolicy.envs.scene``), the
+camera's images (``vtpolicy.envs.camera``) and randomisation and lighting (``vtpolicy.envs.randomization``).
 
-Why one ~600-line file: the hot path (``step``, ``_observation``, ``touching``) reads views bound once in
-``_bind_views`` and indices built in ``_index_model``; keeping them beside each other keeps that contract
-visible. The randomisation and lighting methods are the part to move out next (they only touch the model's
-visual fields).
+The hot path (``step``, ``_observation``, ``touching``) reads views bound once in ``_bind_views`` and
+indices built in ``_index_model``; they stay beside each other here to keep that contract visible.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium import spaces
 
 from vtdata.labels import LABEL_BACKGROUND, LABEL_HAND, LABEL_OBJECT
 from vtdata.layout import load_layout
 from vtdata.tasks import task_info, task_names
 from vtpolicy.envs.assets import asset_path
-from vtpolicy.envs.hand import HAND_PREFIX, MOUNT, add_touch_sensors, load_hand_spec
-from vtpolicy.envs.objects import ObjectVariant, Split, select
-from vtpolicy.envs.randomization import RandomizationConfig
+from vtpolicy.envs.camera import EgoCamera
+from vtpolicy.envs.config import EnvConfig
+from vtpolicy.envs.hand import HAND_PREFIX, MOUNT
+from vtpolicy.envs.objects import ObjectVariant, select
+from vtpolicy.envs.randomization import SceneRandomizer
+from vtpolicy.envs.scene import CAMERA, add_camera, attach_hand, set_options
+from vtpolicy.envs.spaces import action_space, observation_space
 
 TASK_ORDER: tuple[str, ...] = tuple(task_names())
 """Task names from ``schemas/tasks.json``; a task's index is its ``task_id`` (the unified policy's one-hot position)."""
@@ -41,139 +40,7 @@ OBJECT_ROOT = "object"
 """Every scene's object (fixture and moving part) is the world child body of this name."""
 OBJECT_PART = "object/part"
 """The moving part whose pose is the task state (the object itself for free-object tasks)."""
-CAMERA = "ego"
-HEADLIGHT = ("ambient", "diffuse", "specular")
-"""The headlight's colours (``model.vis.headlight``): restored at every reset, scaled by light randomisation."""
 FINGERTIPS = ("ff", "mf", "rf", "lf", "th")
-_Q_PALM_UP = (0.0, 0.0, -0.70710678, 0.70710678)  # the package's mount orientation: euler (pi/2, 0, pi)
-
-
-@dataclass
-class EnvConfig:
-    """Per-environment options (every task accepts the same ones)."""
-
-    image_size: int = 128
-    """Side of the square egocentric RGB image; 0 disables the camera (state/touch-only experts)."""
-    render_size: int = 224
-    """Side of ``render()`` / ``render_camera()`` images when the camera is not in the observation."""
-    action_mode: Literal["absolute", "relative"] = "absolute"
-    """``absolute``: [-1, 1] maps linearly onto each actuator's control range. ``relative``: the action
-    moves the current target by up to ``relative_step`` of the range per step."""
-    relative_step: float = 0.05
-    max_joint_speed: float | None = None
-    """Speed limit (rad/s) of every actuator's position target: each control step moves a target by at most
-    this × the control period, so the hand follows a command no faster than a real one's motors
-    (:data:`vtpolicy.envs.hand.SHADOW_JOINT_SPEED` is the Shadow Hand's). None: the target jumps to the
-    action at once (the behaviour of every result before 2026-12-22)."""
-    tactile_threshold: float | None = None
-    """Binary contact = force above this (N); None takes the layout's simulation default (0.01 N). 0.0 is
-    0.0 (any force at all)."""
-    object: str | None = None
-    """Object variant by name; None takes the first object of ``split``."""
-    split: Split = "train"
-    episode_steps: int | None = None
-    """Episode length in control steps (None: the task's length in ``schemas/tasks.json``, 600 for every task)."""
-    terminate_on_success: bool = True
-    reset_noise: float = 0.02
-    """Uniform noise (rad) on the initial hand joint positions."""
-    control_hz: float = 60.0
-    physics_timestep: float = 0.002
-    """Nominal physics step; adjusted down so that an integer number of substeps makes one control step."""
-    record_substeps: bool = False
-    """Keep the touch forces of every physics substep (``last_substep_forces``), for 200 Hz recordings."""
-    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
-    lighting: dict | None = None
-    """Deterministic lighting (for lighting sweeps in evaluation), applied after any randomisation:
-    ``azimuth`` and ``elevation`` (degrees) give the direction *from which* every directional scene light
-    shines (azimuth from world +x towards +y, elevation above the horizontal; a key left out keeps each
-    light's nominal value), ``intensity`` multiplies the nominal diffuse colour of every scene light and
-    the nominal headlight (ambient, diffuse, specular). None: nominal (or randomised) lights."""
-
-    @classmethod
-    def build(cls, config: EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
-        """A config from a config, a dict or defaults, with keyword overrides (unknown keys raise)."""
-        base = dataclasses.asdict(config) if isinstance(config, cls) else dict(config or {})
-        base.update(overrides)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(base) - known
-        if unknown:
-            raise TypeError(f"unknown environment options: {', '.join(sorted(unknown))}")
-        base["randomization"] = RandomizationConfig.from_any(base.get("randomization"))
-        base["lighting"] = _check_lighting(base.get("lighting"))
-        cfg = cls(**base)
-        if cfg.action_mode not in ("absolute", "relative"):
-            raise ValueError(f"action_mode must be 'absolute' or 'relative', got {cfg.action_mode!r}")
-        if cfg.image_size < 0:
-            raise ValueError("image_size must be >= 0")
-        if cfg.max_joint_speed is not None and not cfg.max_joint_speed > 0:
-            raise ValueError(f"max_joint_speed must be a positive speed in rad/s or None, got {cfg.max_joint_speed!r}")
-        return cfg
-
-
-LIGHTING_KEYS = ("azimuth", "elevation", "intensity")
-"""Keys of :attr:`EnvConfig.lighting`."""
-
-
-def _check_lighting(value: dict | None) -> dict | None:
-    """A validated copy of a lighting override (unknown keys and bad values raise, naming them)."""
-    if value is None:
-        return None
-    if not isinstance(value, dict):
-        raise TypeError(f"lighting must be a dict with keys {', '.join(LIGHTING_KEYS)} (or None), got {value!r}")
-    unknown = set(value) - set(LIGHTING_KEYS)
-    if unknown:
-        raise ValueError(f"unknown lighting keys: {', '.join(sorted(map(str, unknown)))}; "
-                         f"known: {', '.join(LIGHTING_KEYS)} (degrees, degrees, multiplier)")
-    out = {}
-    for key, v in value.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"lighting[{key!r}] must be a finite number, got {v!r}")
-        out[key] = float(v)
-    if not -90.0 <= out.get("elevation", 0.0) <= 90.0:
-        raise ValueError(f"lighting['elevation'] must be within [-90, 90] degrees, got {out['elevation']}")
-    if out.get("intensity", 1.0) < 0.0:
-        raise ValueError(f"lighting['intensity'] must be >= 0, got {out['intensity']}")
-    return out
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    out = np.zeros(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
-    return out
-
-
-def _quat_to_mat(q) -> np.ndarray:
-    out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, np.asarray(q, float))
-    return out.reshape(3, 3)
-
-
-def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Quaternion of a MuJoCo camera (looking along its -z, y up) at ``pos`` looking at ``target``."""
-    f = np.asarray(target, float) - np.asarray(pos, float)
-    f /= np.linalg.norm(f)
-    x = np.cross(f, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(-f, x)
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.column_stack([x, y, -f]).ravel())
-    return q
-
-
-@functools.cache
-def _palm_in_mount() -> np.ndarray:
-    """Centre of the palm's collision box in the mount frame (read from the model, not hard-coded)."""
-    model = load_hand_spec().compile()
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    mount = model.body(MOUNT).id
-    palm = model.geom("robot0:C_palm0").id
-    return data.xmat[mount].reshape(3, 3).T @ (data.geom_xpos[palm] - data.xpos[mount])
-
-
-def wrap(angle: float) -> float:
-    """An angle wrapped into [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class DexTaskEnv(gym.Env):
@@ -234,23 +101,13 @@ class DexTaskEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self._index_model()
         self._bind_views()
-        self._nominal = {k: getattr(self.model, k).copy() for k in
-                         ("mat_rgba", "mat_texid", "light_dir", "light_pos", "light_diffuse", "cam_pos", "cam_quat")}
-        head = self.model.vis.headlight
-        self._nominal_headlight = {k: getattr(head, k).copy() for k in HEADLIGHT}
-        n = self.model.nu
-        self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
-        obs = {}
-        if self.config.image_size:
-            s = self.config.image_size
-            obs["image"] = spaces.Box(0, 255, (s, s, 3), np.uint8)
-        obs["tactile"] = spaces.MultiBinary(len(self.layout))
-        obs["tactile_force"] = spaces.Box(0.0, np.inf, (len(self.layout),), np.float32)
-        obs["proprio"] = spaces.Box(-np.inf, np.inf, (2 * len(self._hand_joints),), np.float32)
-        obs["task_id"] = spaces.Discrete(len(TASK_ORDER))
-        obs["state"] = spaces.Box(-np.inf, np.inf, (14,), np.float32)
-        self.observation_space = spaces.Dict(obs)
-        self._renderer: mujoco.Renderer | None = None
+        self._randomizer = SceneRandomizer(self.model, object_mat=self._object_mat, object_textures=self._object_textures,
+                                           scene_lights=self._scene_lights, camera=self._camera)
+        self.action_space = action_space(self.model.nu)
+        self.observation_space = observation_space(self.config.image_size, len(self.layout), len(self._hand_joints),
+                                                   len(TASK_ORDER))
+        self._ego = EgoCamera(self.model, self._camera, self.config.image_size or self.config.render_size,
+                              self._geom_label)
         self._threshold = self._configured_threshold()
         self._episode_steps = self.config.episode_steps or task_info(self.name).episode_steps
         self._dr_rng = np.random.default_rng(0)
@@ -286,24 +143,10 @@ class DexTaskEnv(gym.Env):
     def _compile(self) -> mujoco.MjModel:
         scene = mujoco.MjSpec.from_file(str(asset_path("scenes", self.scene)))
         self._build_object(scene, self.variant)
-        scene.worldbody.add_camera(name=CAMERA, pos=list(self.camera_pos),
-                                   quat=list(look_at(self.camera_pos, self.camera_target)), fovy=55)
-        hand = load_hand_spec()
-        add_touch_sensors(hand, "glove20")
-        mount = hand.body(MOUNT)
-        frame_q = np.array([1.0, 0, 0, 0]) if self.palm_up else np.array([0.0, 0, 1.0, 0])  # pi about y
-        q_total = _quat_mul(frame_q, _Q_PALM_UP)
-        frame_pos = np.asarray(self.palm_pos) - _quat_to_mat(q_total) @ _palm_in_mount()
-        mount.pos = [0.0, 0.0, 0.0]
-        frame = scene.worldbody.add_frame(pos=list(frame_pos), quat=list(frame_q))
-        scene.attach(hand, frame=frame, prefix=HAND_PREFIX)
-        control_dt = 1.0 / self.config.control_hz
-        self._substeps = max(1, round(control_dt / self.config.physics_timestep))
-        scene.option.timestep = control_dt / self._substeps
-        scene.option.iterations = 20
-        size = max(self.config.image_size, self.config.render_size)
-        scene.visual.global_.offwidth = max(640, size)
-        scene.visual.global_.offheight = max(480, size)
+        add_camera(scene, self.camera_pos, self.camera_target)
+        attach_hand(scene, self.palm_pos, self.palm_up)
+        c = self.config
+        self._substeps = set_options(scene, c.control_hz, c.physics_timestep, c.image_size, c.render_size)
         return scene.compile()
 
     def _index_model(self) -> None:
@@ -510,31 +353,13 @@ class DexTaskEnv(gym.Env):
         return obs
 
     # -- rendering ---------------------------------------------------------------------------------
-    def _get_renderer(self) -> mujoco.Renderer:
-        if self._renderer is None:
-            _triton_before_egl()
-            size = self.config.image_size or self.config.render_size
-            self._renderer = mujoco.Renderer(self.model, size, size)
-        return self._renderer
-
     def render_camera(self) -> np.ndarray:
         """The egocentric RGB image (H×W×3 uint8) of the current state."""
-        r = self._get_renderer()
-        r.update_scene(self.data, camera=self._camera)
-        return r.render()
+        return self._ego.rgb(self.data)
 
     def render_segmentation(self) -> np.ndarray:
         """Per-pixel labels (H×W uint8): 0 background, 1 hand, 2 object (MuJoCo segmentation rendering)."""
-        r = self._get_renderer()
-        r.enable_segmentation_rendering()
-        try:
-            r.update_scene(self.data, camera=self._camera)
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-        ids, types = seg[..., 0], seg[..., 1]
-        geom = (types == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
-        return np.where(geom, self._geom_label[np.where(geom, ids, 0)], SEG_BACKGROUND).astype(np.uint8)
+        return self._ego.segmentation(self.data)
 
     def render(self):
         if self.render_mode == "rgb_array":
@@ -542,9 +367,7 @@ class DexTaskEnv(gym.Env):
         return None
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._ego.close()
 
     # -- randomisation -----------------------------------------------------------------------------
     def _configured_threshold(self) -> float:
@@ -552,65 +375,11 @@ class DexTaskEnv(gym.Env):
         return float(self.layout.sim_force_threshold_n if t is None else t)
 
     def _randomize(self) -> None:
-        """Restore the nominal visuals (the model keeps values across resets), then draw this episode's
-        randomisation (see RandomizationConfig), then apply the deterministic lighting override."""
-        m, cfg, rng = self.model, self.config.randomization, self._dr_rng
-        for key, value in self._nominal.items():
-            getattr(m, key)[:] = value
-        head = m.vis.headlight
-        for key, value in self._nominal_headlight.items():
-            getattr(head, key)[:] = value
-        self._threshold = self._configured_threshold()
-        self._pos_noise = self._vel_noise = 0.0
-        if cfg.enabled:
-            self._draw_randomization(cfg, rng)
-        if self.config.lighting is not None:
-            self._apply_lighting(self.config.lighting)
-
-    def _apply_lighting(self, lighting: dict) -> None:
-        m, head = self.model, self.model.vis.headlight
-        scale = lighting.get("intensity", 1.0)
-        for i in self._scene_lights:
-            if m.light_type[i] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL:
-                d = self._nominal["light_dir"][i]
-                d = d / np.linalg.norm(d)  # pointing away from the light: its direction *from* is -d
-                az = math.radians(lighting["azimuth"]) if "azimuth" in lighting else math.atan2(-d[1], -d[0])
-                el = math.radians(lighting["elevation"]) if "elevation" in lighting else math.asin(-d[2])
-                m.light_dir[i] = (-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), -math.sin(el))
-            m.light_diffuse[i] = self._nominal["light_diffuse"][i] * scale
-        for key, value in self._nominal_headlight.items():
-            getattr(head, key)[:] = value * scale
-
-    def _draw_randomization(self, cfg: RandomizationConfig, rng: np.random.Generator) -> None:
-        m = self.model
-        if cfg.object_color:
-            m.mat_rgba[self._object_mat, :3] = rng.uniform(0.1, 1.0, 3)
-        if cfg.object_texture and len(self._object_textures):
-            m.mat_texid[self._object_mat, mujoco.mjtTextureRole.mjTEXROLE_RGB] = rng.choice(self._object_textures)
-        if cfg.light and len(self._scene_lights):
-            for i in self._scene_lights:
-                axis = rng.normal(size=3)
-                q = np.zeros(4)
-                mujoco.mju_axisAngle2Quat(q, axis / np.linalg.norm(axis), rng.uniform(0, cfg.light_tilt))
-                out = np.zeros(3)
-                mujoco.mju_rotVecQuat(out, self._nominal["light_dir"][i], q)
-                m.light_dir[i] = out
-                m.light_diffuse[i] *= rng.uniform(*cfg.light_intensity)
-        if cfg.light:  # the headlight lights the scene too (with no scene light, it is all the light there is)
-            head = m.vis.headlight
-            scale = rng.uniform(*cfg.light_intensity)
-            for key, value in self._nominal_headlight.items():
-                getattr(head, key)[:] = value * scale
-        if cfg.camera_pos_jitter or cfg.camera_rot_jitter:
-            c = self._camera
-            m.cam_pos[c] = self._nominal["cam_pos"][c] + rng.uniform(-1, 1, 3) * cfg.camera_pos_jitter
-            axis = rng.normal(size=3)
-            q = np.zeros(4)
-            mujoco.mju_axisAngle2Quat(q, axis / np.linalg.norm(axis), rng.uniform(0, cfg.camera_rot_jitter))
-            m.cam_quat[c] = _quat_mul(self._nominal["cam_quat"][c], q)
-        self._pos_noise, self._vel_noise = cfg.joint_pos_noise, cfg.joint_vel_noise
-        if cfg.tactile_threshold is not None:
-            self._threshold = float(rng.uniform(*cfg.tactile_threshold))
+        """This episode's randomisation and lighting (:class:`~vtpolicy.envs.randomization.SceneRandomizer`)."""
+        draw = self._randomizer.reset(self.config.randomization, self.config.lighting, self._dr_rng)
+        self._pos_noise, self._vel_noise = draw.joint_pos_noise, draw.joint_vel_noise
+        t = draw.tactile_threshold
+        self._threshold = self._configured_threshold() if t is None else t
 
     @property
     def tactile_threshold(self) -> float:
@@ -619,9 +388,7 @@ class DexTaskEnv(gym.Env):
 
     def camera_matrix(self) -> np.ndarray:
         """Pinhole intrinsics K (3×3) of the egocentric camera at the rendered image size."""
-        size = self.config.image_size or self.config.render_size
-        f = 0.5 * size / math.tan(math.radians(float(self.model.cam_fovy[self._camera])) / 2)
-        return np.array([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
+        return self._ego.matrix()
 
     @property
     def substeps(self) -> int:
@@ -630,22 +397,6 @@ class DexTaskEnv(gym.Env):
     @property
     def control_dt(self) -> float:
         return self._substeps * self.model.opt.timestep
-
-
-@functools.cache
-def _triton_before_egl() -> None:
-    """Import triton (if installed) before the first EGL context of this process.
-
-    Mesa's llvmpipe and triton both bring LLVM: a process that has rendered with EGL segfaults on a later
-    ``import triton``, which torch performs at its first optimizer (``torch._dynamo``). Loaded in this
-    order both work (0.1-0.2 s once per rendering process). Seen with torch 2.14.1 + Mesa on Debian 12.
-    """
-    import contextlib
-    import importlib.util
-
-    if importlib.util.find_spec("triton") is not None:
-        with contextlib.suppress(Exception):  # a broken triton must not stop rendering
-            import triton  # noqa: F401
 
 
 def _as_index(idx: np.ndarray) -> slice | np.ndarray:

@@ -30,7 +30,7 @@ def task_class(name: str) -> type[DexTaskEnv]:
 
 
 def make(name: str, **config: Any) -> DexTaskEnv:
-    """Build task ``name``; keyword arguments are :class:`~vtpolicy.envs.base.EnvConfig` fields
+    """Build task ``name``; keyword arguments are :class:`~vtpolicy.envs.config.EnvConfig` fields
     (plus ``render_mode``)."""
     return task_class(name)(**config)
 

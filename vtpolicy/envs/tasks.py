@@ -16,7 +16,7 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from vtpolicy.envs.base import OBJECT_PART, OBJECT_ROOT, DexTaskEnv, wrap
+from vtpolicy.envs.base import OBJECT_PART, OBJECT_ROOT, DexTaskEnv
 from vtpolicy.envs.objects import ObjectVariant as V
 from vtpolicy.envs.objects import add_shape
 
@@ -46,6 +46,11 @@ class ArticulatedTask(DexTaskEnv):
         self.data.qpos[self._joint_qadr] = value
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
+
+
+def wrap(angle: float) -> float:
+    """An angle wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def twist_tilt(q, q0_conj) -> tuple[float, float]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import statistics
 import subprocess
 import sys
 import tarfile
@@ -23,6 +22,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import spread  # noqa: E402
+
 TIMED = """
 import json, sys, time
 from pathlib import Path
@@ -76,10 +79,6 @@ def compare(old: Path, new: Path) -> list[str]:
                      f"{'; DIFFER in ' + ', '.join(other) if other else ''}{'; new columns ' + ', '.join(added) if added else ''}"
                      f"{'; type changed (values compared) ' + ', '.join(typed) if typed else ''}")
     return lines
-
-
-def spread(xs: list[float]) -> str:
-    return f"median {statistics.median(xs):.3f} (min {min(xs):.3f}, max {max(xs):.3f})"
 
 
 def main() -> None:

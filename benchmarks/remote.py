@@ -31,9 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import psutil  # noqa: E402
 
-from tests.s3server import S3Server  # noqa: E402
-
-BIN = Path(sys.executable).parent
+from benchmarks._common import BIN, spread  # noqa: E402
+from benchmarks._s3server import S3Server  # noqa: E402
 
 
 def run(*args, env=None) -> float:
@@ -58,10 +57,6 @@ def epoch(store: str, num_workers: int, cache: Path | None) -> tuple[float, int]
         env["VTDATA_CACHE"] = str(cache)
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env).stdout.split()
     return float(out[0]), int(out[1])
-
-
-def spread(xs: list[float]) -> str:
-    return f"median {statistics.median(xs):.3f} (min {min(xs):.3f}, max {max(xs):.3f})"
 
 
 def main() -> None:

@@ -37,7 +37,7 @@ def synth_sessions(tmp_path_factory):
 def s3(tmp_path_factory):
     """A moto S3 server for the session, its endpoint and test credentials in the environment (for this
     process and the CLI subprocesses it starts), and a private VTDATA_CACHE."""
-    from tests.s3server import S3_ENV, S3Server
+    from benchmarks._s3server import S3_ENV, S3Server
 
     server = S3Server()
     saved = {k: os.environ.get(k) for k in (*S3_ENV, "VTDATA_CACHE")}

@@ -155,7 +155,7 @@ def test_missing_bucket_is_one_line_and_writes_nothing(recordings, s3):
 
 
 def test_wrong_credentials_are_one_line(s3):
-    from tests.s3server import S3Server
+    from benchmarks._s3server import S3Server
 
     guarded = S3Server(auth=True)  # checks credentials: moto knows none, so every key is wrong
     try:
@@ -168,7 +168,7 @@ def test_wrong_credentials_are_one_line(s3):
 
 
 def test_server_stopped_during_an_epoch_is_an_error_not_a_hang(recordings, tmp_path, monkeypatch):
-    from tests.s3server import S3Server
+    from benchmarks._s3server import S3Server
 
     own = S3Server()
     try:

@@ -1,5 +1,6 @@
-"""A real S3 endpoint on loopback for the tests: moto's standalone server (HTTP S3 API) in its own
-process on a free port, started and stopped by the tests (nothing mocked at the Python level)."""
+"""A real S3 endpoint on loopback for the tests and ``benchmarks/remote.py``: moto's standalone server (HTTP
+S3 API) in its own process on a free port, started and stopped by its user (nothing mocked at the Python
+level). The tests import it as ``benchmarks._s3server``."""
 
 from __future__ import annotations
 

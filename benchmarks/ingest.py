@@ -24,7 +24,7 @@ from pathlib import Path
 
 import cv2
 
-from vtdata.ingest.images import ImageFitter
+from vtdata.images import ImageFitter
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.profiles import detect

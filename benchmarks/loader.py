@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 import vtdata
-from vtdata.jpeg import decode_rgb
+from vtdata.images import decode_rgb
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 

@@ -110,7 +110,7 @@ def loader_wait(cfg_kw: dict, store: Path, device, bf16: bool, batch: int, worke
     cfg = make_config(**cfg_kw)
     s = Stepper(cfg, device, bf16, batch)
     loader = vtdata.open(store).torch("train", batch_size=batch, num_workers=workers, image_size=cfg.image_size,
-                                      image_format="uint8", seed=0)
+                                      seed=0)
     wait = total = 0.0
     done = 0
     epoch = 0

@@ -139,9 +139,9 @@ def test_torch_batches_fields_and_formats(stores):
     assert batch["tactile"].shape == (4, 20) and set(batch["tactile"].unique().tolist()) <= {0.0, 1.0}
     assert batch["proprio"].shape == (4, 24) and batch["mask"].shape == (4, 48, 48)
     assert batch["task_id"].tolist()[0] in (1, 2) and len(batch["key"]) == 4
-    raw = next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4, image_format="float", tactile="raw",
+    raw = next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4, tactile="raw",
                              image_size=32)))
-    assert raw["image"].dtype == torch.float32 and raw["image"].shape == (4, 3, 32, 32)
+    assert raw["image"].dtype == torch.uint8 and raw["image"].shape == (4, 3, 32, 32)
     assert raw["tactile"].max() < 3.0 and not set(raw["tactile"].unique().tolist()) <= {0.0, 1.0}
 
 

@@ -23,9 +23,9 @@ import pyarrow.parquet as pq
 import pytest
 
 import vtdata
+from vtdata import images
 from vtdata.cli import main as cli_main
 from vtdata.importers import vtdexmanip
-from vtdata.ingest import images, pixels
 from vtdata.ingest.images import ImagePool, ImageSpec, LocalImages, encode_frame
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
@@ -71,9 +71,9 @@ def test_a_header_declaring_a_huge_frame_is_refused_before_any_decoding(kind, h,
     monkeypatch.setattr(images.cv2, "imdecode", no_decoding)
     monkeypatch.setattr(images.simplejpeg, "decode_jpeg_header", no_decoding)
     assert encode_frame(SPEC, Image(kind, data), None) == (None, None)
-    assert pixels.decode_image(Image(kind, data)) is None
-    assert pixels.declared_size(data) == (kind.upper(), h, w)
-    why = pixels.refusal(Image(kind, data))
+    assert images.decode_image(Image(kind, data)) is None
+    assert images.declared_size(data) == (kind.upper(), h, w)
+    why = images.refusal(Image(kind, data))
     assert f"{w}x{h}" in why and "8192" in why and "40 megapixels" in why
 
 
@@ -84,7 +84,7 @@ def test_junk_before_the_frame_header_does_not_hide_its_size(monkeypatch):
     data = data[:i] + b"junk\x00\xff\x00" + data[i:]
     monkeypatch.setattr(images.cv2, "imdecode", lambda *a: pytest.fail("handed to a decoder"))
     assert encode_frame(SPEC, Image("jpeg", data), None) == (None, None)
-    assert pixels.declared_size(data) == ("JPEG", 20000, 20000)
+    assert images.declared_size(data) == ("JPEG", 20000, 20000)
 
 
 def test_frames_within_the_bounds_decode_as_before():
@@ -95,11 +95,11 @@ def test_frames_within_the_bounds_decode_as_before():
     assert jpg is not None and png is None
     # a broken header is left to the decoder, which refuses it as before
     assert encode_frame(SPEC, Image("jpeg", b"\xff\xd8 not a jpeg"), None) == (None, None)
-    assert pixels.declared_size(_jpeg(48, 64)) == ("JPEG", 48, 64)
+    assert images.declared_size(_jpeg(48, 64)) == ("JPEG", 48, 64)
 
 
 def test_the_bound_is_an_ingest_option(tmp_path):
-    assert IngestOptions().max_image_mp * 1e6 == pixels.MAX_IMAGE_PIXELS  # one default, stated twice, held equal
+    assert IngestOptions().max_image_mp * 1e6 == images.MAX_IMAGE_PIXELS  # one default, stated twice, held equal
     small = ImageSpec.of(IngestOptions(image_size=32, max_image_mp=0.002))  # 2000 pixels
     assert encode_frame(small, Image("jpeg", _jpeg(48, 64)), None) == (None, None)
     assert encode_frame(ImageSpec.of(IngestOptions(image_size=32)), Image("jpeg", _jpeg(48, 64)), None)[0] is not None
@@ -113,7 +113,7 @@ def test_the_bound_is_an_ingest_option(tmp_path):
 
 
 def test_a_store_reader_refuses_to_decode_a_huge_jpeg_header():
-    from vtdata.jpeg import decode_rgb
+    from vtdata.images import decode_rgb
 
     with pytest.raises(ValueError) as info:
         decode_rgb(claiming(_jpeg(), 20000, 20000), where="session s frame 3")

@@ -20,7 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from vtdata.jpeg import decode_rgb
+from vtdata.images import decode_rgb
 from vtdata.layout import store_layout_of
 from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote

@@ -33,13 +33,11 @@ import webdataset as wds
 from torch.utils.data import IterableDataset, get_worker_info
 
 from vtdata.balance import balanced, shard_values
-from vtdata.jpeg import decode_into, decode_rgb, jpeg_size
+from vtdata.images import decode_into, decode_rgb, jpeg_size
 from vtdata.procs import watch
 from vtdata.ring import PREFETCH, BatchRing, ring_slots
 from vtdata.store.reader import STRING_FIELDS, OpenShard, ShardSource
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 _PRELOAD = ["torch", "cv2", "webdataset", "vtdata.loader"]  # what the fork server imports before forking workers
 
 
@@ -67,7 +65,6 @@ class LoaderConfig:
     fields: tuple[str, ...]
     batch_size: int
     image_size: int | None
-    image_format: str
     tactile: str
     augment: Callable | None
     shuffle_buffer: int
@@ -103,7 +100,7 @@ def plan_fields(schema: pa.Schema | None, fields: Sequence[str], tactile: str) -
 def image_batch_bytes(sources: Sequence[ShardSource], cfg: LoaderConfig) -> int:
     """Bytes of one image batch (a ring slot), from image_size or the first stored frame."""
     h, w = (cfg.image_size, cfg.image_size) if cfg.image_size else sources[0].first_image_size()
-    return cfg.batch_size * h * w * 3 * (1 if cfg.image_format == "uint8" else 4)
+    return cfg.batch_size * h * w * 3
 
 
 # -- stage 1: rows ------------------------------------------------------------------------------------------------
@@ -170,9 +167,8 @@ class BatchDecoder:
             _no_image(s0, r0)
         first = s0.jpeg(r0)
         shape = (len(refs), size, size, 3) if size else (len(refs), *jpeg_size(first), 3)
-        final = np.uint8 if self.cfg.image_format == "uint8" else np.float32
-        claimed = self.ring.claim(self.worker, self.epoch, shape, final) if self.ring is not None else None
-        buf = claimed[0] if claimed is not None and final == np.uint8 else np.empty(shape, np.uint8)
+        claimed = self.ring.claim(self.worker, self.epoch, shape, np.uint8) if self.ring is not None else None
+        buf = claimed[0] if claimed is not None else np.empty(shape, np.uint8)
         direct = augment is None and not size  # the common case: straight into the batch, nothing else per image
         for i, (s, r) in enumerate(refs):
             data = s.jpeg(r)
@@ -192,11 +188,6 @@ class BatchDecoder:
             if img.shape != buf.shape[1:]:
                 raise ValueError(f"{where}: image {img.shape} differs from the batch's {buf.shape[1:]} (augment must keep the size)")
             buf[i] = img
-        if final == np.float32:
-            x = claimed[0] if claimed is not None else np.empty(shape, np.float32)
-            np.multiply(buf, 1.0 / (255.0 * IMAGENET_STD), out=x)
-            x -= IMAGENET_MEAN / IMAGENET_STD
-            buf = x
         return claimed[1] if claimed is not None else buf
 
 
@@ -365,12 +356,12 @@ class StoreLoader:
 def make_loader(sources: Sequence[ShardSource], fields: Sequence[str] = ("image", "tactile"),
                 image_size: int | None = None, augment: Callable | None = None, shuffle_buffer: int = 1000,
                 batch_size: int = 32, num_workers: int = 0, seed: int = 0, epoch_length: int | None = None,
-                image_format: str = "uint8", tactile: str = "binary", mp_context: str | None = "forkserver",
+                tactile: str = "binary", mp_context: str | None = "forkserver",
                 balance: str | None = None) -> StoreLoader:
     """Batches of ``fields``: image, tactile, mask, key, session_id, frame_index, timestamp_ns, task_id,
     any other ``frames`` column (proprio, action, reward, ...) or any ``.npy`` shard member.
 
-    ``image_format`` uint8 or float (ImageNet-normalised), both (B, 3, H, W) channels-last;
+    ``image`` uint8 (B, 3, H, W) channels-last (a model normalises it itself);
     ``tactile`` binary or raw. ``shuffle_buffer`` 0 or 1 reads in stored order; otherwise each shard
     is read in a seeded random order and a buffer of that many samples mixes across shards.
     ``epoch_length`` in samples over all ranks (default: the split's size). ``augment(img, rng)`` maps
@@ -380,11 +371,9 @@ def make_loader(sources: Sequence[ShardSource], fields: Sequence[str] = ("image"
     ``balance`` (a frames column, e.g. ``task_id``) makes every batch
     hold each of that column's values equally often (± 1): every worker then samples from all shards in its
     own seeded order (with replacement across workers), rarer values more often."""
-    if image_format not in ("uint8", "float"):
-        raise ValueError(f"image_format {image_format!r}: expected 'uint8' or 'float'")
     if tactile not in ("binary", "raw"):
         raise ValueError(f"tactile {tactile!r}: expected 'binary' or 'raw'")
-    cfg = LoaderConfig(tuple(fields), batch_size, image_size, image_format, tactile, augment, shuffle_buffer, seed,
+    cfg = LoaderConfig(tuple(fields), batch_size, image_size, tactile, augment, shuffle_buffer, seed,
                        epoch_length, num_workers, balance)
     ring = None
     if "image" in cfg.fields and sources:

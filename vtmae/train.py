@@ -199,7 +199,7 @@ def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
                          "layout file and ingest again, or train with --modalities V")
     if touch and len(ds.layout) != cfg.num_tactile:
         raise SetupError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
-    common = dict(fields=("image", "tactile") if touch else ("image",), image_size=cfg.image_size, image_format="uint8",
+    common = dict(fields=("image", "tactile") if touch else ("image",), image_size=cfg.image_size,
                   tactile="binary", seed=tc.seed)
     train = ds.torch("train", batch_size=tc.batch_size, num_workers=tc.num_workers,
                      shuffle_buffer=tc.shuffle_buffer, **common)

@@ -30,13 +30,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from vtdata.images import ImageFitter, decode_image, jpeg_bytes, refusal
 from vtdata.importers.pickles import MAX_GRIDS, grids_from, restricted_loads
 from vtdata.ingest.command import print_report
 from vtdata.ingest.flags import add_flags, option, options_from_args
 from vtdata.ingest.frames import Aligned, Returning, frames_of, streams_table
-from vtdata.ingest.images import ImageFitter, jpeg_bytes
 from vtdata.ingest.options import shard_bytes_of, shard_mb
-from vtdata.ingest.pixels import decode_image, refusal
 from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import IngestReport, SessionOutcome
 from vtdata.ingest.session import split_for

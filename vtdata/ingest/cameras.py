@@ -18,12 +18,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from vtdata.ingest.images import jpeg_bytes
-from vtdata.ingest.pixels import _decode, fit, refusal
+from vtdata.images import DEPTH_DTYPES, decode_depth, decode_unbounded, fit, jpeg_bytes, refusal
 from vtdata.profiles import extra_camera
 from vtdata.store.shard import npy_bytes
-
-_DEPTH = {"mono16": np.uint16, "16uc1": np.uint16, "32fc1": np.float32}
 
 
 def extra_roles(roles: dict[str, str]) -> dict[str, str]:
@@ -81,16 +78,15 @@ class ExtraCamera:
 
 def encode_extra(payload, size: int, crop: str, quality: int) -> tuple[str, bytes] | None:
     """(member extension, bytes) of one extra-camera picture, or None when it cannot be decoded."""
-    if refusal(payload) is not None and (payload.encoding or "").lower() not in _DEPTH:
+    if refusal(payload) is not None and (payload.encoding or "").lower() not in DEPTH_DTYPES:
         return None
     enc = (payload.encoding or "").lower()
-    if payload.format == "raw" and enc in _DEPTH:
-        h, w, dtype = payload.height or 0, payload.width or 0, _DEPTH[enc]
-        if h * w == 0 or len(payload.data) < h * w * np.dtype(dtype).itemsize:
+    if payload.format == "raw" and enc in DEPTH_DTYPES:
+        depth = decode_depth(payload)
+        if depth is None:
             return None
-        depth = np.frombuffer(payload.data, dtype)[: h * w].reshape(h, w)
         return "npy", npy_bytes(fit(depth, size, crop, cv2.INTER_NEAREST))
-    img = _decode(payload)
+    img = decode_unbounded(payload)
     if img is None:
         return None
     jpg = jpeg_bytes(fit(img, size, crop, cv2.INTER_AREA), quality)

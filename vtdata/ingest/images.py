@@ -1,4 +1,5 @@
-"""A frame's image work -- decode, fit to the store resolution, re-encode -- here or in worker processes.
+"""A frame's image work -- decode, fit to the store resolution, re-encode (the codecs:
+:mod:`vtdata.images`) -- here or in worker processes.
 
 This is most of an ingest's CPU time, and each frame's is independent of every other's: ``--workers N``
 spreads it over N processes while one process reads, aligns and writes, so a single long session is as
@@ -21,68 +22,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import cv2
-import numpy as np
-import simplejpeg
 
-from vtdata.ingest.pixels import (
-    _REDUCED,
+from vtdata.images import (
     MAX_IMAGE_PIXELS,
     MAX_IMAGE_SIDE,
-    _decode,
+    ImageFitter,
+    decode_unbounded,
     fit,
     image_bounds,
+    jpeg_bytes,
+    png_bytes,
     refusal,
 )
 from vtdata.procs import watch
 from vtdata.readers.records import Image
-
-
-class ImageFitter:
-    """Decode a camera payload straight to the store resolution.
-
-    A JPEG is decoded at 1/2, 1/4 or 1/8 scale in the DCT domain whenever the reduced image still covers
-    the target size (read from its header, so the choice depends on the frame alone, not on which
-    frames a process saw before): most of the decode and resize work saved, at no visible cost.
-    A frame whose header declares more than ``max_side`` / ``max_pixels`` is not decoded (None).
-    """
-
-    def __init__(self, size: int, crop: str, max_side: int = MAX_IMAGE_SIDE, max_pixels: int = MAX_IMAGE_PIXELS):
-        self.size, self.crop = size, crop
-        self.max_side, self.max_pixels = max_side, max_pixels
-
-    def __call__(self, payload: Image) -> np.ndarray | None:
-        if refusal(payload, self.max_side, self.max_pixels) is not None:
-            return None
-        return self.decoded(payload)
-
-    def decoded(self, payload: Image) -> np.ndarray | None:
-        """:meth:`__call__` for a payload already known to be within the bounds (:func:`refusal`)."""
-        img = None
-        factor = self._factor(payload)
-        if factor > 1:
-            img = cv2.imdecode(np.frombuffer(payload.data, np.uint8), _REDUCED[factor])
-            if img is not None and min(img.shape[:2]) < self.size:
-                img = None
-        if img is None:
-            img = _decode(payload)
-            if img is None:
-                return None
-        return self.fit(img)
-
-    def fit(self, img: np.ndarray) -> np.ndarray:
-        """Decoded pixels (BGR or gray, 8 bits) at the store resolution, in BGR."""
-        if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        return fit(img, self.size, self.crop, cv2.INTER_AREA)
-
-    def _factor(self, payload: Image) -> int:
-        if payload.format not in ("jpeg", "jpg"):
-            return 1
-        try:
-            h, w, _, _ = simplejpeg.decode_jpeg_header(payload.data)
-        except ValueError:
-            return 1  # not a JPEG after all: the full decode says so
-        return max([f for f in (2, 4, 8) if min(h, w) // f >= self.size] or [1])
 
 
 @dataclass(frozen=True)
@@ -129,11 +82,11 @@ def _encode(spec: ImageSpec, image: Image, mask: Image | None) -> tuple[bytes | 
         why = refusal(mask, spec.max_side, spec.max_pixels)
         if why is not None:
             return jpg, MASK_DROPPED, f"its segmentation mask: {why}; the frame is stored without a mask"
-        if (labels := _decode(mask)) is None:
+        if (labels := decode_unbounded(mask)) is None:
             return jpg, MASK_DROPPED, "its segmentation mask cannot be decoded; the frame is stored without a mask"
         labels = labels if labels.ndim == 2 else labels[..., 0]
-        ok, buf = cv2.imencode(".png", fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
-        png = buf.tobytes() if ok else MASK_DROPPED
+        png = png_bytes(fit(labels, spec.size, spec.crop, cv2.INTER_NEAREST))
+        png = MASK_DROPPED if png is None else png
     return jpg, png, None
 
 
@@ -146,12 +99,6 @@ def _report(image: Image, why: str) -> None:
         origin.note(why)
     else:
         warnings.warn(f"camera frame: {why}", RuntimeWarning, stacklevel=3)
-
-
-def jpeg_bytes(pixels: np.ndarray, quality: int) -> bytes | None:
-    """The store's JPEG of fitted pixels (see :meth:`ImageFitter.fit`), or None if OpenCV refuses."""
-    ok, jpg = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return jpg.tobytes() if ok else None
 
 
 def _encode_batch(spec: ImageSpec, batch: list[tuple[Image, Image | None]]) -> list[tuple[bytes | None, bytes | None, str | None]]:

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from vtdata.jpeg import jpeg_size
+from vtdata.images import jpeg_size
 from vtdata.store import remote
 
 STRING_FIELDS = ("key", "session_id")

@@ -29,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vtdata.jpeg import decode_rgb, jpeg_size
+from vtdata.images import declared_size, decode_rgb, jpeg_size
 from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote
 from vtdata.store.files import sha256_file
@@ -430,8 +430,6 @@ def _check_jpeg(data: bytes, shape) -> str | None:
 
 def _check_png(data: bytes, shape) -> str | None:
     import cv2  # here: validate without --deep stays light
-
-    from vtdata.ingest.pixels import declared_size
 
     found = declared_size(data)
     if found is None or found[0] != "PNG":

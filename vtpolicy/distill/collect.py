@@ -173,7 +173,7 @@ def _side(frames: list[Frame]) -> int:
     jpg = frames[0].members.get("jpg") if frames else None
     if not jpg:
         return 0
-    from vtdata.jpeg import jpeg_size
+    from vtdata.images import jpeg_size
 
     return jpeg_size(jpg)[0]
 

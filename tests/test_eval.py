@@ -15,7 +15,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from vtpolicy.evaluation import report, rollout  # noqa: E402
-from vtpolicy.evaluation.command import evaluate  # noqa: E402
+from vtpolicy.evaluation.run import evaluate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,12 +1,12 @@
-"""``vtpolicy eval``: every policy kind through one rollout path, tables and charts in --out."""
+"""``vtpolicy eval``: the arguments, checked, passed to :func:`vtpolicy.evaluation.run.evaluate`."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
-import time
 from pathlib import Path
+
+from vtpolicy.evaluation.run import evaluate
 
 HELP = """\
 Evaluate policies on the simulated tasks, as in the paper: success rate per task and object split with its
@@ -22,12 +22,6 @@ outputs in --out: episodes.csv (one row per episode), results.csv and results.md
 with --lighting sweep also lighting.csv and lighting.png (success against light azimuth, elevation and
 intensity); with --video a few MP4 episodes under videos/.
 """
-
-LIGHT_BASE = {"azimuth": 0.0, "elevation": 60.0, "intensity": 1.0}
-LIGHT_SWEEP = {"azimuth": [0.0, 90.0, 180.0, 270.0], "elevation": [20.0, 45.0, 70.0, 90.0],
-               "intensity": [0.4, 0.7, 1.0, 1.3, 1.6]}
-"""The lighting grid of --lighting sweep: each factor swept with the others at LIGHT_BASE."""
-
 
 def register(sub) -> None:
     from vtpolicy.envs import TASKS
@@ -64,90 +58,6 @@ def _seeds(text: str) -> list[int]:
     if not seeds:
         raise ValueError("--seeds: give at least one seed")
     return seeds
-
-
-def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: list[int], episodes: int,
-             out: Path, envs: int = 2, lighting: bool = False, randomize: bool = False,
-             episode_steps: int | None = None, video: bool = False, progress: bool = True,
-             ray: bool = False, ray_address: str | None = None) -> dict:
-    import pandas as pd
-    from tqdm import tqdm
-
-    from vtdata.jsonio import write_json
-    from vtdata.tasks import task_info
-    from vtpolicy.evaluation import report, rollout
-    from vtpolicy.evaluation.policies import config_key
-
-    labels: dict[str, str] = {}  # configuration key -> the name of its first run
-    config_of = {}
-    for pol in policies:
-        key = config_key(pol)
-        config_of[id(pol)] = labels.setdefault(key, pol.name)
-
-    out.mkdir(parents=True, exist_ok=True)
-    opts = rollout.RolloutOptions(envs=envs, episode_steps=episode_steps, randomize=randomize,
-                                  video_dir=out / "videos" if video else None, video_per_group=1 if video else 0)
-    conditions = [("nominal", None)]
-    if lighting:
-        for f, values in LIGHT_SWEEP.items():
-            conditions += [(f, {**LIGHT_BASE, f: v}) for v in values]
-    plans = []
-    for pol in policies:
-        mine = [t for t in (tasks or pol.tasks) if t in pol.tasks]
-        if not mine:
-            raise ValueError(f"policy {pol.name} was trained on {', '.join(pol.tasks)}, not on {', '.join(tasks or [])}")
-        for sweep, light in conditions:
-            plans.append((pol, sweep, rollout.plan(mine, splits, seeds, episodes, light)))
-    total = sum(len(j) for _, _, j in plans)
-    bar = tqdm(total=total, unit="episode", desc="eval", disable=not progress, mininterval=5 if not
-               sys.stderr.isatty() else 0.1)
-    rows = []
-    t0 = time.perf_counter()
-    if (ray or ray_address) and video:
-        raise ValueError("--video is written by a one-machine evaluation; leave out --ray for videos")
-    if ray or ray_address:
-        from vtpolicy.evaluation.cluster import cluster
-
-        ray_context = cluster(ray_address)
-    else:
-        ray_context = contextlib.nullcontext()
-    with ray_context:
-        try:
-            for pol, sweep, jobs in plans:
-                opts.video_per_group = 1 if (video and sweep == "nominal") else 0
-                if ray or ray_address:
-                    from vtpolicy.evaluation.cluster import run_ray
-
-                    done = run_ray(pol, jobs, opts, bar.update, address=ray_address)
-                else:
-                    done = rollout.run(pol, jobs, opts, bar.update)
-                for ep in done:
-                    rows.append({**ep.row(), "config": config_of[id(pol)], "sweep": sweep})
-        finally:
-            bar.close()
-    df = pd.DataFrame(rows)
-    df.to_csv(out / "episodes.csv", index=False)
-    nominal = df[df["sweep"] == "nominal"]
-    length = {t: episode_steps or task_info(t).episode_steps for t in df["task"].unique()}
-    runs = report.per_run(nominal, length)
-    agg = report.across_runs(runs)
-    runs.to_csv(out / "results_per_run.csv", index=False)
-    agg.to_csv(out / "results.csv", index=False)
-    names = ", ".join(p.name for p in policies)
-    header = (f"# Evaluation: {names}\n\nseeds {','.join(map(str, seeds))} · {episodes} episodes per task, split "
-              f"and seed · randomisation {'on' if randomize else 'off'} · {time.perf_counter() - t0:.0f} s wall")
-    (out / "results.md").write_text(report.markdown(runs, agg, header), encoding="utf-8")
-    report.success_chart(agg, out / "success.png", names)
-    if lighting:
-        sweep = df[df["sweep"] != "nominal"]
-        sweep.groupby(["sweep", "task", "split", "azimuth", "elevation", "intensity"], dropna=False)["success"] \
-            .mean().reset_index().to_csv(out / "lighting.csv", index=False)
-        report.lighting_chart(sweep, out / "lighting.png", f"{names}: success under lighting changes")
-    summary = {"policies": [str(getattr(p, "path", None) or p.name) for p in policies], "seeds": seeds,
-               "episodes": episodes, "splits": splits, "wall_s": round(time.perf_counter() - t0, 1),
-               "results": agg.to_dict(orient="records")}
-    write_json(out / "summary.json", summary)
-    return summary
 
 
 def run(args) -> int:

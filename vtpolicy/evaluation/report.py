@@ -1,4 +1,4 @@
-"""Evaluation tables and charts from per-episode results (``episodes.csv``).
+"""Evaluation tables and charts from per-episode results, and the writers of the files in ``--out``.
 
 Per policy run, task and object split: success rate as the mean over evaluation seeds with its standard
 error across seeds; success completion time (mean duration of the successful episodes, the episode length
@@ -166,3 +166,32 @@ def lighting_chart(df: pd.DataFrame, path: Path, title: str) -> None:
     fig.suptitle(title)
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def write_tables(df: pd.DataFrame, out: Path, episode_steps: int | None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``episodes.csv`` (every episode), ``results_per_run.csv`` and ``results.csv`` (the nominal episodes,
+    per run and across runs); returns those two tables. ``episode_steps``: None for each task's length."""
+    from vtdata.tasks import task_info
+
+    df.to_csv(out / "episodes.csv", index=False)
+    nominal = df[df["sweep"] == "nominal"]
+    length = {t: episode_steps or task_info(t).episode_steps for t in df["task"].unique()}
+    runs = per_run(nominal, length)
+    agg = across_runs(runs)
+    runs.to_csv(out / "results_per_run.csv", index=False)
+    agg.to_csv(out / "results.csv", index=False)
+    return runs, agg
+
+
+def write_results(runs: pd.DataFrame, agg: pd.DataFrame, out: Path, header: str, title: str) -> None:
+    """``results.md`` (the table under ``header``) and ``success.png`` (titled ``title``)."""
+    (out / "results.md").write_text(markdown(runs, agg, header), encoding="utf-8")
+    success_chart(agg, out / "success.png", title)
+
+
+def write_lighting(df: pd.DataFrame, out: Path, title: str) -> None:
+    """``lighting.csv`` (success per swept lighting value) and ``lighting.png`` from the swept episodes."""
+    sweep = df[df["sweep"] != "nominal"]
+    sweep.groupby(["sweep", "task", "split", "azimuth", "elevation", "intensity"], dropna=False)["success"] \
+        .mean().reset_index().to_csv(out / "lighting.csv", index=False)
+    lighting_chart(sweep, out / "lighting.png", title)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from vtmae.analysis import MaskReader, attention_lift, frame_lifts, lift_report, patch_fractions
-from vtmae.attention import AttentionMaps, attention_rollout, ipl_attention_maps
+from vtmae.attention_maps import AttentionMaps, attention_rollout, ipl_attention_maps
 from vtmae.figures import frame_panel, overlay, tile
 from vtmae.model import FusionMAE, make_config, record_attention
 
@@ -333,7 +333,7 @@ def test_cli_end_to_end(store, tmp_path):
 
 def test_store_attention_reads_the_right_frames_and_masks(store):
     import vtdata
-    from vtmae.attention import store_attention
+    from vtmae.attention_maps import store_attention
 
     model = small_model(3)
     ds = vtdata.open(store)

@@ -114,7 +114,7 @@ def attention_lift(attn: np.ndarray, fractions: np.ndarray) -> np.ndarray:
 
 
 def frame_lifts(maps, masks: np.ndarray, has_mask: np.ndarray | None = None, labels=HAND_OBJECT) -> np.ndarray:
-    """Per-frame lift of an :class:`~vtmae.attention.AttentionMaps` (or an (N, ..., gh, gw) array) against
+    """Per-frame lift of an :class:`~vtmae.attention_maps.AttentionMaps` (or an (N, ..., gh, gw) array) against
     label masks (N, H, W); NaN for frames without a mask. Shape: the maps' without the grid axes."""
     image = getattr(maps, "image", maps)
     grid = image.shape[-2:]

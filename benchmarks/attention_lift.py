@@ -55,10 +55,11 @@ def build_store(root: Path, sessions: int, seconds: float, image_size: int, seed
     import vtdata
     from vtdata.ingest.options import IngestOptions
     from vtdata.ingest.run import ingest
+    from vtdata.store.manifest import MANIFEST
     from vtdata.synth import SynthConfig, synth_session
 
     store = root / "store"
-    if (store / "manifest.json").is_file():
+    if (store / MANIFEST).is_file():
         return store
     cfg = SynthConfig(seconds=seconds, width=160, height=120, world=world)
     for k in range(sessions):  # tasks drawn from the seed: a mix of motions and objects

@@ -31,6 +31,7 @@ import torch
 
 import vtdata
 from vtdata.images import decode_rgb
+from vtdata.store.manifest import MANIFEST
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 
@@ -59,7 +60,7 @@ def _images(size: int, count: int, seed: int = 0) -> list[np.ndarray]:
 
 def build_store(root: Path, frames: int, size: int, per_session: int = 1000, members: str = "full") -> Path:
     """A store written with vtdata.Writer (the ingest's writer): JPEG + tactile members."""
-    if (root / "manifest.json").exists():
+    if (root / MANIFEST).exists():
         return root
     pool = [cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for im in _images(size, 64)]
     rng = np.random.default_rng(1)

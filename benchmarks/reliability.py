@@ -80,6 +80,7 @@ from tests.test_hostile_inputs import LAUGHS, claiming  # one home for the hosti
 from vtdata.profiles import load_profile
 from vtdata.recording import open_recording
 from vtdata.store.lock import LOCK, RunId, this_host
+from vtdata.store.manifest import MANIFEST
 from vtdata.synth import SynthConfig, synth_session
 
 BIN = Path(sys.executable).parent
@@ -323,14 +324,14 @@ def temporaries(store: Path) -> list[str]:
 
 def manifest_sessions(store: Path) -> int:
     try:
-        return len(json.loads((store / "manifest.json").read_text())["sessions"])
+        return len(json.loads((store / MANIFEST).read_text())["sessions"])
     except (OSError, ValueError, KeyError):
         return 0
 
 
 def validated(store: Path, runs: list[Res], v: Verdict, deep: bool = False) -> Res | None:
     """``vtdata validate STORE`` after a run: a store that it refuses is a silent loss."""
-    if not (store / "manifest.json").exists():
+    if not (store / MANIFEST).exists():
         return None
     r = vtdata("validate", *(["--deep"] if deep else []), store)
     runs.append(r)
@@ -1431,7 +1432,7 @@ def base_store() -> Path:
 
 
 def _manifest(store: Path) -> dict:
-    return json.loads((store / "manifest.json").read_text())
+    return json.loads((store / MANIFEST).read_text())
 
 
 def _resync(store: Path, name: str) -> None:
@@ -1441,7 +1442,7 @@ def _resync(store: Path, name: str) -> None:
     for entry in doc["tables"] + doc["shards"]:
         if entry["name"] == name:
             entry["bytes"], entry["sha256"] = len(data), hashlib.sha256(data).hexdigest()
-    (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+    (store / MANIFEST).write_text(json.dumps(doc, indent=1, sort_keys=True))
 
 
 def _table_part(store: Path, kind: str) -> str:
@@ -1520,31 +1521,31 @@ def t_swapped_split(store: Path) -> str:
     doc = _manifest(store)
     shard = doc["shards"][0]
     shard["split"] = "val" if shard["split"] == "train" else "train"
-    (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+    (store / MANIFEST).write_text(json.dumps(doc, indent=1, sort_keys=True))
     return shard["name"]
 
 
 def t_unknown_kind(store: Path) -> str:
     doc = _manifest(store)
     doc["tables"][0]["kind"] = "gossip"
-    (store / "manifest.json").write_text(json.dumps(doc))
+    (store / MANIFEST).write_text(json.dumps(doc))
     return "gossip"
 
 
 def t_not_json(store: Path) -> str:
-    (store / "manifest.json").write_bytes(b"{not json")
-    return "manifest.json"
+    (store / MANIFEST).write_bytes(b"{not json")
+    return MANIFEST
 
 
 def t_binary(store: Path) -> str:
-    (store / "manifest.json").write_bytes(b"\x89\xff\x00binary")
-    return "manifest.json"
+    (store / MANIFEST).write_bytes(b"\x89\xff\x00binary")
+    return MANIFEST
 
 
 def t_stale_temp(store: Path) -> str:
-    stale = store / ".manifest.json.tmp-999999"
+    stale = store / f".{MANIFEST}.tmp-999999"
     stale.write_text("{}")
-    t = (store / "manifest.json").stat().st_mtime - 60
+    t = (store / MANIFEST).stat().st_mtime - 60
     os.utime(stale, (t, t))
     return stale.name
 

@@ -139,8 +139,10 @@ def find_layout(layout_id: str, near: Path | None = None) -> Layout:
 
 def store_layout_of(manifest: dict) -> Layout:
     """The layout of a store: its manifest's copy of a layout file, else the built-in one it names."""
+    from vtdata.store.manifest import MANIFEST  # here: the layouts do not import the store (pyarrow)
+
     doc = manifest.get("layout_doc")
-    return layout_from_doc(doc, "manifest.json layout_doc") if doc else load_layout(manifest["layout"])
+    return layout_from_doc(doc, f"{MANIFEST} layout_doc") if doc else load_layout(manifest["layout"])
 
 
 def layout_from_doc(doc, source: str, builtin: bool = False) -> Layout:

@@ -14,10 +14,31 @@ from __future__ import annotations
 import io
 import tarfile
 from dataclasses import dataclass
+from pathlib import PurePath
 
 import numpy as np
 
 BLOCK = 512
+SHARD_DIR = "shards"
+"""The store's folder of shards."""
+_SPLITS = ("train", "val")
+
+
+def shard_name(split: str, n: int) -> str:
+    """The store-relative name of a split's ``n``-th shard: ``shards/train-000003.tar``."""
+    return f"{SHARD_DIR}/{split}-{n:06d}.tar"
+
+
+def shard_temp_name(split: str, n: int, tag: str) -> str:
+    """The store-relative name of :func:`shard_name`'s temporary file while a writer (``tag``: its
+    ``.tmp-HOST-PID-TAG``) fills it: ``shards/.train-000003.tar.<tag>``."""
+    return f"{SHARD_DIR}/.{split}-{n:06d}.tar.{tag}"
+
+
+def parse_shard_name(name: str) -> str | None:
+    """The split a shard's file name gives (``shards/train-000003.tar``: ``train``), None if it gives none."""
+    prefix = PurePath(name).name.split("-", 1)[0]
+    return prefix if prefix in _SPLITS else None
 
 
 @dataclass

@@ -44,13 +44,13 @@ from vtdata.store.manifest import (
 )
 from vtdata.store.reader import ShardFiles, member_index
 from vtdata.store.remote import RemoteError, is_url, store_arg, store_root
+from vtdata.store.shard import parse_shard_name
 from vtdata.tables import table_schema
 
 MAX_PER_SHARD = 10
 """Problems listed per shard (and per table) by ``--deep``; the rest are counted in one line."""
 MAX_DEEP_PIXELS = 40_000_000
 """Largest image a ``--deep`` check decodes when the store does not say the size (``orig.jpg``)."""
-_SPLITS = ("train", "val")
 
 
 def validate_store(root: str | Path, check_images: bool = True, deep: bool = False) -> list[str]:
@@ -185,12 +185,6 @@ def _read_tables(root: Path, doc: dict, problems: list[str]) -> tuple[dict[str, 
     return sessions, frames
 
 
-def _shard_split(name: str) -> str | None:
-    """The split a shard's file name gives (``shards/train-000003.tar``), if it gives one."""
-    prefix = Path(name).name.split("-", 1)[0]
-    return prefix if prefix in _SPLITS else None
-
-
 def _check_shards(root: Path, doc: dict, frames: list[dict], sessions: dict[str, dict], listed: set[str],
                   problems: list[str], check_images: bool) -> None:
     by_shard: dict[str, list[dict]] = {}
@@ -202,8 +196,8 @@ def _check_shards(root: Path, doc: dict, frames: list[dict], sessions: dict[str,
     samples_of: Counter = Counter()
     for entry in doc["shards"]:
         name, split = entry["name"], entry["split"]
-        if _shard_split(name) not in (None, split):
-            problems.append(f"{name}: the manifest lists it as {split}, its name as {_shard_split(name)}")
+        if parse_shard_name(name) not in (None, split):
+            problems.append(f"{name}: the manifest lists it as {split}, its name as {parse_shard_name(name)}")
         f = root / name
         try:
             keys = {m.split(".", 1)[0] for m in member_index(str(f))}

@@ -42,7 +42,16 @@ from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
 from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder, store_root
 from vtdata.store.rows import FrameRows, session_table
-from vtdata.store.shard import BOOKKEEPING, Frame, SampleTar, check_row, write_sample
+from vtdata.store.shard import (
+    BOOKKEEPING,
+    SHARD_DIR,
+    Frame,
+    SampleTar,
+    check_row,
+    shard_name,
+    shard_temp_name,
+    write_sample,
+)
 from vtdata.store.staged import StagedTable, record_batches, stage_table
 from vtdata.tables import table_schema
 
@@ -122,7 +131,7 @@ class Writer:
         try:
             self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size, layout_doc)
             self._check_matches(layout, image_size, layout_doc)
-            (self.root / "shards").mkdir(parents=True, exist_ok=True)
+            (self.root / SHARD_DIR).mkdir(parents=True, exist_ok=True)
             for t in ("sessions", "frames", "streams"):
                 (self.root / "tables" / t).mkdir(parents=True, exist_ok=True)
             self._remove_stale_temporaries()
@@ -152,7 +161,7 @@ class Writer:
     def _remove_stale_temporaries(self) -> None:
         """Temporary files of a killed run: never visible (not in the manifest), safe to delete. Only
         those whose run is gone (or this lock holder's): see :func:`~vtdata.store.lock.stale_temporary`."""
-        for folder in [self.root / "shards", *(self.root / "tables").iterdir()]:
+        for folder in [self.root / SHARD_DIR, *(self.root / "tables").iterdir()]:
             for tmp in folder.glob(".*.tmp*"):
                 if stale_temporary(tmp.name, self._lock.run):
                     tmp.unlink(missing_ok=True)
@@ -271,8 +280,8 @@ class Writer:
     def _shard(self, split: str) -> _OpenShard:
         if split not in self._open:
             n = sum(1 for s in self.manifest["shards"] if s["split"] == split)
-            name = f"shards/{split}-{n:06d}.tar"
-            tmp = self.root / "shards" / f".{split}-{n:06d}.tar.{self._temp}"
+            name = shard_name(split, n)
+            tmp = self.root / shard_temp_name(split, n, self._temp)
             fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
             tar = SampleTar(fh)
             self._open[split] = _OpenShard(name, tmp, fh, tar)

@@ -51,6 +51,13 @@ def table_schema(name: str, version: int | None = None) -> pa.Schema:
     return pa.schema(fields, metadata={"vtdex.table": name, "vtdex.schema_version": str(version)})
 
 
+def schema_known(schema: pa.Schema, kind: str, version: int) -> bool:
+    """Whether ``schema`` (a table part's, metadata ignored) is table ``kind``'s at one of store schema versions
+    1..``version`` (a store appended to after an upgrade holds parts of several)."""
+    actual = schema.remove_metadata()
+    return any(actual.equals(table_schema(kind, v).remove_metadata()) for v in range(1, version + 1))
+
+
 def _type_at(field: dict, version: int) -> str:
     """A field's type in store schema ``version``: ``"type_until_N"`` gives its type up to version N (the
     tactile columns were fixed-size lists of 20 until 2; any layout's width since 3: readers cast the old

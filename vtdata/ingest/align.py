@@ -1,4 +1,5 @@
-"""Align multi-rate streams on camera frames: camera frame times, clock offset, tactile per frame, sync statistics."""
+"""Align multi-rate streams on camera frames: camera frame times, clock offset, tactile per frame, sync statistics,
+and all of them for one session at once (:func:`align_frames`)."""
 
 from __future__ import annotations
 
@@ -152,3 +153,83 @@ def latest_per_frame(frame_t: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.nd
 
 def max_gap(t: np.ndarray) -> int:
     return int(np.max(np.diff(t))) if len(t) > 1 else 0
+
+
+@dataclass
+class FrameAlignment:
+    """A session's streams on its camera frames (:func:`align_frames`)."""
+
+    frames: np.ndarray
+    """Every camera frame's time, sorted and strictly increasing (frames of one time in arrival order)."""
+    order: np.ndarray
+    """The arrival index of each frame of ``frames``."""
+    nudged: int
+    """Frames moved 1 ns after an earlier one of the same time (:func:`strictly_increasing`)."""
+    valid: np.ndarray
+    """Per frame of ``frames``: a tactile sample within tolerance (every frame, without touch)."""
+    raw: np.ndarray | None
+    """Raw tactile per frame of ``frames`` (:func:`tactile_per_frame`); None without touch."""
+    proprio: np.ndarray | None
+    """Joint positions per valid frame; None without joint states."""
+    action: np.ndarray | None
+    """The command in force at each valid frame (:func:`latest_per_frame`); None without actions."""
+    tactile: tuple[np.ndarray, np.ndarray, np.ndarray]
+    """The tactile samples in time order: (time on the camera clock, the device's stamp, values)."""
+    joints: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    """The joint states in time order, likewise; None without any."""
+    sync: SyncStats
+
+
+def align_frames(camera: tuple[np.ndarray, np.ndarray], camera_has_header: bool,
+                 tactile: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 joints: tuple[np.ndarray, np.ndarray, np.ndarray | None],
+                 actions: tuple[np.ndarray, np.ndarray, np.ndarray | None], touch: bool,
+                 clock_offset_ns: int | None, tolerance_ns: int, tactile_align: str) -> FrameAlignment:
+    """The streams of one session on its camera frames. Each stream is (stamps, log times, values) in
+    arrival order (values None: no such stream); ``camera`` is (frame times from :func:`camera_times`, log
+    times). ``touch``: the session has a tactile role (without it every frame is kept, nothing to align to).
+
+    The clock offset (device minus camera) is ``clock_offset_ns`` when given, else estimated from arrival
+    times (:func:`estimate_offset`) when the camera has header stamps: the glove's, or without a glove the
+    joints'. Actions get their own offset the same way (0 without header stamps)."""
+    cam_stamp, cam_log = camera
+    tac_stamp, tac_log, tac_v = tactile
+    jnt_stamp, jnt_log, jnt_v = joints
+    act_stamp, act_log, act_v = actions
+    sync = SyncStats()
+    sync.messages_reordered = count_reordered(cam_stamp) + count_reordered(tac_stamp) + count_reordered(jnt_stamp)
+    if clock_offset_ns is not None:
+        sync.clock_offset_ns = clock_offset_ns
+    elif camera_has_header and len(tac_stamp):
+        sync.clock_offset_ns = estimate_offset(cam_log, cam_stamp, tac_log, tac_stamp)
+    elif camera_has_header and not touch and len(jnt_stamp):  # no glove: the joints' own clock, by their arrivals
+        sync.clock_offset_ns = estimate_offset(cam_log, cam_stamp, jnt_log, jnt_stamp)
+    off = sync.clock_offset_ns
+
+    if len(tac_stamp) > 1 and (np.diff(tac_stamp) < 0).any():  # sort only when needed: a copy of every row
+        order = np.argsort(tac_stamp, kind="stable")
+        tac_stamp, tac_v = tac_stamp[order], tac_v[order]
+    tac_t = tac_stamp - off
+    sync.tactile_gap_max_ns = max_gap(tac_t)
+    cam_order = np.argsort(cam_stamp, kind="stable")  # by time; frames of one time in arrival order
+    frames, nudged = strictly_increasing(cam_stamp[cam_order])  # two frames never merge
+    if touch:
+        raw, valid = tactile_per_frame(frames, tac_t, tac_v, tactile_align, tolerance_ns)
+    else:
+        raw, valid = None, np.ones(len(frames), bool)
+    sync.frames_dropped_sync = int((~valid).sum())
+    proprio, joint_rows = None, None
+    if jnt_v is not None and len(jnt_v):
+        jo = np.argsort(jnt_stamp, kind="stable")
+        jnt_dev = jnt_stamp[jo]
+        jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
+        proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tolerance_ns)
+        proprio = proprio[valid]
+        joint_rows = (jnt_t, jnt_dev, jnt_v)
+    action = None
+    if act_v is not None and len(act_v):
+        act_off = estimate_offset(cam_log, cam_stamp, act_log, act_stamp) if camera_has_header else 0
+        ao = np.argsort(act_stamp, kind="stable")
+        action = latest_per_frame(frames, act_stamp[ao] - act_off, act_v[ao])[valid]
+    return FrameAlignment(frames, cam_order, nudged, valid, raw, proprio, action, (tac_t, tac_stamp, tac_v),
+                          joint_rows, sync)

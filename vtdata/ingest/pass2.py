@@ -14,7 +14,8 @@ from collections.abc import Generator
 
 import numpy as np
 
-from vtdata.ingest.session import Plan, _stamp
+from vtdata.ingest.session import Plan
+from vtdata.ingest.streams import _stamp
 
 HELD_BYTES = 64 << 20
 """Pass 2 keeps at most this many bytes of pictures (camera images and their masks) in memory for frames

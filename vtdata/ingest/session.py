@@ -16,11 +16,7 @@ counts and why, in the ingest report.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import hashlib
-import json
-from array import array
-from collections import Counter
 from collections.abc import Collection
 from dataclasses import dataclass, field
 
@@ -32,21 +28,15 @@ from vtdata.ingest.align import (
     STAMP_JUMPED,
     STAMP_UNSET,
     SyncStats,
+    align_frames,
     camera_times,
     count_reordered,
-    estimate_offset,
-    hold_per_frame,
-    latest_per_frame,
-    max_gap,
-    strictly_increasing,
-    tactile_per_frame,
 )
 from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
 from vtdata.ingest.record import check_session_info
+from vtdata.ingest.streams import collect
 from vtdata.layout import Layout
-from vtdata.readers.payload import PayloadError, get, values_at
-from vtdata.readers.records import Tactile
 from vtdata.store.staged import StagedTable
 from vtdata.tasks import task_info
 
@@ -78,29 +68,6 @@ class Plan(Aligned):
         return c["tactile_wrong_length"] + c["tactile_nonfinite"] + c["joints_bad"] + c.get("actions_bad", 0)
 
 
-class _Rows:
-    """Append-only float32 rows of a fixed width, stored in numpy blocks."""
-
-    def __init__(self, width: int, block: int = 8192):
-        self.width, self.block = width, block
-        self._blocks: list[np.ndarray] = []
-        self._n = 0
-
-    def append(self, row: np.ndarray) -> None:
-        if self._n % self.block == 0:
-            self._blocks.append(np.empty((self.block, self.width), np.float32))
-        self._blocks[-1][self._n % self.block] = row
-        self._n += 1
-
-    def __len__(self) -> int:
-        return self._n
-
-    def array(self) -> np.ndarray:
-        if not self._blocks:
-            return np.zeros((0, self.width), np.float32)
-        return np.concatenate(self._blocks)[: self._n]
-
-
 def session_id_for(source_sha256: str) -> str:
     return source_sha256[:16]
 
@@ -128,20 +95,6 @@ def split_for(session_id: str, seed: int, val_fraction: float, others: Collectio
     return "train"
 
 
-def tactile_fields(opts: IngestOptions) -> tuple[str, ...]:
-    """The profile's tactile field paths (empty: the message's raw/data array)."""
-    if not opts.profile:
-        return ()
-    from vtdata.profiles import load_profile
-
-    role = load_profile(opts.profile).roles.get("tactile")
-    return role.fields if role else ()
-
-
-def _stamp(rec) -> int:
-    return rec.stamp_ns if rec.stamp_ns is not None else rec.log_ns
-
-
 def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer,
                  session_id: str = "") -> Plan:
     """Pass 1: everything but image pixels. Invalid tactile messages are dropped and counted.
@@ -153,176 +106,51 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
 
     Actions (the ``actions`` role: commanded joint targets, e.g. a demonstration's policy output) are
     aligned to the frames as the latest command at or before each frame (:func:`latest_per_frame`),
-    on the camera clock through their own estimated offset (like the glove's, from arrival times)."""
-    n = len(layout)
-    # compact columns: a Python int or small array per message would cost ~10x the bytes on long sessions
-    cam_stamp, cam_log, cam_header = array("q"), array("q"), array("b")
-    tac_stamp, tac_log, tac_vals = array("q"), array("q"), _Rows(n)
-    jnt_stamp, jnt_log, jnt_vals, joint_names = array("q"), array("q"), None, None
-    act_stamp, act_log, act_vals = array("q"), array("q"), None
+    on the camera clock through their own estimated offset (like the glove's, from arrival times).
+
+    The messages are read per role by :func:`vtdata.ingest.streams.collect` and put on the frames by
+    :func:`vtdata.ingest.align.align_frames`."""
     counts = {"tactile_wrong_length": 0, "tactile_nonfinite": 0, "joints_bad": 0, "actions_bad": 0}
     warnings: list[str] = []
-    info, cam_info, info_topic = {}, None, None
-    wanted = {r: t for r, t in roles.items()
-              if r in ("camera", "tactile", "joints", "actions", "session_info", "camera_info")}
-    fields = tactile_fields(opts)
-    if fields and "tactile" in wanted:  # values from named fields of any message type: read the message itself
-        wanted["tactile_fields"] = wanted.pop("tactile")
-    seen: Counter = Counter()  # messages read per role (valid or not): a role with none read is lost
-    for rec in source.read(wanted, stamps_only=frozenset({"camera"})):
-        seen[rec.role] += 1
-        if rec.role == "tactile_fields":
-            try:
-                values = values_at(rec.payload, fields)
-            except (PayloadError, TypeError, ValueError) as exc:
-                if counts["tactile_wrong_length"] == 0:
-                    warnings.append(f"{source.path}: topic {rec.topic}: the profile's tactile fields cannot be read "
-                                    f"({exc}); such messages are dropped")
-                counts["tactile_wrong_length"] += 1
-                continue
-            rec = dataclasses.replace(rec, role="tactile", payload=Tactile(values, None))
-        if rec.role == "camera":
-            cam_stamp.append(_stamp(rec))
-            cam_log.append(rec.log_ns)
-            cam_header.append(rec.stamp_ns is not None)
-        elif rec.role == "tactile":
-            v = np.asarray(rec.payload.values, dtype=np.float32)
-            if v.shape != (n,):
-                if counts["tactile_wrong_length"] == 0:
-                    warnings.append(f"{source.path}: topic {rec.topic}: tactile array of length {v.size}, expected {n} "
-                                    f"(layout {layout.id}); such messages are dropped")
-                counts["tactile_wrong_length"] += 1
-                continue
-            tac_stamp.append(_stamp(rec))  # NaN/inf rows are dropped below, all at once
-            tac_log.append(rec.log_ns)
-            tac_vals.append(v)
-        elif rec.role == "joints":
-            pos = np.asarray(rec.payload.position, dtype=np.float32)
-            if joint_names is None:
-                joint_names = list(rec.payload.names)
-                jnt_vals = _Rows(len(joint_names))
-            if pos.shape != (len(joint_names),):
-                counts["joints_bad"] += 1
-                continue
-            jnt_stamp.append(_stamp(rec))
-            jnt_log.append(rec.log_ns)
-            jnt_vals.append(pos)
-        elif rec.role == "actions":  # the decoded message: JointState (position) or Float32MultiArray (data)
-            try:
-                a = np.asarray(get(rec.payload, "position", "data"), dtype=np.float32).reshape(-1)
-            except (PayloadError, TypeError, ValueError):
-                a = np.zeros(0, np.float32)
-            if act_vals is None and a.size:
-                act_vals = _Rows(a.size)
-            if act_vals is None or a.shape != (act_vals.width,):
-                if counts["actions_bad"] == 0:
-                    warnings.append(f"{source.path}: topic {rec.topic}: an action of {a.size} values, expected "
-                                    f"{act_vals.width if act_vals else 'at least one'}; such messages are dropped")
-                counts["actions_bad"] += 1
-                continue
-            act_stamp.append(_stamp(rec))
-            act_log.append(rec.log_ns)
-            act_vals.append(a)
-        elif rec.role == "session_info":
-            try:
-                info, info_topic = json.loads(rec.payload), rec.topic
-            except (TypeError, json.JSONDecodeError):
-                warnings.append(f"{source.path}: topic {rec.topic}: session info is not JSON; ignored")
-        elif rec.role == "camera_info":
-            cam_info = {"width": rec.payload.width, "height": rec.payload.height, "k": list(map(float, rec.payload.k))}
-    lost = roles_lost(source, wanted, seen, warnings)
-    if info_topic is not None:  # JSON of the wrong shape fails this recording (ValueError), here, not at publishing
-        check_session_info(info, f"{source.path}: topic {info_topic}: session info")
+    got = collect(source, roles, layout, opts, counts, warnings)
+    info = got.session_info
+    if got.session_info_topic is not None:  # JSON of the wrong shape fails this recording (ValueError), here
+        check_session_info(info, f"{source.path}: topic {got.session_info_topic}: session info")
 
-    cam_raw_a, cam_log_a = np.asarray(cam_stamp, np.int64), np.asarray(cam_log, np.int64)
-    cam_header_a = np.asarray(cam_header, bool)
-    cam_has_header = bool(cam_header_a.all())
+    cam_raw_a, cam_log_a = np.asarray(got.camera.stamp, np.int64), np.asarray(got.camera.log, np.int64)
+    cam_header_a = np.asarray(got.camera.header, bool)
     cam_stamp_a, cam_why = camera_times(cam_raw_a, cam_log_a, cam_header_a)  # arrival order
-    tac_stamp_a, tac_log_a = np.asarray(tac_stamp, np.int64), np.asarray(tac_log, np.int64)
-    tac_v = tac_vals.array()
-    finite = np.isfinite(tac_v).all(axis=1)
-    if not finite.all():
-        counts["tactile_nonfinite"] = int((~finite).sum())
-        warnings.append(f"{source.path}: topic {roles['tactile']}: NaN/inf tactile values in {counts['tactile_nonfinite']} "
+    *tac, dropped = got.tactile.finite()
+    if dropped:
+        counts["tactile_nonfinite"] = dropped
+        warnings.append(f"{source.path}: topic {roles['tactile']}: NaN/inf tactile values in {dropped} "
                         "messages; they are dropped")
-        tac_stamp_a, tac_log_a, tac_v = tac_stamp_a[finite], tac_log_a[finite], tac_v[finite]
-    jnt_stamp_a = np.asarray(jnt_stamp, np.int64)
-    jnt_v = jnt_vals.array() if jnt_vals is not None else None
-    if jnt_v is not None:
-        ok = np.isfinite(jnt_v).all(axis=1)
-        counts["joints_bad"] += int((~ok).sum())
-        jnt_stamp_a, jnt_v = jnt_stamp_a[ok], jnt_v[ok]
-    act_stamp_a, act_log_a = np.asarray(act_stamp, np.int64), np.asarray(act_log, np.int64)
-    act_v = act_vals.array() if act_vals is not None else None
-    if act_v is not None:
-        ok = np.isfinite(act_v).all(axis=1)
-        counts["actions_bad"] += int((~ok).sum())
-        act_stamp_a, act_log_a, act_v = act_stamp_a[ok], act_log_a[ok], act_v[ok]
-    sync = SyncStats()
-    sync.messages_reordered = count_reordered(cam_stamp_a) + count_reordered(tac_stamp_a) + count_reordered(jnt_stamp_a)
+    *jnt, dropped = got.joints.finite()
+    counts["joints_bad"] += dropped
+    *act, dropped = got.actions.finite()
+    counts["actions_bad"] += dropped
     touch = "tactile" in roles  # a session without touch keeps every camera frame (nothing to align them to)
-    if opts.clock_offset_ms is not None:
-        sync.clock_offset_ns = int(opts.clock_offset_ms * 1e6)
-    elif cam_has_header and len(tac_stamp_a):
-        sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, tac_log_a, tac_stamp_a)
-    elif cam_has_header and not touch and len(jnt_stamp_a):  # no glove: the joints' own clock, by their arrivals
-        sync.clock_offset_ns = estimate_offset(cam_log_a, cam_stamp_a, np.asarray(jnt_log, np.int64), jnt_stamp_a)
-    off = sync.clock_offset_ns
-
-    if len(tac_stamp_a) > 1 and (np.diff(tac_stamp_a) < 0).any():  # sort only when needed: a copy of every row
-        order = np.argsort(tac_stamp_a, kind="stable")
-        tac_stamp_a, tac_v = tac_stamp_a[order], tac_v[order]
-    tac_t, tac_dev = tac_stamp_a - off, tac_stamp_a
-    sync.tactile_gap_max_ns = max_gap(tac_t)
-    cam_order = np.argsort(cam_stamp_a, kind="stable")  # by time; frames of one time in arrival order
-    frames, nudged = strictly_increasing(cam_stamp_a[cam_order])  # two frames never merge
     tol = int(opts.tolerance_ms * 1e6)
-    if touch:
-        raw, valid = tactile_per_frame(frames, tac_t, tac_v, opts.tactile_align, tol)
-    else:
-        raw, valid = None, np.ones(len(frames), bool)
-    sync.frames_dropped_sync = int((~valid).sum())
-    proprio = None
-    jnt_t = None
-    if jnt_v is not None and len(jnt_v):
-        jo = np.argsort(jnt_stamp_a, kind="stable")
-        jnt_dev = jnt_stamp_a[jo]
-        jnt_t, jnt_v = jnt_dev - off, jnt_v[jo]
-        proprio, _ = hold_per_frame(frames, jnt_t, jnt_v, tol)
-        proprio = proprio[valid]
-    action = None
-    if act_v is not None and len(act_v):
-        act_off = estimate_offset(cam_log_a, cam_stamp_a, act_log_a, act_stamp_a) if cam_has_header else 0
-        ao = np.argsort(act_stamp_a, kind="stable")
-        action = latest_per_frame(frames, act_stamp_a[ao] - act_off, act_v[ao])[valid]
-    streams = streams_table(session_id, *((tac_t, tac_dev, tac_v) if touch else (None, None, None)),
-                            jnt_t, jnt_dev if jnt_t is not None else None, jnt_v)
+    offset = None if opts.clock_offset_ms is None else int(opts.clock_offset_ms * 1e6)
+    al = align_frames((cam_stamp_a, cam_log_a), bool(cam_header_a.all()), tuple(tac), tuple(jnt), tuple(act), touch,
+                      offset, tol, opts.tactile_align)
+    streams = streams_table(session_id, *(al.tactile if touch else (None, None, None)),
+                            *(al.joints or (None, None, None)))
     fallback = {why: int((cam_why == why).sum()) for why in (STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED)}
-    counts.update(camera=len(cam_stamp), tactile=len(tac_v), joints=len(jnt_v) if jnt_v is not None else 0,
+    jnt_v, act_v = jnt[2], act[2]
+    counts.update(camera=len(got.camera), tactile=len(tac[2]), joints=len(jnt_v) if jnt_v is not None else 0,
                   actions=len(act_v) if act_v is not None else 0, frames_stamp_fallback=sum(fallback.values()),
-                  frames_stamp_nudged=nudged, camera_reordered=count_reordered(cam_stamp_a))
-    warnings += _camera_warnings(f"{source.path}: topic {roles.get('camera')}", counts, fallback, sync.frames_dropped_sync, tol)
-    rank = np.full(len(cam_order), -1, np.int64)
-    rank[cam_order[valid]] = np.arange(int(valid.sum()))
-    raw_kept = None if raw is None else raw[valid]
-    binary = None if raw is None else binarize.for_session(info)(raw_kept)  # None: a layout without thresholds
-    return Plan(frames[valid], raw_kept, binary, proprio, streams, sync, counts, warnings, info, cam_info,
-                copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank, roles_lost=lost, action=action)
-
-
-def roles_lost(source, wanted: dict[str, str], seen: Counter, warnings: list[str]) -> list[str]:
-    """The roles whose topic the recording lists with messages of which pass 1 read none (a summary that
-    names a channel differently from its chunks, every payload undecodable...), each with a warning: the
-    session is stored without them, and the run's exit status says so."""
-    lost = []
-    for role, topic in wanted.items():
-        listed = int(source.counts.get(topic, 0) or 0)
-        if listed and not seen[role]:
-            name = "tactile" if role == "tactile_fields" else role
-            lost.append(name)
-            warnings.append(f"{source.path}: topic {topic} ({name}): the recording lists {listed} messages but none "
-                            f"could be read; the session is stored without its {name}")
-    return sorted(lost)
+                  frames_stamp_nudged=al.nudged, camera_reordered=count_reordered(cam_stamp_a))
+    warnings += _camera_warnings(f"{source.path}: topic {roles.get('camera')}", counts, fallback,
+                                 al.sync.frames_dropped_sync, tol)
+    valid = al.valid
+    rank = np.full(len(al.order), -1, np.int64)
+    rank[al.order[valid]] = np.arange(int(valid.sum()))
+    raw_kept = None if al.raw is None else al.raw[valid]
+    binary = None if al.raw is None else binarize.for_session(info)(raw_kept)  # None: a layout without thresholds
+    return Plan(al.frames[valid], raw_kept, binary, al.proprio, streams, al.sync, counts, warnings, info,
+                got.camera_info, copy.deepcopy(source.stats), (cam_raw_a, cam_log_a), rank,
+                roles_lost=got.roles_lost, action=al.action)
 
 
 def _camera_warnings(where: str, counts: dict, fallback: dict, dropped_sync: int, tol_ns: int) -> list[str]:

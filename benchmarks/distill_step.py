@@ -23,15 +23,13 @@ import numpy as np
 import torch
 
 import vtdata
+from vtdata.ingest.record import SessionRecord
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 
 EMBED, PROPRIO, ACT, TASKS = 192, 48, 20, 5
-SESSION = {"kind": "dagger", "source_path": "bench", "source_sha256": "0" * 64, "source_format": "writer",
-           "profile": "none", "layout": "glove20", "split": "train", "truncated": False, "repaired": False,
-           "start_ns": 0, "end_ns": 1, "duration_s": 1.0, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-           "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-           "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": 0, "image_width": 0, "options": "{}"}
+SESSION = {"kind": "dagger", "source_path": "bench", "layout": "glove20", "end_ns": 1, "duration_s": 1.0,
+           "image_height": 0, "image_width": 0, "options": "{}", "world": None}  # SessionRecord.written's other fields
 
 
 def make_rounds(root: Path, frames: int, rounds: int, episode: int = 600) -> list[Path]:
@@ -56,7 +54,7 @@ def make_rounds(root: Path, frames: int, rounds: int, episode: int = 600) -> lis
                                "h_ipl": h.tolist(), "expert_action": rng.uniform(-1, 1, ACT).astype(np.float32).tolist(),
                                "round": r}
                         yield Frame(row, {"tactile.npy": npy_bytes(tac), "hm.npy": npy_bytes(h)})
-                w.add_session({**SESSION, "session_id": sid, "task_id": task, "round": r}, gen())
+                w.add_session(SessionRecord.written(**SESSION, session_id=sid, task_id=task, round=r), gen())
         out.append(store)
     return out
 

@@ -31,6 +31,7 @@ import torch
 
 import vtdata
 from vtdata.images import decode_rgb
+from vtdata.ingest.record import SessionRecord
 from vtdata.store.manifest import MANIFEST
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
@@ -38,13 +39,9 @@ from vtdata.store.writer import Writer
 CACHE = Path(tempfile.gettempdir()) / "vtdex-bench-loader"
 
 
-def _session(sid: str, n: int, size: int) -> dict:
-    return {"session_id": sid, "kind": "glove", "source_path": "bench", "source_sha256": "0" * 64,
-            "source_format": "writer", "profile": "none", "layout": "glove20", "split": "train", "truncated": False,
-            "repaired": False, "start_ns": 0, "end_ns": n, "duration_s": n / 30, "n_tactile": 0, "n_joints": 0,
-            "frames_dropped_decode": 0, "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0,
-            "messages_reordered": 0, "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": size,
-            "image_width": size, "options": "{}"}
+def _session(sid: str, n: int, size: int) -> SessionRecord:
+    return SessionRecord.written(session_id=sid, kind="glove", source_path="bench", layout="glove20", end_ns=n,
+                                 duration_s=n / 30, image_height=size, image_width=size, options="{}", world=None)
 
 
 def _images(size: int, count: int, seed: int = 0) -> list[np.ndarray]:

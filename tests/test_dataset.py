@@ -13,6 +13,7 @@ import torch
 import webdataset as wds
 
 import vtdata
+from tests.records import session_record
 from vtdata.dataset import StoreError
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
@@ -208,12 +209,8 @@ def test_writer_is_public_and_extra_fields_round_trip(tmp_path):
     from vtdata.store.shard import npy_bytes
 
     jpg = cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes()
-    session = {"session_id": "abcdef0123456789", "kind": "dagger", "source_path": "rollout", "source_sha256": "0" * 64,
-               "source_format": "writer", "profile": "none", "layout": "glove20", "split": "train", "round": 2,
-               "truncated": False, "repaired": False, "start_ns": 0, "end_ns": 3, "duration_s": 0.1, "n_tactile": 0,
-               "n_joints": 0, "frames_dropped_decode": 0, "frames_dropped_sync": 0, "messages_dropped": 0,
-               "messages_lost": 0, "messages_reordered": 0, "tactile_gap_max_ns": 0, "clock_offset_ns": 0,
-               "image_height": 16, "image_width": 16, "options": "{}"}
+    session = session_record("abcdef0123456789", kind="dagger", source_path="rollout", round=2, end_ns=3,
+                             duration_s=0.1, image_height=16, image_width=16)
     frames = [vtdata.Frame({"timestamp_ns": i, "tactile": [0] * 20, "tactile_raw": [0.0] * 20, "action": [0.1 * i] * 20,
                             "expert_action": [0.2] * 20, "reward": 1.0, "round": 2, "episode_step": i},
                            {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8)), "goal.npy": npy_bytes(np.full(3, i, np.float32))})
@@ -346,11 +343,7 @@ def test_frames_of_another_size_are_refused_by_name_not_mixed(tmp_path):
 
     def session(sid, size):
         jpg = cv2.imencode(".jpg", np.full((size, size, 3), 100, np.uint8))[1].tobytes()
-        doc = {"session_id": sid, "kind": "glove", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
-               "profile": "none", "layout": "glove20", "split": "train", "truncated": False, "repaired": False,
-               "start_ns": 0, "end_ns": 1, "duration_s": 0.1, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-               "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-               "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": size, "image_width": size, "options": "{}"}
+        doc = session_record(sid, duration_s=0.1, image_height=size, image_width=size)
         frames = [vtdata.Frame({"timestamp_ns": i, "tactile": [0] * 20, "tactile_raw": [0.0] * 20},
                                {"jpg": jpg, "tactile.npy": npy_bytes(np.zeros(20, np.uint8))}) for i in range(4)]
         return doc, frames

@@ -8,18 +8,15 @@ import json
 import cv2
 import numpy as np
 
+from tests.records import session_record
+from vtdata.ingest.record import SessionRecord
 from vtdata.store import Frame, Writer
 from vtdata.store.shard import npy_bytes
 from vtmae.cli import main
 
 
-def _session(sid: str, split: str) -> dict:
-    return {"session_id": sid, "kind": "glove", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
-            "profile": "none", "layout": "glove20", "split": split, "truncated": False, "repaired": False,
-            "start_ns": 0, "end_ns": 1, "duration_s": 1.0, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-            "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-            "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": 16, "image_width": 16, "options": "{}",
-            "world": "glove"}
+def _session(sid: str, split: str) -> SessionRecord:
+    return session_record(sid, split=split, image_height=16, image_width=16, world="glove")
 
 
 def _frames(n: int, seed: int):

@@ -18,7 +18,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests.records import session_record
 from vtdata.ingest.options import IngestOptions
+from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import ingest
 from vtdata.names import safe_name
 from vtdata.recording import open_recording
@@ -111,12 +113,9 @@ def test_session_info_error_is_one_line_and_exit_status_1(tmp_path):
     assert validate_store(tmp_path / "store") == []
 
 
-def _row(sid: str, **kw) -> dict:
-    return {"session_id": sid, "kind": "glove", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
-            "profile": "none", "layout": "glove20", "split": "train", "truncated": False, "repaired": False,
-            "start_ns": 0, "end_ns": 1, "duration_s": 0.1, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-            "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-            "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": 8, "image_width": 8, "options": "{}", **kw}
+def _row(sid: str, **kw) -> SessionRecord:
+    """A record (its fields' values are not checked when it is made: the writer checks its row)."""
+    return session_record(sid, duration_s=0.1, image_height=8, image_width=8, **kw)
 
 
 def test_a_row_that_does_not_fit_the_schema_fails_when_added_not_when_published(tmp_path):

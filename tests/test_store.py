@@ -14,6 +14,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from tests.records import session_record
+from vtdata.ingest.record import SessionRecord
 from vtdata.store import Frame, Writer
 from vtdata.store.shard import npy_bytes, ustar_header
 from vtdata.store.validate import validate_store
@@ -37,12 +39,20 @@ def _broken(error: Exception):
     raise error
 
 
-def _session(sid: str, split: str = "train") -> dict:
-    return {"session_id": sid, "kind": "sim", "source_path": "x", "source_sha256": "0" * 64, "source_format": "writer",
-            "profile": "none", "layout": "glove20", "split": split, "truncated": False, "repaired": False,
-            "start_ns": 0, "end_ns": 1, "duration_s": 1.0, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-            "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-            "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "image_height": 32, "image_width": 32, "options": "{}"}
+def _session(sid: str, split: str = "train", **overrides) -> SessionRecord:
+    return session_record(sid, kind="sim", split=split, **overrides)
+
+
+class _RowWith(SessionRecord):
+    """A record whose row carries a column the schema lacks (a dataclass refuses an unknown field, so the
+    writer's own check of the row is reached only through ``row()``)."""
+
+    def __init__(self, record: SessionRecord, **extra):
+        super().__init__(**record.row())
+        self._extra = extra
+
+    def row(self) -> dict:
+        return dict(super().row(), **self._extra)
 
 
 def _ids(k: int) -> list[str]:
@@ -282,7 +292,7 @@ def test_every_earlier_schema_version_stays_readable_validatable_and_appendable(
         store = tmp_path / f"old{version}"
         shutil.copytree(FIXTURES / f"store_v{version}", store)
         with Writer(store, shard_bytes=10**6) as w:
-            w.add_session(dict(_session(_ids(9)[-1]), seed=5, success=True, image_height=24, image_width=24), _frames(4, 1, 24))
+            w.add_session(_session(_ids(9)[-1], seed=5, success=True, image_height=24, image_width=24), _frames(4, 1, 24))
         doc = json.loads((store / "manifest.json").read_text())
         assert doc["schema_version"] == SCHEMA_VERSION and validate_store(store) == [], version
         s = vtdata.open(store).sessions
@@ -311,8 +321,10 @@ def test_unknown_row_keys_are_an_error_not_dropped(tmp_path):
         with pytest.raises(ValueError, match=r"frame 0: unknown frames field\(s\) \['tactlie'\]"):
             w.add_session(_session(_ids(1)[0]), bad_frames)
         with pytest.raises(ValueError, match=r"unknown sessions field\(s\) \['sucess'\]"):
-            w.add_session(dict(_session(_ids(2)[1]), sucess=True), _frames(2, 0))
+            w.add_session(_RowWith(_session(_ids(2)[1]), sucess=True), _frames(2, 0))
         w.add_session(_session(_ids(3)[2]), _frames(2, 0))  # the writer goes on after refusing
+        with pytest.raises(TypeError, match="takes a vtdata.ingest.record.SessionRecord, not dict"):
+            w.add_session(_session(_ids(4)[3]).row(), _frames(2, 0))
     assert validate_store(tmp_path / "s") == []
 
 
@@ -326,7 +338,7 @@ def test_samples_without_an_image_store_and_read(tmp_path):
                         {"tactile.npy": npy_bytes(tac)})
 
     with Writer(tmp_path / "s") as w:
-        w.add_session(dict(_session(_ids(1)[0]), image_height=0, image_width=0), frames())
+        w.add_session(_session(_ids(1)[0], image_height=0, image_width=0), frames())
     assert validate_store(tmp_path / "s") == []
     ds = vtdata.open(tmp_path / "s")
     b = next(iter(ds.torch("train", fields=("state", "tactile"), batch_size=6, shuffle_buffer=0)))

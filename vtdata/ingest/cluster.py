@@ -26,7 +26,7 @@ from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
-from vtdata.ingest.options import IngestOptions, store_layout
+from vtdata.ingest.options import IngestOptions, open_writer
 from vtdata.ingest.run import IngestReport, SessionOutcome, checked_sources, ingest
 from vtdata.ingest.session import session_id_for, split_for
 from vtdata.readers import open_source
@@ -77,9 +77,7 @@ def ingest_ray(paths, store: str | Path, opts: IngestOptions, address: str | Non
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     started = False
     try:
-        layout = store_layout(opts)
-        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=layout.id, layout_doc=layout.doc)
+        writer = open_writer(store, opts, lock)
         try:
             if not ray.is_initialized():
                 ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False,
@@ -128,11 +126,11 @@ def _store_result(path: str, ref, writer: Writer, opts: IngestOptions, splits: l
         for name, data in result["files"].items():
             (Path(tmp) / name).parent.mkdir(parents=True, exist_ok=True)
             (Path(tmp) / name).write_bytes(data)
-        row, frames, streams = session_parts(tmp, sid)
-        row["split"] = split_for(sid, opts.split_seed, opts.val_fraction, splits, last=last, fixed=opts.split)
-        splits.append(row["split"])
+        record, frames, streams = session_parts(tmp, sid)
+        record.split = split_for(sid, opts.split_seed, opts.val_fraction, splits, last=last, fixed=opts.split)
+        splits.append(record.split)
         try:
-            n = writer.add_session(row, frames, streams if streams.num_rows else None)
+            n = writer.add_session(record, frames, streams if streams.num_rows else None)
         except RowError as exc:
             return replace(outcome, status="failed", frames=0, message=f"{path}: {exc}")
     return replace(outcome, frames=n)

@@ -11,6 +11,9 @@ import numpy as np
 
 from vtdata.ingest.flags import option
 from vtdata.layout import Calibration, Layout
+from vtdata.store.lock import StoreLock
+from vtdata.store.remote import RemoteLock
+from vtdata.store.writer import Writer
 
 
 def parse_thresholds(text: str) -> tuple[float, ...] | None:
@@ -94,6 +97,14 @@ def store_layout(opts: IngestOptions) -> Layout:
         return load_layout("glove20")
     given = Path(opts.profile)
     return find_layout(load_profile(opts.profile).layout, given.parent if given.suffix == ".json" else None)
+
+
+def open_writer(store: str | Path, opts: IngestOptions, lock: StoreLock | RemoteLock) -> Writer:
+    """The :class:`~vtdata.store.writer.Writer` of an ingest run into ``store`` (a folder or a URL) whose
+    lock the run holds already (``lock``): shard size, image size and layout from ``opts``."""
+    layout = store_layout(opts)
+    return Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
+                  layout=layout.id, layout_doc=layout.doc)
 
 
 def check_options(opts: IngestOptions, layout: Layout | None = None) -> None:

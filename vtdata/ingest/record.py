@@ -82,6 +82,29 @@ class SessionRecord:
         """The ``sessions`` row, without the writer's columns."""
         return {name: getattr(self, name) for name in record_columns()}
 
+    @classmethod
+    def written(cls, **fields) -> SessionRecord:
+        """A session that a program writes itself instead of reading a recording (DAgger's rounds, the
+        benchmarks' stores): :data:`WRITTEN_DEFAULTS` (no source file, a clock from 0, nothing read so
+        nothing dropped, split ``train``, world ``sim``) under ``fields``, which give the rest (``session_id``,
+        ``kind``, ``source_path``, ``layout``, ``end_ns``, ``duration_s``, the image size, ``options``) and may
+        replace any default."""
+        return cls(**{**WRITTEN_DEFAULTS, **fields})
+
+    @classmethod
+    def from_row(cls, row: dict) -> SessionRecord:
+        """The record of a stored ``sessions`` row (:func:`vtdata.store.copy.session_parts`); the writer's
+        columns are dropped (the writer counts them again)."""
+        return cls(**{name: value for name, value in row.items() if name not in WRITER_COLUMNS})
+
+
+WRITTEN_DEFAULTS = {"source_sha256": "0" * 64, "source_format": "writer", "profile": "none", "topics": None,
+                    "task": None, "task_id": None, "subject": None, "object": None, "calibration": None,
+                    "camera_info": None, "split": "train", "start_ns": 0, "n_tactile": 0, "n_joints": 0,
+                    "frames_dropped_sync": 0, "messages_dropped": 0, "messages_reordered": 0,
+                    "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "world": "sim"}
+"""The fields of :meth:`SessionRecord.written` that a writer-made session need not give."""
+
 
 def record_columns() -> list[str]:
     """The ``sessions`` columns a record carries, in schema order."""

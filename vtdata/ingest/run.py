@@ -19,7 +19,7 @@ from vtdata.ingest.align import camera_times
 from vtdata.ingest.cameras import extra_roles, plan_extra
 from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
-from vtdata.ingest.options import Binarizer, IngestOptions, check_options, store_layout
+from vtdata.ingest.options import Binarizer, IngestOptions, check_options, open_writer, store_layout
 from vtdata.ingest.pass2 import planned_camera
 from vtdata.ingest.record import SessionRecord, world_of
 from vtdata.ingest.session import Plan, plan_session, session_id_for, split_for, task_of
@@ -223,9 +223,7 @@ def ingest(paths: Sequence[str | Path] | Found, store: str | Path, opts: IngestO
     disable = None if progress is None else not progress
     lock = (RemoteLock(store) if is_url(store) else StoreLock(store)).acquire()
     try:
-        layout = store_layout(opts)
-        writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                        layout=layout.id, layout_doc=layout.doc)
+        writer = open_writer(store, opts, lock)
         try:
             images = ImagePool(workers) if workers > 1 and sources else LocalImages()
             try:

@@ -1,5 +1,5 @@
-"""One session of a store, read back as what :meth:`vtdata.Writer.add_session` takes: its sessions row,
-its frames (rows and shard members) and its full-rate streams.
+"""One session of a store, read back as what :meth:`vtdata.Writer.add_session` takes: its sessions row
+(a :class:`~vtdata.ingest.record.SessionRecord`), its frames (rows and shard members) and its full-rate streams.
 
 Written to a store with another split, that session's parts are the bytes a writer given the
 original inputs would have written: the rows are the stored values (Parquet keeps them exactly) and
@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from vtdata.ingest.record import SessionRecord
 from vtdata.store.manifest import load_manifest
 from vtdata.store.reader import ShardFiles, member_index
 from vtdata.store.shard import BOOKKEEPING, Frame
@@ -28,7 +29,7 @@ def _table(root: Path, doc: dict, kind: str, session_id: str) -> pa.Table:
     return table.filter(pc.equal(table["session_id"], session_id))
 
 
-def session_parts(root: str | Path, session_id: str) -> tuple[dict, Iterator[Frame], pa.Table]:
+def session_parts(root: str | Path, session_id: str) -> tuple[SessionRecord, Iterator[Frame], pa.Table]:
     """``(sessions row, frames, streams)`` of ``session_id`` in the store at ``root`` (a local folder).
     The frames are a generator reading one sample at a time."""
     root = Path(root)
@@ -38,7 +39,7 @@ def session_parts(root: str | Path, session_id: str) -> tuple[dict, Iterator[Fra
     rows = _table(root, doc, "sessions", session_id).to_pylist()
     frames = _table(root, doc, "frames", session_id).sort_by("frame_index")
     streams = _table(root, doc, "streams", session_id)
-    return rows[0], _frames(root, frames), streams
+    return SessionRecord.from_row(rows[0]), _frames(root, frames), streams
 
 
 def _frames(root: Path, table: pa.Table) -> Iterator[Frame]:

@@ -36,6 +36,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vtdata.ingest.record import SessionRecord
 from vtdata.names import check_session_id
 from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
@@ -84,10 +85,6 @@ class _Pending:
 @functools.cache
 def _frame_fields() -> frozenset:
     return frozenset(n for n in table_schema("frames").names if n not in BOOKKEEPING)
-
-
-def _field(session, name: str):
-    return getattr(session, name) if hasattr(session, "row") else session[name]
 
 
 class Writer:
@@ -191,15 +188,18 @@ class Writer:
             self._staged.discard(staged.path)
         staged.path.unlink(missing_ok=True)
 
-    def add_session(self, session, frames: Iterable[Frame], streams: pa.Table | StagedTable | None = None) -> int:
+    def add_session(self, session: SessionRecord, frames: Iterable[Frame],
+                    streams: pa.Table | StagedTable | None = None) -> int:
         """Write one session; ``frames`` may be a generator (samples stream to the shard).
 
-        ``session`` is its ``sessions`` row: a dict, or a record with ``session_id``, ``split`` and a
-        ``row() -> dict`` method. The row is taken after ``frames`` is exhausted, so a producer can fill
-        in its counts while it yields. Returns the number of frames written. Staged ``streams`` are
-        discarded if it fails.
+        ``session`` is its ``sessions`` row as a :class:`~vtdata.ingest.record.SessionRecord`. Its
+        :meth:`~vtdata.ingest.record.SessionRecord.row` is taken (and checked against the schema) after
+        ``frames`` is exhausted, so a producer can fill in its counts while it yields. Returns the number
+        of frames written. Staged ``streams`` are discarded if it fails.
         """
-        sid, split = _field(session, "session_id"), _field(session, "split")
+        if not isinstance(session, SessionRecord):
+            raise TypeError(f"Writer.add_session takes a vtdata.ingest.record.SessionRecord, not {type(session).__name__}")
+        sid, split = session.session_id, session.split
         check_session_id(sid, f"{self.where}: a new session")
         if sid in self._known:
             raise ValueError(f"session {sid} is already in {self.where} (ingest skips it unless --force)")
@@ -210,7 +210,7 @@ class Writer:
             for i, frame in enumerate(frames):
                 rows.append(self._write_sample(shard, sid, split, i, frame))
             table = rows.table()  # inside: a Ctrl-C here must not leave the samples in a shard to publish
-            row = dict(session.row() if hasattr(session, "row") else session, n_frames=table.num_rows)
+            row = dict(session.row(), n_frames=table.num_rows)
             check_row(row, frozenset(table_schema("sessions").names), f"session {sid}", "sessions")
             row_table = session_table(row, sid)  # here, not at publishing: a bad row must fail its session alone
         except BaseException:

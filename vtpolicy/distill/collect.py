@@ -20,15 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vtdata.ingest.record import SessionRecord
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 from vtdata.tasks import task_info
 from vtpolicy.envs import make_vec
-
-SESSION_DEFAULTS = {"source_sha256": "0" * 64, "source_format": "writer", "profile": "none", "split": "train",
-                    "truncated": False, "repaired": False, "n_tactile": 0, "n_joints": 0, "frames_dropped_decode": 0,
-                    "frames_dropped_sync": 0, "messages_dropped": 0, "messages_lost": 0, "messages_reordered": 0,
-                    "tactile_gap_max_ns": 0, "clock_offset_ns": 0, "world": "sim"}
 
 
 def episode_seed(seed: int, round_: int, task: str, episode: int) -> int:
@@ -117,7 +113,7 @@ def task_episodes(student, expert, task: str, episodes: int, n: int, seed: int, 
 
 @dataclass
 class _Episode:
-    session: dict
+    session: SessionRecord  # its span, success, image size and options are set when the episode ends
     frames: list[Frame]
     success: bool = False
     expert_steps: int = 0
@@ -130,7 +126,7 @@ def _run_chunk(student, expert, venv, task: str, ids: list[int], n: int, seed: i
     live = np.zeros(n, bool)
     live[:len(ids)] = True
     objects = venv.get_attr("variant")
-    eps = [_Episode(_session_row(task, objects[k].name, seeds[k], round_, seed, i, beta), []) for k, i in enumerate(ids)]
+    eps = [_Episode(_session_record(task, objects[k].name, seeds[k], round_, seed, i, beta), []) for k, i in enumerate(ids)]
     draws = [np.random.default_rng([s, 1]) for s in seeds]  # beta's coin of each episode, step by step
     share = shared_features(student, expert)
     enc = student.features.encoder  # features [h_IPL; proprio]: h_IPL is stored with each frame
@@ -163,9 +159,9 @@ def _run_chunk(student, expert, venv, task: str, ids: list[int], n: int, seed: i
             progress(len(rows))
     for ep in eps:
         end = (len(ep.frames) - 1) * dt_ns
-        ep.session.update(end_ns=end, duration_s=end / 1e9, success=ep.success, image_height=_side(ep.frames), image_width=_side(ep.frames),
-                          options=json.dumps({"beta": beta, "expert_steps": ep.expert_steps},
-                                             sort_keys=True))
+        ep.session.end_ns, ep.session.duration_s, ep.session.success = end, end / 1e9, ep.success
+        ep.session.image_height = ep.session.image_width = _side(ep.frames)
+        ep.session.options = json.dumps({"beta": beta, "expert_steps": ep.expert_steps}, sort_keys=True)
     return eps
 
 
@@ -178,11 +174,13 @@ def _side(frames: list[Frame]) -> int:
     return jpeg_size(jpg)[0]
 
 
-def _session_row(task: str, obj: str, reset_seed: int, round_: int, seed: int, episode: int, beta: float) -> dict:
+def _session_record(task: str, obj: str, reset_seed: int, round_: int, seed: int, episode: int,
+                    beta: float) -> SessionRecord:
+    """An episode's session as it starts (its end is not known yet: no span, image size or options)."""
     sid = hashlib.sha256(f"dagger/{seed}/{round_}/{task}/{episode}/{reset_seed}".encode()).hexdigest()[:16]
-    return {**SESSION_DEFAULTS, "session_id": sid, "kind": "dagger", "source_path": f"round {round_}", "task": task,
-            "task_id": task_info(task).id, "object": obj, "layout": "glove20", "round": round_, "seed": reset_seed,
-            "start_ns": 0}
+    return SessionRecord.written(session_id=sid, kind="dagger", source_path=f"round {round_}", task=task,
+                                 task_id=task_info(task).id, object=obj, layout="glove20", round=round_, seed=reset_seed,
+                                 end_ns=0, duration_s=0.0, image_height=0, image_width=0, options="{}")
 
 
 def _frame(obs: dict, k: int, step: int, dt_ns: int, task_id: int, round_: int, a_student: np.ndarray,

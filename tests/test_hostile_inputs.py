@@ -6,11 +6,9 @@ Recordings, trees and stores are made here with the real writers (small: a dozen
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
-import struct
 import subprocess
 import sys
 import time
@@ -18,11 +16,21 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 import vtdata
+from benchmarks._hostile import (
+    LAUGHS,
+    change_column_value,
+    claiming,
+    damage_jpeg_body,
+    jpeg_noise,
+    swap_split,
+    zero_column_pages,
+)
+from benchmarks._hostile import frames_recording as _recording
+from benchmarks._hostile import resync as _resync
 from vtdata import images
 from vtdata.cli import main as cli_main
 from vtdata.importers import vtdexmanip
@@ -36,24 +44,11 @@ from vtdata.store.manifest import ManifestError
 from vtdata.store.validate import validate_store
 
 SPEC = ImageSpec(size=32, crop="center", jpeg_quality=90)
-FRAME_NS = 33_333_333
 
 
 # -- hostile image headers ---------------------------------------------------------------------------------
 def _jpeg(h: int = 48, w: int = 64, seed: int = 0) -> bytes:
-    img = np.random.default_rng(seed).integers(0, 255, (h, w, 3), np.uint8)
-    return cv2.imencode(".jpg", img)[1].tobytes()
-
-
-def claiming(data: bytes, h: int, w: int) -> bytes:
-    """``data`` with its JPEG SOF or PNG IHDR rewritten to declare ``h`` x ``w`` (the rest unchanged)."""
-    out = bytearray(data)
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        out[16:24] = struct.pack(">II", w, h)
-        return bytes(out)
-    i = data.index(b"\xff\xc0")
-    out[i + 5 : i + 9] = struct.pack(">HH", h, w)
-    return bytes(out)
+    return jpeg_noise(seed, h, w, quality=95)
 
 
 def _png(h: int = 48, w: int = 64) -> bytes:
@@ -140,18 +135,6 @@ def test_a_refused_frame_is_named_where_it_was_read(where):
                                "20000x20000 px")
 
 
-def _recording(path: Path, frames: list[bytes]) -> Path:
-    """A small MCAP recording: the given camera payloads at 30 Hz, tactile at 200 Hz around them."""
-    t0 = 1_700_000_000 * 10**9
-    raw = np.full(20, 0.3, np.float32)
-    with open_recording(path, "mcap") as rec:
-        for k in range(-2, len(frames) * 7 + 2):
-            rec.tactile(t0 + k * 5_000_000, raw)
-        for i, data in enumerate(frames):
-            rec.image(t0 + i * FRAME_NS, data)
-        return Path(rec.path)
-
-
 def test_ingest_refuses_frames_over_the_bound_names_them_and_goes_on(tmp_path):
     frames = [_jpeg(seed=i) for i in range(12)]
     frames[5] = claiming(frames[5], 20000, 20000)
@@ -172,19 +155,6 @@ def test_ingest_refuses_frames_over_the_bound_names_them_and_goes_on(tmp_path):
 
 
 # -- metadata.yaml with aliases ------------------------------------------------------------------------------
-LAUGHS = """rosbag2_bagfile_information:
-  version: 5
-  a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]
-  b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]
-  c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b]
-  d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c]
-  e: &e [*d,*d,*d,*d,*d,*d,*d,*d,*d]
-  f: &f [*e,*e,*e,*e,*e,*e,*e,*e,*e]
-  g: &g [*f,*f,*f,*f,*f,*f,*f,*f,*f]
-  relative_file_paths: [*g,*g,*g,*g,*g,*g,*g,*g,*g]
-"""
-
-
 def test_a_billion_laughs_metadata_yaml_is_refused_by_name(tmp_path):
     bag = tmp_path / "bag"
     with open_recording(bag, "ros2-sqlite3") as rec:
@@ -290,33 +260,8 @@ def test_deep_passes_a_sound_store(store):
     assert validate_store(store, deep=True) == []
 
 
-def _resync(root: Path, name: str) -> None:
-    """Write the manifest's size and sha256 of ``name`` again (as a careless repair would)."""
-    doc = json.loads((root / "manifest.json").read_text())
-    data = (root / name).read_bytes()
-    for entry in doc["tables"] + doc["shards"]:
-        if entry["name"] == name:
-            entry["bytes"], entry["sha256"] = len(data), hashlib.sha256(data).hexdigest()
-    (root / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
-
-
-def _frames_part(root: Path) -> str:
-    doc = json.loads((root / "manifest.json").read_text())
-    return next(t["name"] for t in doc["tables"] if t["kind"] == "frames")
-
-
 def test_deep_finds_a_changed_value_in_a_non_key_column(store):
-    name = _frames_part(store)
-    pf = pq.ParquetFile(store / name)
-    groups = [pf.read_row_group(g) for g in range(pf.num_row_groups)]
-    raw = groups[0]["tactile_raw"].to_pylist()
-    raw[3] = [v + 1.0 for v in raw[3]]
-    i = pf.schema_arrow.get_field_index("tactile_raw")
-    groups[0] = groups[0].set_column(i, pf.schema_arrow.field(i), pa.array(raw, pf.schema_arrow.field(i).type))
-    with pq.ParquetWriter(store / name, pf.schema_arrow, compression="zstd") as w:
-        for g in groups:  # one row group per session, as written
-            w.write_table(g)
-    _resync(store, name)
+    change_column_value(store)
     assert not any("tactile_raw" in p for p in validate_store(store))
     deep = validate_store(store, deep=True)
     assert any(p.startswith("shards/") and "tactile_raw.npy: differs from the frames table's tactile_raw" in p
@@ -324,14 +269,7 @@ def test_deep_finds_a_changed_value_in_a_non_key_column(store):
 
 
 def test_deep_finds_damaged_column_pages(store):
-    name = _frames_part(store)
-    meta = pq.ParquetFile(store / name).metadata
-    col = meta.row_group(0).column(meta.schema.to_arrow_schema().get_field_index("tactile_raw"))
-    data = bytearray((store / name).read_bytes())
-    start = col.data_page_offset + (col.total_compressed_size // 2)
-    data[start : start + 16] = bytes(16)  # inside tactile_raw's data page, not a key column
-    (store / name).write_bytes(bytes(data))
-    _resync(store, name)
+    name = zero_column_pages(store)  # inside tactile_raw's data page, not a key column
     assert validate_store(store) == []
     deep = validate_store(store, deep=True)
     assert deep and all("\n" not in p for p in deep)
@@ -339,28 +277,18 @@ def test_deep_finds_damaged_column_pages(store):
 
 
 def test_deep_finds_a_damaged_jpeg_body(store):
-    doc = json.loads((store / "manifest.json").read_text())
-    name = doc["shards"][0]["name"]
-    rows = [r for r in pq.read_table(store / "tables" / "frames").to_pylist() if r["shard"] == name]
-    r = rows[len(rows) // 2]
-    data = bytearray((store / name).read_bytes())
-    mid = r["image_offset"] + r["image_bytes"] * 2 // 3
-    data[mid : mid + 24] = np.random.default_rng(0).integers(0, 256, 24, np.uint8).tobytes()
-    (store / name).write_bytes(bytes(data))
-    _resync(store, name)
+    r = damage_jpeg_body(store)
+    name = r["shard"]
     assert validate_store(store) == []
     deep = validate_store(store, deep=True)
     assert any(p.startswith(f"{name}: sample {r['key']}: jpg: ") for p in deep), deep
 
 
 def test_a_shard_whose_split_is_swapped_in_the_manifest(store):
-    doc = json.loads((store / "manifest.json").read_text())
-    shard = doc["shards"][0]
-    shard["split"] = "val" if shard["split"] == "train" else "train"
-    (store / "manifest.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+    name = swap_split(store)
     problems = validate_store(store)
-    assert any(p.startswith(shard["name"]) and "split" in p for p in problems), problems
-    assert any(shard["name"] in p for p in validate_store(store, deep=True))
+    assert any(p.startswith(name) and "split" in p for p in problems), problems
+    assert any(name in p for p in validate_store(store, deep=True))
 
 
 def test_an_unknown_table_kind_is_one_line(store):

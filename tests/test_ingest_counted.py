@@ -5,7 +5,6 @@ lists messages none of which can be read (``sessions.roles_lost``, a warning nam
 from __future__ import annotations
 
 import json
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -15,35 +14,16 @@ import numpy as np
 import pandas as pd
 
 import vtdata
-from tests.test_hostile_inputs import _jpeg
+from benchmarks._hostile import T0
+from benchmarks._hostile import glove as _glove
+from benchmarks._hostile import lying_summary as _lying_summary
+from benchmarks._hostile import raw_mask as _mask
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.recording import open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
-T0 = 1_700_000_000 * 10**9
 FRAME = 33_333_333
-
-
-def _mask(rec, stamp_ns: int, png: bytes) -> None:
-    """A segmentation CompressedImage holding ``png`` as it is."""
-    msg = rec._types["sensor_msgs/msg/CompressedImage"](header=rec._header(stamp_ns, "camera"), format="png",
-                                                        data=np.frombuffer(png, np.uint8))
-    rec._emit("segmentation", "sensor_msgs/msg/CompressedImage", msg, stamp_ns)
-
-
-def _glove(rec, frames: int, joints: bool = False, after_frame=None) -> None:
-    """Tactile at 200 Hz, optionally joints at 100 Hz, camera frames at 30 Hz; ``after_frame(rec, i, stamp)``
-    writes what follows each frame (its mask)."""
-    for k in range(-2, frames * 7 + 2):
-        rec.tactile(T0 + k * 5_000_000, np.full(20, 0.3, np.float32))
-    if joints:
-        for k in range(frames * 3):
-            rec.joints(T0 + k * 10_000_000, [f"j{i}" for i in range(24)], np.zeros(24))
-    for i in range(frames):
-        rec.image(T0 + i * FRAME, _jpeg(seed=i))
-        if after_frame is not None:
-            after_frame(rec, i, T0 + i * FRAME)
 
 
 def test_undecodable_masks_are_counted_and_their_frames_stored_without_one(tmp_path):
@@ -79,25 +59,6 @@ def test_undecodable_extra_camera_pictures_are_counted(tmp_path):
     assert o.status == "ingested" and o.dropped_samples == 1 and not report.lost_work, (o.message, o.warnings)
     assert any("camera wrist" in w and "1 of them undecodable" in w for w in o.warnings), o.warnings
     assert vtdata.open(tmp_path / "store").sessions.iloc[0].pictures_dropped == 1
-
-
-def _lying_summary(path: Path) -> str:
-    """Rename the joints channel in the MCAP summary's copy only (same length; summary CRC set to 0, i.e.
-    not checked): the chunks' CRC-checked copy keeps the real name. Returns the summary's name."""
-    from mcap.reader import make_reader
-
-    data = bytearray(path.read_bytes())
-    with open(path, "rb") as fh:
-        topic = next(c.topic for c in make_reader(fh).get_summary().channels.values() if "joint" in c.topic)
-    at = len(data) - 8 - 29  # the footer record before the closing magic
-    op, _, summary_start, _, _ = struct.unpack("<BQQQI", bytes(data[at:at + 29]))
-    assert op == 0x02
-    i = data.find(topic.encode(), summary_start)
-    lie = topic[:-1] + "z"
-    data[i:i + len(topic)] = lie.encode()
-    struct.pack_into("<I", data, at + 25, 0)
-    path.write_bytes(bytes(data))
-    return lie
 
 
 def test_a_role_whose_messages_cannot_be_read_is_counted_and_the_exit_status_says_work_was_lost(tmp_path):

@@ -9,30 +9,28 @@ The recordings are a synth session rewritten with small chunks by the real ``mca
 
 from __future__ import annotations
 
-import io
 import shutil
-import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.reader import make_reader
-from mcap.records import Footer
 
-from tests.test_readers import rechunk
+from benchmarks._hostile import (
+    chunk_indexes,
+    flip,
+    rechunk,
+    tactile_schema_byte,
+    zero_summary_crc,
+)
 from vtdata.cli import main as cli_main
 from vtdata.profiles import detect
 from vtdata.readers import open_source
 from vtdata.synth import SynthConfig, damage, synth_session
 
-_HEAD = struct.Struct("<BQ")
-_FOOTER = 1 + 8 + 8 + 8 + 4
-
 
 def rewrite(src: Path, dst: Path, crcs: bool = True) -> Path:
-    """The same messages in small zstd chunks (tests/test_readers.py's rechunk)."""
+    """The same messages in small zstd chunks (benchmarks/_hostile.py's rechunk)."""
     return rechunk(src, dst, crcs=crcs)
 
 
@@ -45,9 +43,7 @@ def recordings(tmp_path_factory):
 
 
 def chunks(path: Path) -> list:
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    found = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    found = chunk_indexes(path)
     assert len(found) >= 5
     return found
 
@@ -56,36 +52,9 @@ def copy(good: Path, tmp_path: Path, name: str) -> Path:
     return Path(shutil.copy(good, tmp_path / name))
 
 
-def flip(path: Path, at: int, mask: int = 0xFF) -> None:
-    data = bytearray(path.read_bytes())
-    data[at] ^= mask
-    path.write_bytes(bytes(data))
-
-
 def read_all(path: Path):
     src = open_source(path)
     return src, list(src.read(detect(src.topics, source=str(path))))
-
-
-def summary_records(path: Path) -> list[tuple[int, int, int]]:
-    """(offset, opcode, length) of the summary section's records."""
-    data = path.read_bytes()
-    at = len(data) - 8 - _FOOTER
-    assert _HEAD.unpack_from(data, at) == (Opcode.FOOTER, _FOOTER - _HEAD.size)
-    foot = Footer.read(ReadDataStream(io.BytesIO(data[at + _HEAD.size : at + _FOOTER])))
-    out, pos = [], foot.summary_start
-    while pos < at:
-        opcode, length = _HEAD.unpack_from(data, pos)
-        out.append((pos, opcode, length))
-        pos += _HEAD.size + length
-    return out
-
-
-def zero_summary_crc(path: Path) -> None:
-    data = bytearray(path.read_bytes())
-    at = len(data) - 8 - 4
-    data[at : at + 4] = b"\0\0\0\0"
-    path.write_bytes(bytes(data))
 
 
 # -- (a) a flipped chunk opcode -----------------------------------------------------------------------
@@ -213,19 +182,6 @@ def test_flipped_chunk_opcode_in_a_truncated_file(recordings, tmp_path):
 
 
 # -- (c) one flipped byte in a summary Schema record -----------------------------------------------------
-
-
-def tactile_schema_byte(good: Path, where: str):
-    """(the Tactile schema, the offset of a byte of its name or message definition in the summary's copy)."""
-    with open(good, "rb") as fh:
-        tactile = next(s for s in make_reader(fh).get_summary().schemas.values() if s.name == "vtdex_msgs/msg/Tactile")
-    at, length = [(at, length) for at, opcode, length in summary_records(good) if opcode == Opcode.SCHEMA][tactile.id - 1]
-    # the body: id(2) name(4 + n) encoding(4 + n) data(4 + n)
-    name_at = _HEAD.size + 2 + 4
-    data_at = name_at + len(tactile.name) + 4 + len(tactile.encoding) + 4
-    offset = name_at + 5 if where == "name" else data_at + len(tactile.data) // 3
-    assert offset < _HEAD.size + length
-    return tactile, at + offset
 
 
 def same_tactile(recs: list, expected: list) -> bool:

@@ -3,7 +3,6 @@ and every per-session file written under a sanitised name (``vtdata.names``)."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import subprocess
@@ -11,12 +10,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 
 import vtdata
-from tests.test_hostile_inputs import _jpeg, _recording, _resync
+from benchmarks._hostile import rename_session as _rename_session
+from tests.test_hostile_inputs import _jpeg, _recording
 from vtdata.dataset import StoreError
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
@@ -49,22 +47,6 @@ def store(tmp_path) -> Path:
     root = tmp_path / "store"
     assert ingest(paths, root, IngestOptions(image_size=32), progress=False).count("ingested") == 2
     return root
-
-
-def _rename_session(root: Path, new: str) -> str:
-    """Replace the first session's id in the sessions and frames tables, the manifest's checksums re-synced
-    (its own list of sessions keeps to its schema)."""
-    doc = json.loads((root / "manifest.json").read_text())
-    old = sorted(doc["sessions"])[0]
-    for entry in doc["tables"]:
-        if entry["kind"] in ("sessions", "frames"):
-            t = pq.read_table(root / entry["name"])
-            ids = [new if s == old else s for s in t["session_id"].to_pylist()]
-            t = t.set_column(t.schema.get_field_index("session_id"), t.schema.field("session_id"), pa.array(ids))
-            pq.write_table(t, root / entry["name"])
-    for entry in doc["tables"]:
-        _resync(root, entry["name"])
-    return old
 
 
 @pytest.mark.parametrize("sid", ["../../escaped", "/tmp/vtdex-absolute", "a\x00b", "é" * 300])

@@ -10,9 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
+from benchmarks._hostile import rechunk
 from tests.conftest import SAMPLES
 from vtdata import rosmsg
 from vtdata.cli import main as cli_main
@@ -153,27 +153,6 @@ def test_find_sources(sessions, tmp_path):
     assert any("no metadata.yaml" in w for w in bare.stats.warnings)
     with pytest.raises(SourceError, match="does not exist"):
         find_sources([tmp_path / "missing"])
-
-
-# -- damage (the tests: test_readers_damage.py) ------------------------------------------------------
-
-
-def rechunk(src: Path, dst: Path, chunk_size: int = 16 * 1024, crcs: bool = True) -> Path:
-    """The same messages with small chunks, so that damage hits one chunk of many; ``crcs`` False: no chunk
-    or summary CRCs."""
-    with open(src, "rb") as fh, open(dst, "wb") as out:
-        reader = make_reader(fh)
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=crcs)
-        writer.start(profile="ros2", library="test")
-        schemas, channels = {}, {}
-        for schema, channel, msg in reader.iter_messages(log_time_order=False):
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-        writer.finish()
-    return dst
 
 
 # -- other encodings in MCAP --------------------------------------------------------------------------

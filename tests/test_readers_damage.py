@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from tests.test_readers import rechunk, synth_sessions
+from benchmarks._hostile import rechunk
+from tests.test_readers import synth_sessions
 from vtdata.cli import main as cli_main
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest

@@ -19,6 +19,7 @@ import torch  # noqa: E402
 
 import vtdata  # noqa: E402
 import vtpolicy  # noqa: E402
+from tests.cli import run as run_cli
 from vtdata.store.validate import validate_store  # noqa: E402
 from vtdata.tasks import task_names  # noqa: E402
 from vtpolicy import policy as policy_io  # noqa: E402
@@ -162,15 +163,15 @@ def test_resume_reuses_finished_rounds_and_redoes_a_broken_one(run, experts, tmp
 def test_kill9_during_a_round_then_the_same_command_continues(experts, tmp_path):
     out = tmp_path / "k"
     args = [sys.executable, "-m", "vtpolicy.cli", "distill", "--experts", *map(str, experts), "--out", str(out),
-            "--rounds", "2", "--steps-per-round", str(40 * len(TASKS) * 20), "--episode-steps", "40",
+            "--rounds", "2", "--steps-per-round", str(40 * len(TASKS) * 6), "--episode-steps", "40",
             "--hidden", "32,32", "--train-steps", "5", "--batch-size", "8", "--no-progress"]
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
     deadline = time.monotonic() + 120
-    while not (out / "checkpoints" / "round_000").exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    time.sleep(1.0)  # into round 1's collection
+    while not (out / "rounds" / "round_001.tmp").exists() and time.monotonic() < deadline:  # round 1 collecting
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        time.sleep(0.02)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert (out / "checkpoints" / "round_000").is_dir() and not (out / "checkpoints" / "round_001").exists()
@@ -183,8 +184,7 @@ def test_kill9_during_a_round_then_the_same_command_continues(experts, tmp_path)
 
 def test_bad_inputs_get_one_line(experts, tmp_path):
     def cli(*a):
-        return subprocess.run([sys.executable, "-m", "vtpolicy.cli", "distill", *a], cwd=ROOT, capture_output=True,
-                              text=True, timeout=120)
+        return run_cli("vtpolicy", "distill", *a)
 
     r = cli("--experts", str(experts[0]), str(experts[0]), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "two experts for task bottle_cap" in r.stderr
@@ -223,10 +223,11 @@ def test_a_vt_student_stores_images_and_h_ipl_and_never_re_encodes_in_training(e
     pol = vtpolicy.load(out)
     assert pol.obs_type == "vt" and pol.image_size == 32 and pol.config["net"]["in_dim"] == 32 + 48 + 5
     # training read h_IPL from the store: no encoder call after the round was written
+    from vtmae.checkpoint import open_encoder
     from vtpolicy.distill.student import StudentSpec, feature_stats, fit, new_net
-    from vtpolicy.features import Features, encoder_ref
+    from vtpolicy.features import Features
 
-    feats = Features("vt", encoder_ref(enc))
+    feats = Features("vt", open_encoder(enc))
     calls.clear()
     mean, var = feature_stats(ds, "vt")
     fit(new_net(feats, StudentSpec("vt", (16,)), 20, 0), ds, "vt", mean, var, steps=3, batch_size=8, lr=1e-3, seed=0)

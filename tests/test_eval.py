@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -14,6 +12,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
+from tests.cli import run as run_cli
 from vtpolicy.evaluation import report, rollout  # noqa: E402
 from vtpolicy.evaluation.run import evaluate  # noqa: E402
 
@@ -128,8 +127,7 @@ def test_eval_scripted_video_and_lighting_sweep(tmp_path):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "vtpolicy.cli", "eval", *args], capture_output=True, text=True,
-                          cwd=ROOT, timeout=120)
+    return run_cli("vtpolicy", "eval", *args)
 
 
 def test_eval_bad_inputs_get_one_line(tmp_path):

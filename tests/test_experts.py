@@ -20,6 +20,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 import vtpolicy  # noqa: E402
+from tests.cli import run as run_cli
 from vtpolicy import policy as policy_io  # noqa: E402
 from vtpolicy.experts.train import ExpertConfig, RunExists, train_expert  # noqa: E402
 
@@ -192,9 +193,7 @@ def test_a_weights_file_that_is_no_safetensors_is_one_line_from_load_and_eval(ex
         vtpolicy.load(bad)
     if content != "pickle":
         return  # the command line's one line: once is enough (benchmarks/reliability.py class 11 runs each)
-    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "eval", "--policy", str(bad), "--out",
-                        str(tmp_path / "eval"), "--episodes", "1", "--seeds", "1"], capture_output=True, text=True,
-                       cwd=ROOT, timeout=120)
+    r = run_cli("vtpolicy", "eval", "--policy", bad, "--out", tmp_path / "eval", "--episodes", "1", "--seeds", "1")
     assert r.returncode != 0 and "policy.safetensors" in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
@@ -210,8 +209,7 @@ def test_existing_run_is_refused_without_resume_or_overwrite(expert, tmp_path):
     before = (expert / "metrics.csv").read_text()
     assert train_expert(_cfg(expert), resume=True, steps_given=False) == policy_io.resolve(expert)  # complete
     assert (expert / "metrics.csv").read_text() == before
-    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(expert)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    r = run_cli("vtpolicy", "train-expert", "--task", "lever", "--out", expert)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "already holds a run" in r.stderr
 
 
@@ -239,7 +237,7 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert int(rows[-1].split(",")[0]) >= step_kill  # rows may be ahead of the checkpoint: cut on resume
     resume = [a for a in cmd if a not in ("--steps", "2048")] + ["--resume"]  # the run keeps its own --steps
-    r = subprocess.run(resume, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    r = run_cli("vtpolicy", *resume[3:])  # the resumed run: in this process
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] == 2048  # no row twice, in order, to the end
@@ -378,8 +376,7 @@ def test_obs_type_needs_a_matching_encoder(tmp_path):
     enc = _tiny_encoder(tmp_path, "V")
     with pytest.raises(ValueError, match="needs a VT encoder"):
         train_expert(_cfg(tmp_path / "x", obs="vt", encoder=str(enc), subprocess=False))
-    r = subprocess.run([sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--obs", "vt",
-                        "--out", str(tmp_path / "y")], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    r = run_cli("vtpolicy", "train-expert", "--task", "lever", "--obs", "vt", "--out", tmp_path / "y")
     assert r.returncode == 2 and "needs --encoder" in r.stderr
 
 

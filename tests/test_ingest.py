@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests import cli
 from vtdata.ingest.options import IngestOptions, OptionError
 from vtdata.ingest.run import ingest
 from vtdata.layout import load_layout
@@ -40,8 +41,8 @@ def _digest(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vtdata.cli", *args], capture_output=True, text=True, timeout=300, **kw)
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return cli.run("vtdata", *args)
 
 
 @pytest.fixture(scope="module")
@@ -296,13 +297,19 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(tmp_path, workers):
-    """... and leaves no process behind: the image workers (children of a fork server, not of the main
-    process) end with the main process."""
-    src = tmp_path / "src"
+@pytest.fixture(scope="module")
+def six_sessions(tmp_path_factory) -> Path:
+    src = tmp_path_factory.mktemp("six")
     for k in range(6):
         synth_session(src / f"s{k}", "mcap", seed=40 + k, cfg=SynthConfig(seconds=2, width=320, height=240))
+    return src
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(six_sessions, tmp_path, workers):
+    """... and leaves no process behind: the image workers (children of a fork server, not of the main
+    process) end with the main process."""
+    src = six_sessions
     store = tmp_path / "store"
     args = [sys.executable, "-m", "vtdata.cli", "ingest", str(src), "--out", str(store), "--image-size", "96",
             "--shard-mb", "0.05", "--no-progress", "--workers", str(workers)]
@@ -321,7 +328,7 @@ def test_kill_minus_9_leaves_a_valid_store_and_the_next_run_continues(tmp_path, 
     assert validate_store(store) == []
     first = len(json.loads((store / "manifest.json").read_text())["sessions"])
     assert 1 <= first < 6
-    res = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    res = _cli(*args[3:])  # the next run: in this process
     assert res.returncode == 0, res.stderr
     assert f"{6 - first} ingested, {first} already present" in res.stdout
     assert validate_store(store) == []

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests import cli
 from tests.records import session_record
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.record import SessionRecord
@@ -54,8 +55,8 @@ def _sources(folder: Path, n: int) -> Path:
     return folder
 
 
-def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vtdata.cli", *args], capture_output=True, text=True, timeout=300, **kw)
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return cli.run("vtdata", *args)
 
 
 def _sessions(store: Path) -> list[dict]:

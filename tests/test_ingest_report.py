@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 
+from tests import cli
 from vtdata.ingest.options import IngestOptions, OptionError
 from vtdata.ingest.run import ingest
 from vtdata.synth import SynthConfig, synth_session
@@ -20,7 +20,7 @@ SMALL = SynthConfig(seconds=1.5, width=96, height=72)
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vtdata.cli", *map(str, args)], capture_output=True, text=True, timeout=300)
+    return cli.run("vtdata", *args)
 
 
 def _sessions(store: Path) -> list[dict]:

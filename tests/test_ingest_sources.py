@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from tests import cli
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.readers import SourceError, open_source
@@ -43,9 +43,8 @@ def good(tmp_path_factory) -> list[Path]:
     return [_recording(out / f"r{k}", k) for k in range(2)]
 
 
-def _cli(*args, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vtdata.cli", "ingest", *map(str, args), "--no-progress",
-                           "--image-size", "32"], capture_output=True, text=True, timeout=timeout)
+def _cli(*args) -> subprocess.CompletedProcess:
+    return cli.run("vtdata", "ingest", *args, "--no-progress", "--image-size", "32")
 
 
 def _stored(store: Path) -> list[str]:
@@ -121,7 +120,7 @@ def test_opening_a_fifo_is_refused_without_opening_it(tmp_path):
 def test_a_bad_path_among_good_ones_fails_alone_and_the_others_are_ingested(good, tmp_path, kind, expect):
     bad = _make(kind, tmp_path / "bad.mcap")
     store = tmp_path / "store"
-    res = _cli(good[0], bad, good[1], "--out", store, timeout=60)
+    res = _cli(good[0], bad, good[1], "--out", store)
     assert res.returncode == 1, res.stderr
     assert "Traceback" not in res.stderr
     errors = _errors(res.stderr)
@@ -138,7 +137,7 @@ def test_a_dangling_link_and_a_fifo_in_a_folder_are_named_and_the_others_are_ing
     _make("dangling link", src / "moved.mcap")
     _make("fifo", src / "pipe.mcap")
     store = tmp_path / "store"
-    res = _cli(src, "--out", store, timeout=60)
+    res = _cli(src, "--out", store)
     assert res.returncode == 1, res.stderr
     assert "Traceback" not in res.stderr
     errors = _errors(res.stderr)
@@ -155,7 +154,7 @@ def test_a_dangling_link_and_a_fifo_in_a_folder_are_named_and_the_others_are_ing
 def test_nothing_to_read_is_one_line_per_path_and_exit_2(tmp_path, what):
     paths = [_make("fifo", tmp_path / "pipe.mcap")] if what == "fifo" else [tmp_path / "a.mcap", tmp_path / "b"]
     store = tmp_path / "store"
-    res = _cli(*paths, "--out", store, timeout=60)
+    res = _cli(*paths, "--out", store)
     assert res.returncode == 2, res.stderr
     lines = res.stderr.splitlines()
     assert len(lines) == len(paths) and res.stdout == "" and not store.exists(), res.stderr

@@ -26,18 +26,17 @@ TINY = ["--image-size", "32", "--patch-size", "8", "--embed-dim", "32", "--depth
         "--decoder-dim", "32", "--decoder-depth", "1", "--decoder-heads", "2"]
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    """A 64 px synthetic store with train and val splits (12 bottle-cap sessions of 3 s) in the visible world,
-    where the pixels decide contact: the test asks that tactile be learned from them in a few steps."""
+def _store(base: Path, sessions: int, seconds: float) -> Path:
+    """A 64 px synthetic store of bottle-cap sessions in the visible world (where the pixels decide
+    contact) with both a train and a val split."""
     import vtdata
     from vtdata.ingest.options import IngestOptions
     from vtdata.ingest.run import ingest
     from vtdata.synth import SynthConfig, synth_session
 
-    base = tmp_path_factory.mktemp("mae")
-    for i in range(12):
-        synth_session(base / "src" / f"s{i}", "mcap", seed=100 + i, task="bottle_cap", cfg=SynthConfig(seconds=3, width=160, height=120, world="visible"))
+    for i in range(sessions):
+        synth_session(base / "src" / f"s{i}", "mcap", seed=100 + i, task="bottle_cap",
+                      cfg=SynthConfig(seconds=seconds, width=160, height=120, world="visible"))
     for split_seed in range(20):
         root = base / f"store{split_seed}"
         ingest([base / "src"], root, IngestOptions(image_size=64, shard_bytes=1 << 19, val_fraction=0.25,
@@ -45,6 +44,18 @@ def store(tmp_path_factory) -> Path:
         if {s["split"] for s in vtdata.open(root).stores[0].shards()} == {"train", "val"}:
             return root
     raise AssertionError("no split seed gave both a train and a val split")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    """4 sessions of 2 s (about 6 steps of 32 a training epoch): what the run mechanics need."""
+    return _store(tmp_path_factory.mktemp("mae"), 4, 2.0)
+
+
+@pytest.fixture(scope="module")
+def learn_store(tmp_path_factory) -> Path:
+    """12 sessions of 3 s: enough that tactile is learned from the pixels in a few epochs."""
+    return _store(tmp_path_factory.mktemp("mae-learn"), 12, 3.0)
 
 
 def rows(run: Path, split: str = "train") -> dict[int, dict]:
@@ -60,7 +71,7 @@ def env() -> dict:
 
 def train_cmd(store: Path, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "vtmae.cli", "train", "--data", str(store), "--out", str(out), *TINY,
-            "--batch-size", "32", "--max-steps", "36", "--save-every", "4", "--warmup-steps", "5", "--lr", "1e-3",
+            "--batch-size", "32", "--max-steps", "16", "--save-every", "4", "--warmup-steps", "5", "--lr", "1e-3",
             "--num-workers", "2", "--no-progress", "--seed", "3", *extra]
 
 
@@ -94,11 +105,11 @@ def test_resume_after_sigkill_matches_uninterrupted(store, tmp_path):
     proc.wait()
     interrupted_at = max(rows(killed), default=0)
     ckpt_step = json.loads((ckpt_io.resolve(killed) / "state.json").read_text())["step"]
-    assert interrupted_at < 36, "the kill came too late to interrupt the run"
+    assert interrupted_at < 16, "the kill came too late to interrupt the run"
     subprocess.run(train_cmd(store, killed, "--resume"), check=True, env=env(), cwd=ROOT, capture_output=True)
 
     a, b = rows(full), rows(killed)
-    assert sorted(a) == sorted(b) == list(range(1, 37))
+    assert sorted(a) == sorted(b) == list(range(1, 17))
     for s in a:
         assert math.isclose(float(a[s]["loss"]), float(b[s]["loss"]), rel_tol=1e-6, abs_tol=1e-7), (s, ckpt_step)
         assert float(a[s]["lr"]) == float(b[s]["lr"])
@@ -111,8 +122,8 @@ def test_resume_after_sigkill_matches_uninterrupted(store, tmp_path):
     for k in wa:
         torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6)
     # the scheduler crossed warm-up and an epoch boundary; the kill landed after a mid-run checkpoint
-    assert 0 < ckpt_step < 36
-    assert json.loads((full / "summary.json").read_text())["steps_per_epoch"] < 36
+    assert 0 < ckpt_step < 16
+    assert json.loads((full / "summary.json").read_text())["steps_per_epoch"] < 16
 
 
 def test_ddp_two_ranks_gloo(store, tmp_path):
@@ -157,14 +168,15 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(store, tmp_path, monkeypa
     assert max(rows(run)) == 6
 
 
-def test_learns_tactile_from_pixels_and_exports(store, tmp_path):
-    """~40 s of a small model on the 64 px store: val loss drops clearly, masked pads beat the majority."""
+def test_learns_tactile_from_pixels_and_exports(learn_store, tmp_path):
+    """Three epochs of a small model on the 64 px store: val loss drops clearly, masked pads beat the majority."""
+    store = learn_store
     from vtmae.train import TrainConfig, train
 
     run = tmp_path / "learn"
     model = dict(image_size=64, patch_size=8, embed_dim=96, depth=3, num_heads=3, decoder_embed_dim=64,
                  decoder_depth=1, decoder_num_heads=4)
-    summary = train(TrainConfig(data=[str(store)], out=str(run), model=model, epochs=6, batch_size=32, lr=1e-3,
+    summary = train(TrainConfig(data=[str(store)], out=str(run), model=model, epochs=3, batch_size=32, lr=1e-3,
                                 warmup_steps=10, num_workers=1, progress=False, seed=0))
     first, last = summary["val_first"], summary["val_last"]
     print("val", first, "->", last)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import vtdata
+from tests.cli import run as run_cli
 from vtdata.store import remote
 from vtdata.store.lock import RunId, StoreLocked
 
@@ -19,8 +20,13 @@ INGEST = ["--image-size", "32", "--shard-mb", "0.05", "--no-progress"]
 
 
 def cli(*args, env=None, check=True):
-    r = subprocess.run([str(BIN / "vtdata"), *map(str, args)], capture_output=True, text=True,
-                       env={**os.environ, **(env or {})}, timeout=300)
+    """``vtdata ARGS``: in this process, or with ``env`` (faults, credentials: read by a process as it starts)
+    in a process of the console script."""
+    if env is None:
+        r = run_cli("vtdata", *args)
+    else:
+        r = subprocess.run([str(BIN / "vtdata"), *map(str, args)], capture_output=True, text=True,
+                           env={**os.environ, **env}, timeout=300)
     if check and r.returncode:
         raise AssertionError(f"vtdata {' '.join(map(str, args))}: exit {r.returncode}\n{r.stderr[-2000:]}")
     return r

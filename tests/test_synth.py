@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -15,6 +14,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
+from tests import cli
 from tests.conftest import SMALL
 from vtdata.layout import load_layout
 from vtdata.synth import SynthConfig, synth_session
@@ -207,7 +207,7 @@ def test_same_seed_same_content(tmp_path):
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vtdata.cli", *args], capture_output=True, text=True, timeout=120)
+    return cli.run("vtdata", *args)
 
 
 def test_cli_writes_sessions_and_summary(tmp_path):

@@ -4,8 +4,6 @@ a VT or T model on it is refused in one line."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -13,11 +11,11 @@ import numpy as np
 import pytest
 
 import vtdata
+from tests.cli import run as run_cli
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.recording import open_recording
 
-BIN = Path(sys.executable).parent
 JOINTS = [f"arm_j{k}" for k in range(7)]
 
 
@@ -61,21 +59,20 @@ def test_camera_only_and_camera_joints_stores_work_end_to_end(store):
     with pytest.raises(KeyError, match="tactile"):
         next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4)))
     for cmd in (["validate", str(store), "--deep"], ["info", str(store)]):
-        r = subprocess.run([str(BIN / "vtdata"), *cmd], capture_output=True, text=True)
+        r = run_cli("vtdata", *cmd)
         assert r.returncode == 0, r.stderr
-    assert "ok (4 sessions" in subprocess.run([str(BIN / "vtdata"), "validate", str(store)], capture_output=True,
-                                              text=True).stdout
+    assert "ok (4 sessions" in run_cli("vtdata", "validate", store).stdout
 
 
 def test_vtmae_trains_v_on_it_and_refuses_touch_in_one_line(store, tmp_path):
     tiny = ["--image-size", "32", "--patch-size", "8", "--embed-dim", "32", "--depth", "1", "--num-heads", "2",
             "--decoder-dim", "32", "--decoder-depth", "1", "--decoder-heads", "2", "--num-workers", "0", "--no-progress"]
-    ok = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(store), "--out", str(tmp_path / "v"), "--modalities",
-                         "V", "--max-steps", "3", "--batch-size", "8", *tiny], capture_output=True, text=True)
+    ok = run_cli("vtmae", "train", "--data", store, "--out", tmp_path / "v", "--modalities", "V", "--max-steps", "3",
+                 "--batch-size", "8", *tiny)
     assert ok.returncode == 0, ok.stderr[-2000:]
     for m in ("VT",):  # (T takes the same check)
-        r = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(store), "--out", str(tmp_path / m), "--modalities",
-                            m, "--max-steps", "3", "--batch-size", "8", *tiny], capture_output=True, text=True)
+        r = run_cli("vtmae", "train", "--data", store, "--out", tmp_path / m, "--modalities", m, "--max-steps", "3",
+                    "--batch-size", "8", *tiny)
         assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert "no tactile" in r.stderr and "--modalities V" in r.stderr
         assert not (tmp_path / m / "checkpoints").exists()

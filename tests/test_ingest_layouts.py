@@ -5,8 +5,6 @@ array without thresholds (raw values only; messages of the wrong length counted 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -14,11 +12,11 @@ import numpy as np
 import pytest
 
 import vtdata
+from tests.cli import run as run_cli
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.recording import open_recording
 
-BIN = Path(sys.executable).parent
 AXES = ["force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z"]
 FIELDS = [f"wrench.{a.split('_')[0]}.{a[-1]}" for a in AXES]
 
@@ -83,15 +81,15 @@ def test_a_force_torque_sensor_is_a_six_channel_layout(wrench_store):
     batch = next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=4)))
     assert tuple(batch["tactile"].shape) == (4, 6)
     for cmd in (["validate", str(wrench_store), "--deep"], ["info", str(wrench_store)]):
-        r = subprocess.run([str(BIN / "vtdata"), *cmd], capture_output=True, text=True)
+        r = run_cli("vtdata", *cmd)
         assert r.returncode == 0, r.stderr
 
 
 def test_vtmae_takes_the_number_of_tactile_tokens_from_the_store(wrench_store, tmp_path):
     tiny = ["--image-size", "32", "--patch-size", "8", "--embed-dim", "32", "--depth", "1", "--num-heads", "2",
             "--decoder-dim", "32", "--decoder-depth", "1", "--decoder-heads", "2", "--num-workers", "0", "--no-progress"]
-    r = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(wrench_store), "--out", str(tmp_path / "vt"),
-                        "--max-steps", "2", "--batch-size", "4", *tiny], capture_output=True, text=True)
+    r = run_cli("vtmae", "train", "--data", wrench_store, "--out", tmp_path / "vt", "--max-steps", "2", "--batch-size", "4",
+                *tiny)
     assert r.returncode == 0, r.stderr[-2000:]
     from vtmae import checkpoint as ckpt_io
 
@@ -119,6 +117,5 @@ def test_a_16_taxel_array_without_thresholds_keeps_raw_values_and_counts_bad_len
     f = ds.frames(pandas=True)
     assert f.tactile.isna().all() and len(f.tactile_raw.iloc[0]) == 16  # raw kept, no contact events without thresholds
     assert ds.layout.vector_to_grid(np.arange(16)).shape == (4, 4)
-    r = subprocess.run([str(BIN / "vtmae"), "train", "--data", str(tmp_path / "store"), "--out", str(tmp_path / "vt"),
-                        "--max-steps", "1", "--no-progress"], capture_output=True, text=True)
+    r = run_cli("vtmae", "train", "--data", tmp_path / "store", "--out", tmp_path / "vt", "--max-steps", "1", "--no-progress")
     assert r.returncode != 0 and "no thresholds" in r.stderr and len(r.stderr.strip().splitlines()) == 1

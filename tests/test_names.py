@@ -3,10 +3,7 @@ and every per-session file written under a sanitised name (``vtdata.names``)."""
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +11,7 @@ import pytest
 
 import vtdata
 from benchmarks._hostile import rename_session as _rename_session
+from tests.cli import run as run_cli
 from tests.test_hostile_inputs import _jpeg, _recording
 from vtdata.dataset import StoreError
 from vtdata.ingest.options import IngestOptions
@@ -72,9 +70,7 @@ def test_vtmae_attention_on_a_tampered_store_writes_nothing_outside_out(store, t
     before = set(tmp_path.rglob("*"))
     _rename_session(store, "../../escaped")
     after_tamper = set(tmp_path.rglob("*"))
-    r = subprocess.run([sys.executable, "-m", "vtmae.cli", "attention", "--checkpoint", str(run), "--data",
-                        str(store), "--out", str(work / "out")], capture_output=True, text=True,
-                       cwd=ROOT, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+    r = run_cli("vtmae", "attention", "--checkpoint", run, "--data", store, "--out", work / "out")
     assert r.returncode != 0 and "is not a valid session id" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert set(tmp_path.rglob("*")) - after_tamper <= {p for p in tmp_path.rglob("*") if work / "out" in p.parents
                                                        or p == work / "out"}

@@ -66,14 +66,14 @@ def _spread(xs: list[float]) -> str:
 
 def encode_ratio(envs: int, rounds: int) -> list[float]:
     """Batched vs per-env h_IPL for a tiny random-init VT encoder; ratios per round (per-env time / batched)."""
-    from vtmae.checkpoint import save_checkpoint
+    from vtmae.checkpoint import open_encoder, save_checkpoint
     from vtmae.model import FusionMAE, make_config
-    from vtpolicy.features import Features, encoder_ref
+    from vtpolicy.features import Features
 
     cfg = make_config("tiny")
     with tempfile.TemporaryDirectory() as tmp:
         path = save_checkpoint(os.path.join(tmp, "ckpt"), FusionMAE(cfg), cfg)
-        feats = Features("vt", encoder_ref(path))
+        feats = Features("vt", open_encoder(path))
         rng = np.random.default_rng(0)
         obs = {"image": rng.integers(0, 255, (envs, cfg.image_size, cfg.image_size, 3), np.uint8),
                "tactile": rng.integers(0, 2, (envs, 20)).astype(np.int8),

@@ -5,8 +5,6 @@ lists messages none of which can be read (``sessions.roles_lost``, a warning nam
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +16,7 @@ from benchmarks._hostile import T0
 from benchmarks._hostile import glove as _glove
 from benchmarks._hostile import lying_summary as _lying_summary
 from benchmarks._hostile import raw_mask as _mask
+from tests.cli import run as run_cli
 from vtdata.ingest.options import IngestOptions
 from vtdata.ingest.run import ingest
 from vtdata.recording import open_recording
@@ -70,8 +69,7 @@ def test_a_role_whose_messages_cannot_be_read_is_counted_and_the_exit_status_say
     lie = _lying_summary(lying)
     with open_recording(src / "fine", "mcap") as rec:
         _glove(rec, 5, joints=True)
-    r = subprocess.run([sys.executable, "-m", "vtdata.cli", "ingest", str(src), "--out", str(tmp_path / "store"),
-                        "--image-size", "32", "--no-progress"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    r = run_cli("vtdata", "ingest", src, "--out", tmp_path / "store", "--image-size", "32", "--no-progress")
     assert r.returncode == 1, r.stderr
     assert f"topic {lie} (joints): the recording lists 24 messages but none could be read" in r.stderr
     assert "(without joints)" in r.stdout and "1 stored without a role" in r.stdout and "2 ingested" in r.stdout

@@ -16,6 +16,10 @@ built, the weights' shapes are read from the safetensors header and compared wit
 describes (built on the ``meta`` device: nothing allocated) before any tensor is read, non-finite weights
 are refused, ``latest.json`` may only name a checkpoint inside its run, and a resumed optimizer's learning
 rates must be finite and at most ``MAX_LR``. Each problem is a :class:`CheckpointError` naming the file.
+
+A frozen encoder travels as one handle, :class:`EncoderRef` (:func:`open_encoder`: the checkpoint resolved,
+its config read with these bounds and its weights hashed, once): a policy records it, its features load
+the model from it (:meth:`EncoderRef.load`), a worker process receives it instead of the model.
 """
 
 from __future__ import annotations
@@ -24,7 +28,9 @@ import json
 import os
 import random
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +38,7 @@ from safetensors.torch import load_file, save_file
 
 from vtdata import latest
 from vtdata.latest import LATEST
+from vtdata.store.files import sha256_file
 from vtmae.model import FusionMAE, MAEConfig
 from vtmae.weights import check_shapes, load_checked, meta_shapes
 
@@ -61,7 +68,11 @@ def _read_json(path: Path, what: str = "a JSON object") -> dict:
 def read_config(ckpt: Path) -> MAEConfig:
     """``config.json`` of a checkpoint, its sizes bounded by ``LIMITS``."""
     path = ckpt / "config.json"
-    doc = _read_json(path)
+    return checked_config(_read_json(path), path)
+
+
+def checked_config(doc: dict, path: Path) -> MAEConfig:
+    """``doc``, the config of the checkpoint file ``path``, as an MAEConfig: its sizes bounded by ``LIMITS``."""
     for key, hi in LIMITS.items():
         v = doc.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= hi):
@@ -191,10 +202,66 @@ def resolve(path: str | Path) -> Path:
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[FusionMAE, MAEConfig]:
     ckpt = resolve(path)
     cfg = read_config(ckpt)
+    return _model(ckpt, cfg, device), cfg
+
+
+def _model(ckpt: Path, cfg: MAEConfig, device: str | torch.device) -> FusionMAE:
     sd = load_weights(ckpt, cfg)
     model = FusionMAE(cfg)
     model.load_state_dict(sd)  # plain load: no timm mask_token filter
-    return model.to(device).eval(), cfg
+    return model.to(device).eval()
+
+
+@dataclass(frozen=True)
+class EncoderRef:
+    """A frozen encoder: its checkpoint folder (resolved), the sha256 of its ``model.safetensors``, its
+    modalities, width and ``config.json``. A small picklable value (a policy's ``obs.encoder``, see
+    :meth:`as_dict`); :meth:`load` makes the model of it."""
+
+    path: str
+    sha256: str
+    modalities: str
+    embed_dim: int
+    config: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any]) -> EncoderRef:
+        """The handle a policy recorded (:meth:`as_dict`); not checked against the files: see :meth:`verify`."""
+        return cls(**doc)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "sha256": self.sha256, "modalities": self.modalities, "embed_dim": self.embed_dim,
+                "config": self.config}
+
+    def verify(self) -> None:
+        """Refuse a checkpoint whose weights are gone or are not the ones this handle names (a handle read
+        from a file: the weights may have changed since it was written)."""
+        weights = Path(self.path) / "model.safetensors"
+        if not weights.is_file():
+            raise FileNotFoundError(f"encoder {weights.parent}: no model.safetensors (moved or deleted?)")
+        actual = sha256_file(weights)
+        if actual != self.sha256:
+            raise ValueError(f"encoder {weights}: sha256 {actual[:12]}… differs from the "
+                             f"{self.sha256[:12]}… this policy was trained with")
+
+    def load(self, device: str | torch.device = "cpu", verify: bool = False) -> tuple[FusionMAE, MAEConfig]:
+        """The encoder's model (in eval mode, on ``device``) and config: its weights checked as in
+        :func:`load_model`, the config this handle holds (bounded as ``config.json`` is; a handle without
+        one reads the checkpoint's). ``verify``: first :meth:`verify` (the weights are hashed again)."""
+        if verify:
+            self.verify()
+        ckpt = Path(self.path)
+        cfg = checked_config(self.config, ckpt / "config.json") if self.config else read_config(ckpt)
+        return _model(ckpt, cfg, device), cfg
+
+
+def open_encoder(path: str | Path) -> EncoderRef:
+    """The handle of a vtmae checkpoint, or of a run directory's latest one (``latest.json``): resolved,
+    its ``config.json`` read with the bounds of :func:`read_config`, its weights hashed."""
+    ckpt = resolve(path).resolve()
+    doc = _read_json(ckpt / "config.json")
+    cfg = checked_config(doc, ckpt / "config.json")
+    return EncoderRef(str(ckpt), sha256_file(ckpt / "model.safetensors"), cfg.modalities, int(cfg.embed_dim), doc)
 
 
 def load_file_state(path: str | Path) -> dict[str, torch.Tensor]:

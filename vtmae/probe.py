@@ -19,11 +19,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from vtmae.checkpoint import load_model, resolve
-from vtmae.data import frame_images, frames_table, normalise, tactile_tensor
-from vtmae.encode import progress_bar
+from vtmae.data import frames_table
+from vtmae.encode import encode_rows, progress_bar
 
 DROPPABLE = ("tactile", "image")
 
@@ -36,16 +35,8 @@ def encode_frames(model, cfg, ds, split: str, drop: tuple[str, ...], batch_size:
     if max_frames and len(df) > max_frames:
         keep = np.sort(np.random.default_rng(seed).choice(len(df), max_frames, replace=False))
         df = df.iloc[keep].reset_index(drop=True)
-    h = np.zeros((len(df), cfg.embed_dim), np.float32)
-    use_image = model.use_image and "image" not in drop
-    use_tactile = model.use_tactile and "tactile" not in drop
-    with torch.inference_mode(), progress_bar(len(df), f"encode {split}", "frame", progress) as bar:
-        for start in range(0, len(df), batch_size):
-            rows = df.iloc[start:start + batch_size]
-            images = normalise(frame_images(ds, rows, cfg.image_size), device) if use_image else None
-            tactile = tactile_tensor(rows, device) if use_tactile else None
-            h[start:start + len(rows)] = model.encode(images, tactile, drop=drop).float().cpu().numpy()
-            bar.update(len(rows))
+    with progress_bar(len(df), f"encode {split}", "frame", progress) as bar:
+        h = encode_rows(model, cfg, ds, df, batch_size, device, drop, bar)
     tac = np.stack(df["tactile"].to_numpy()).astype(np.uint8)
     return h, tac, df["task_id"].fillna(-1).to_numpy().astype(np.int64), df["session_id"].to_numpy()
 

@@ -13,15 +13,20 @@ import dataclasses
 import json
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from vtmae.checkpoint import EncoderRef
 
 
-def pin_encoder(encoder: str | None) -> str | None:
-    """A vtmae run or checkpoint -> the resolved checkpoint directory (None stays None)."""
+def pin_encoder(encoder: str | None) -> EncoderRef | None:
+    """A vtmae run or checkpoint -> the handle of its checkpoint (:func:`vtmae.checkpoint.open_encoder`:
+    resolved, read and hashed once; a run's config records its ``path``); no encoder gives None."""
     if not encoder:
-        return encoder
-    from vtmae.checkpoint import resolve
+        return None
+    from vtmae.checkpoint import open_encoder
 
-    return str(resolve(encoder).resolve())
+    return open_encoder(encoder)
 
 
 def start_run(out: Path, config_name: str, kind: str, overwrite: bool, error: type[Exception], busy: str) -> None:

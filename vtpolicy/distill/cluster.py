@@ -1,7 +1,9 @@
 """DAgger rollouts on Ray: each task's episodes of a round as one Ray task (``vtpolicy distill --ray``).
 
 The student and the experts go to the tasks as objects (Ray's object store, within this run's own
-processes; nothing is read from an untrusted file). Each Ray task makes its own vector environments
+processes; nothing is read from an untrusted file); an encoder goes as its handle
+(:class:`vtmae.checkpoint.EncoderRef`: path, sha256, config), from which each task loads the checkpoint
+(on a file system the nodes share, as ``eval --ray``'s policy runs) without hashing it again. Each Ray task makes its own vector environments
 and returns its episodes (frames with their JPEGs, the experts' labels); the driver writes the round's
 store from them in task order, so the store equals the one a one-machine round writes
 (tests/test_distill.py). Progress is reported per finished task.

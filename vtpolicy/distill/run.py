@@ -24,7 +24,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,14 +32,18 @@ from safetensors.torch import load_file
 
 import vtdata
 from vtdata.jsonio import write_json
+from vtdata.store.files import sha256_file
 from vtdata.store.validate import validate_store
 from vtdata.tasks import task_info
 from vtpolicy import policy as policy_io
 from vtpolicy.distill.collect import RoundResult, TaskRound, collect_round
 from vtpolicy.distill.student import StudentSpec, feature_stats, fit, new_net, policy_config, student_policy
-from vtpolicy.features import Features, encoder_ref
+from vtpolicy.features import Features
 from vtpolicy.nets import parse_hidden
 from vtpolicy.runs import pin_encoder, start_run, write_config
+
+if TYPE_CHECKING:
+    from vtmae.checkpoint import EncoderRef
 
 CONFIG, METRICS = "distill_config.json", "metrics.csv"
 
@@ -111,10 +115,12 @@ def experts_joint_speed(experts: dict[str, policy_io.Policy]) -> float | None:
     return next(iter(speeds.values()), None)
 
 
-def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
-    """Create the run directory, or check that an existing run is the same run (then it is resumed)."""
+def prepare(cfg: DistillConfig, overwrite: bool) -> tuple[DistillConfig, EncoderRef | None]:
+    """Create the run directory, or check that an existing run is the same run (then it is resumed); the
+    run's config and its encoder's handle."""
     out = Path(cfg.out)
-    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder),
+    encoder = pin_encoder(cfg.encoder)
+    cfg = dataclasses.replace(cfg, encoder=encoder.path if encoder else cfg.encoder,
                               experts=[str(policy_io.resolve(e).resolve()) for e in cfg.experts])
     if (out / CONFIG).is_file() and not overwrite:
         saved = json.loads((out / CONFIG).read_text(encoding="utf-8"))
@@ -124,10 +130,10 @@ def prepare(cfg: DistillConfig, overwrite: bool) -> DistillConfig:
         if diff:
             raise RunMismatch(f"{out} holds a distill run with other settings ({', '.join(diff)}); "
                               "use another --out, or --overwrite to start over")
-        return cfg
+        return cfg, encoder
     start_run(out, CONFIG, "distill", overwrite, RunMismatch, f"{out} is not empty and holds no distill run ({CONFIG})")
     write_config(out, CONFIG, cfg)
-    return cfg
+    return cfg, encoder
 
 
 def finished_round(out: Path, r: int) -> bool:
@@ -136,14 +142,14 @@ def finished_round(out: Path, r: int) -> bool:
 
 def distill(cfg: DistillConfig, overwrite: bool = False, command: list[str] | None = None, log=print) -> Path:
     """Run (or continue) the rounds; returns the final student's policy directory."""
-    cfg = prepare(cfg, overwrite)
+    cfg, encoder = prepare(cfg, overwrite)
     out = Path(cfg.out)
     torch.set_num_threads(1)
     experts = load_experts(cfg.experts)
     if (speed := experts_joint_speed(experts)) is not None and "max_joint_speed" not in cfg.env:
         cfg = dataclasses.replace(cfg, env={**cfg.env, "max_joint_speed": speed})  # the hand the experts move
     tasks = sorted(experts, key=lambda t: task_info(t).id)
-    features = Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None)
+    features = Features(cfg.obs, encoder)
     spec = StudentSpec(cfg.obs, parse_hidden(cfg.hidden), cfg.activation)
     out_dim = next(iter(experts.values())).config["net"]["out_dim"]
     per_task = max(1, -(-cfg.steps_per_round // len(tasks)))  # steps per task, whole episodes
@@ -228,9 +234,8 @@ def _round_store(out: Path, r: int, student, experts, cfg: DistillConfig, episod
 
 def _store_entry(store: Path) -> dict:
     from vtdata.store.manifest import MANIFEST
-    from vtpolicy.features import sha256_of
 
-    return {"store": str(store), "manifest_sha256": sha256_of(store / MANIFEST)}
+    return {"store": str(store), "manifest_sha256": sha256_file(store / MANIFEST)}
 
 
 def _bar(cfg: DistillConfig, total: int, desc: str, unit: str):

@@ -25,17 +25,21 @@ import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from vtdata.store.files import sha256_file
 from vtdata.tasks import task_names
 from vtpolicy import policy as policy_io
-from vtpolicy.features import Features, encoder_ref
+from vtpolicy.features import Features
 from vtpolicy.nets import ACTIVATIONS, MLP, parse_hidden
 from vtpolicy.runs import pin_encoder, start_run, write_config
+
+if TYPE_CHECKING:
+    from vtmae.checkpoint import EncoderRef
 
 CONFIG = "expert_config.json"
 ALL = "all"
@@ -118,6 +122,13 @@ def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: b
 
     On resume the run's own config is used (its encoder checkpoint, resolved when the run was created),
     with this call's ``out`` (the run may have moved) and, when given, ``steps`` (to train longer)."""
+    return _prepare_run(cfg, resume, overwrite, steps_given)[0]
+
+
+def _prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: bool,
+                 encoder: EncoderRef | None = None) -> tuple[ExpertConfig, EncoderRef | None]:
+    """:func:`prepare_run`, with the handle of a new run's encoder (``encoder``: opened already; None on
+    resume, whose encoder is the saved config's)."""
     out = Path(cfg.out)
     if resume:
         if not (out / CONFIG).is_file():
@@ -126,13 +137,14 @@ def prepare_run(cfg: ExpertConfig, resume: bool, overwrite: bool, steps_given: b
         saved.out, saved.progress = str(out), cfg.progress
         if steps_given:
             saved.steps = cfg.steps
-        return saved
+        return saved, None
     start_run(out, CONFIG, "expert", overwrite, RunExists,
               f"{out} already holds a run: pass --resume to continue it or --overwrite to replace it")
-    cfg = dataclasses.replace(cfg, encoder=pin_encoder(cfg.encoder),
+    encoder = encoder or pin_encoder(cfg.encoder)
+    cfg = dataclasses.replace(cfg, encoder=encoder.path if encoder else cfg.encoder,
                               init=str(policy_io.resolve(cfg.init).resolve()) if cfg.init else None)
     write_config(out, CONFIG, cfg)
-    return cfg
+    return cfg, encoder
 
 
 def _linears(seq) -> list[nn.Linear]:
@@ -207,8 +219,6 @@ def encoder_stores(ref) -> list[dict]:
     """The stores an encoder was pretrained on, with their manifests' sha256 (when still reachable)."""
     if ref is None:
         return []
-    from vtpolicy.features import sha256_of
-
     run = Path(ref.path).parent.parent  # checkpoints/step_X -> the run
     try:
         data = json.loads((run / "train_config.json").read_text(encoding="utf-8")).get("data", [])
@@ -220,12 +230,13 @@ def encoder_stores(ref) -> list[dict]:
     out = []
     for store in data:
         manifest = Path(store) / MANIFEST
-        out.append({"store": str(store), "manifest_sha256": sha256_of(manifest) if manifest.is_file() else None})
+        out.append({"store": str(store), "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None})
     return out
 
 
-def _features(cfg: ExpertConfig) -> Features:
-    return Features(cfg.obs, encoder_ref(cfg.encoder) if cfg.encoder else None, cfg.device)
+def _features(cfg: ExpertConfig, encoder: EncoderRef | None = None) -> Features:
+    """The run's features; ``encoder``: the handle of ``cfg.encoder`` when it is open already."""
+    return Features(cfg.obs, encoder or pin_encoder(cfg.encoder), cfg.device)
 
 
 def make_ppo(cfg: ExpertConfig, venv):
@@ -252,16 +263,18 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
         raise ValueError(f"unknown task {cfg.task!r}; tasks: {', '.join(TASKS)} or {ALL}")
     if cfg.multitask and cfg.envs % len(cfg.tasks):
         raise ValueError(f"--task all: --envs {cfg.envs} must be a multiple of {len(cfg.tasks)} (as many envs per task)")
+    encoder = None
     if cfg.init and not resume:  # a policy that does not fit fails before the run directory is made
-        load_init(cfg, _features(cfg))
+        encoder = pin_encoder(cfg.encoder)
+        load_init(cfg, _features(cfg, encoder))
     cfg.curriculum()  # bad curriculum values fail before the run directory is made
-    cfg = prepare_run(cfg, resume, overwrite, steps_given)
+    cfg, encoder = _prepare_run(cfg, resume, overwrite, steps_given, encoder)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     np.random.seed(cfg.seed)
-    features = _features(cfg)
+    features = _features(cfg, encoder)
     env_kwargs = cfg.env_kwargs(features.image_size)
     venv = vecenv.build(cfg.tasks if cfg.multitask else cfg.task, features, cfg.envs, env_kwargs, cfg.seed,
                         cfg.subprocess, cfg.gamma)

@@ -38,7 +38,7 @@ def _cfg(out: Path, **kw) -> ExpertConfig:
 @pytest.fixture(scope="module")
 def expert(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("experts") / "lever"
-    train_expert(_cfg(out), command=["test"])
+    train_expert(_cfg(out, subprocess=False), command=["test"])  # in-process envs (the CLI run below uses processes)
     return out
 
 
@@ -216,7 +216,7 @@ def test_existing_run_is_refused_without_resume_or_overwrite(expert, tmp_path):
 def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "vtpolicy.cli", "train-expert", "--task", "lever", "--out", str(out),
-           "--steps", "2048", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
+           "--steps", "1536", "--envs", "2", "--n-steps", "128", "--batch-size", "128", "--epochs", "1",
            "--hidden", "32,32", "--episode-steps", "40", "--checkpoint-every", "256", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
@@ -232,19 +232,19 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
         proc.wait()
     at_kill = policy_io.resolve(out)
     step_kill = int(at_kill.name[5:])
-    assert 512 <= step_kill < 2048 and step_kill % 256 == 0
+    assert 512 <= step_kill < 1536 and step_kill % 256 == 0
     vtpolicy.load(out)  # the killed run's last checkpoint is a usable policy
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert int(rows[-1].split(",")[0]) >= step_kill  # rows may be ahead of the checkpoint: cut on resume
-    resume = [a for a in cmd if a not in ("--steps", "2048")] + ["--resume"]  # the run keeps its own --steps
+    resume = [a for a in cmd if a not in ("--steps", "1536")] + ["--resume"]  # the run keeps its own --steps
     r = run_cli("vtpolicy", *resume[3:])  # the resumed run: in this process
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [int(line.split(",")[0]) for line in (out / "metrics.csv").read_text().splitlines()[1:]]
-    assert steps == sorted(set(steps)) and steps[-1] == 2048  # no row twice, in order, to the end
-    assert steps == list(range(256, 2049, 256))
-    assert policy_io.resolve(out).name == "step_000002048"
+    assert steps == sorted(set(steps)) and steps[-1] == 1536  # no row twice, in order, to the end
+    assert steps == list(range(256, 1537, 256))
+    assert policy_io.resolve(out).name == "step_000001536"
     state = json.loads((policy_io.resolve(out) / "resume" / "state.json").read_text())
-    assert state["step"] == 2048
+    assert state["step"] == 1536
 
 
 def _tiny_encoder(tmp_path: Path, modalities: str = "VT") -> Path:

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vtdata.jsonio import write_json
 from vtmae.analysis import (
     HAND_OBJECT,
     LABEL_HAND,
@@ -243,7 +244,7 @@ def main(argv=None) -> int:
             for kind in ("last", "rollout"):
                 mod[stage][kind].pop("per_frame", None)
             mod[stage].pop("session_id", None)
-    out.write_text(json.dumps(slim, indent=1), encoding="utf-8")
+    write_json(out, slim, strict=False)
     print(f"results -> {out}", file=sys.stderr)
     return 0
 

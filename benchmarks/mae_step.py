@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import statistics
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from pathlib import Path
 import torch
 from timm.optim import param_groups_weight_decay
 
+from vtdata.jsonio import write_json
 from vtmae.data import prepare_batch
 from vtmae.model import FusionMAE, make_config
 
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
         print(f"  loader wait ({ld['workers']} workers): {100 * ld['loader_wait_share']:.1f}% of step time "
               f"(target <= 5%: {verdict}); {ld['samples_per_s']:.1f} samples/s with real data")
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+        write_json(args.json, res, strict=False)
     return 0
 
 

@@ -33,6 +33,7 @@ import psutil  # noqa: E402
 
 from benchmarks._common import BIN, spread  # noqa: E402
 from benchmarks._s3server import S3Server  # noqa: E402
+from vtdata.jsonio import write_json  # noqa: E402
 
 
 def run(*args, env=None) -> float:
@@ -124,7 +125,7 @@ def main() -> None:
         server.stop()
         shutil.rmtree(work, ignore_errors=True)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=1))
+        write_json(args.json, result, strict=False)
 
 
 if __name__ == "__main__":

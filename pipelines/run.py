@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -51,6 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vtdata import latest
+from vtdata.jsonio import write_json
 from vtdata.latest import LATEST
 
 ENTRY = {"vtdata": "vtdata.cli", "vtmae": "vtmae.cli", "vtpolicy": "vtpolicy.cli", "python": None}
@@ -151,9 +151,7 @@ class State:
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps({"steps": self.steps}, indent=1), encoding="utf-8")
-        os.replace(tmp, self.path)
+        write_json(self.path, {"steps": self.steps}, strict=False, atomic=True)
 
 
 def output_problem(path: Path) -> str | None:

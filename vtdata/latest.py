@@ -9,8 +9,9 @@ leaves the previous one named. Reading it never follows a name out of the run fo
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from vtdata.jsonio import write_json
 
 LATEST = "latest.json"
 
@@ -18,9 +19,7 @@ LATEST = "latest.json"
 def mark_latest(run: str | Path, target: str | Path, key: str) -> None:
     """Name ``target`` (a folder inside ``run``) as the run's newest checkpoint, atomically."""
     run = Path(run)
-    tmp = run / (LATEST + ".tmp")
-    tmp.write_text(json.dumps({key: str(Path(target).relative_to(run))}), encoding="utf-8")
-    os.replace(tmp, run / LATEST)
+    write_json(run / LATEST, {key: str(Path(target).relative_to(run))}, indent=None, strict=False, atomic=True)
 
 
 def read_latest(run: str | Path, key: str, marker: str, error: type[Exception]) -> Path | None:

@@ -37,6 +37,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from vtdata import latest
+from vtdata.jsonio import write_json
 from vtdata.latest import LATEST
 from vtdata.store.files import sha256_file
 from vtmae.model import FusionMAE, MAEConfig
@@ -93,12 +94,6 @@ def load_weights(ckpt: Path, cfg: MAEConfig) -> dict[str, torch.Tensor]:
     """The checked weights of a checkpoint: shapes as the config says, every value finite."""
     return load_checked(ckpt / "model.safetensors", meta_shapes(lambda: FusionMAE(cfg)), CheckpointError,
                         "the model in config.json")
-
-
-def _write_json(path: Path, doc: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True), encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _plain(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -169,12 +164,12 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config: MAEConfig,
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_file(_plain(model.state_dict()), str(tmp / "model.safetensors"))
-    _write_json(tmp / "config.json", config.to_dict())
+    write_json(tmp / "config.json", config.to_dict(), sort_keys=True, strict=False)  # in the temporary folder
     if optimizer is not None:
         tensors, structure = flatten_optimizer(optimizer.state_dict())
         tensors.update(rng_tensors())
         save_file(_plain(tensors), str(tmp / "state.safetensors"))
-        _write_json(tmp / "state.json", {"optimizer": structure, **(extra_state or {})})
+        write_json(tmp / "state.json", {"optimizer": structure, **(extra_state or {})}, sort_keys=True, strict=False)
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)

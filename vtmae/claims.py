@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+from vtdata.jsonio import write_json
 from vtmae.analysis import paired_interval
 
 
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out or args.study)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "claims.json").write_text(json.dumps(result, indent=1), encoding="utf-8")
+    write_json(out / "claims.json", result, strict=False)
     text = markdown(result)
     (out / "claims.md").write_text(text, encoding="utf-8")
     print(text, end="")

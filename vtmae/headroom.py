@@ -18,7 +18,6 @@ that trains on the 2-core CPU in a few minutes, not a model to reuse.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vtdata.jsonio import write_json
 from vtmae.data import frame_images, frames_table, normalise
 from vtmae.encode import progress_bar
 
@@ -159,5 +159,5 @@ def run_headroom(data: list[str], out: str | Path, image_size: int = 64, epochs:
               "variants": {v: fit_variant(v, train, val, hidden, epochs, seed, progress=progress) for v in variants}}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "headroom.json").write_text(json.dumps(result, indent=1), encoding="utf-8")
+    write_json(out / "headroom.json", result, strict=False)
     return result

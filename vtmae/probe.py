@@ -14,12 +14,12 @@ standardised features (fitted on train only), seeded.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from vtdata.jsonio import write_json
 from vtmae.checkpoint import load_model, resolve
 from vtmae.data import frames_table
 from vtmae.encode import encode_rows, progress_bar
@@ -125,7 +125,7 @@ def run_probe(checkpoint: str | Path, data: list[str], out: str | Path, drop: tu
     }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "probe.json").write_text(json.dumps(result, indent=1), encoding="utf-8")
+    write_json(out / "probe.json", result, strict=False)
     with open(out / "probe_pads.csv", "w", encoding="utf-8") as fh:
         fh.write("pad,auroc,f1,train_positive,val_positive\n")
         for p in pads:

@@ -8,13 +8,13 @@ little..thumb). A key under the panels says what the marks mean.
 
 from __future__ import annotations
 
-import json
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from vtdata.jsonio import write_json
 from vtmae.checkpoint import load_model
 from vtmae.data import (
     IMAGENET_MEAN,
@@ -145,5 +145,5 @@ def reconstruct(checkpoint: str | Path, data: list[str], out: str | Path, n: int
     summary = {"frames": rows[["session_id", "frame_index"]].to_dict("records"), "loss": float(res.loss)}
     if model.use_tactile:
         summary["masked_tactile_acc"] = float(((prob > 0.5) == (obs > 0.5))[mt].mean()) if mt.any() else None
-    (out / "reconstruction.json").write_text(json.dumps(summary, indent=1, default=int), encoding="utf-8")
+    write_json(out / "reconstruction.json", summary, strict=False, default=int)
     return path

@@ -19,8 +19,9 @@ from vtmae import checkpoint as ckpt_io
 CONFIG = "train_config.json"
 RUN_MARKERS = (CONFIG, "checkpoints", ckpt_io.LATEST, "metrics.csv")
 """What makes a folder hold a run: a new run there is refused without --resume or --overwrite."""
-RUN_FILES = (*RUN_MARKERS, "summary.json", "tb", "rank*.json", ckpt_io.LATEST + ".tmp")
-"""What --overwrite removes from a vtmae run's folder (anything else in it is kept)."""
+RUN_FILES = (*RUN_MARKERS, "summary.json", "tb", "rank*.json", f".{ckpt_io.LATEST}.tmp-*", ckpt_io.LATEST + ".tmp")
+"""What --overwrite removes from a vtmae run's folder (anything else in it is kept); ``.latest.json.tmp-PID`` is
+the temporary name of ``latest.json`` (``latest.json.tmp`` an earlier vtdex's)."""
 
 
 class SetupError(ValueError):

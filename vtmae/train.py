@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import math
 import os
@@ -325,7 +324,7 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     metrics = Metrics(out, progress.step if resume_meta is not None else None, rank == 0)
     if rank == 0:
-        (out / CONFIG).write_text(json.dumps(asdict(tc), indent=1, default=str), encoding="utf-8")
+        write_json(out / CONFIG, asdict(tc), strict=False, default=str)
     run = Run(tc=tc, cfg=cfg, dir=out, rank=rank, world=world, device=device, model=model, net=net,
               optimizer=optimizer, scheduler=scheduler, loader=loader, val_loader=val_loader, accum=accum,
               steps_per_epoch=steps_per_epoch, total=total, warmup=warmup, lr=lr, eff_batch=eff_batch,
@@ -388,9 +387,9 @@ def train(tc: TrainConfig) -> dict:
                "val_first": first_val, "val_last": last_val, "loader_wait_s": progress.wait_s, "train_s": elapsed,
                "weights_sha256": weights_digest(run.model)}
     if run.world > 1:
-        (run.dir / f"rank{run.rank}.json").write_text(json.dumps({
+        write_json(run.dir / f"rank{run.rank}.json", {
             "rank": run.rank, "steps": progress.step, "steps_run": progress.steps_run,
-            "weights_sha256": summary["weights_sha256"]}))
+            "weights_sha256": summary["weights_sha256"]}, indent=None, strict=False)
         dist.barrier()
     if run.main:
         write_json(run.dir / "summary.json", summary)

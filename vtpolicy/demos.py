@@ -18,7 +18,6 @@ env.tactile_threshold`` -- not the glove's default normalised-volts threshold (a
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from vtdata.jsonio import write_json
 from vtdata.recording import open_recording
 from vtpolicy.envs import make, objects
 from vtpolicy.envs.objects import Split
@@ -141,7 +141,7 @@ def record(task: str, episodes: int, out: str | Path, fmt: str = "mcap", seed: i
                  object=names[i % len(names)], split=split, size=size, episode_steps=episode_steps,
                  randomize=randomize, perturb=perturb) for i in range(episodes)]
     summaries = _run_jobs(jobs, workers, f"demos {task}", progress)
-    (out / f"{task}_summary.json").write_text(json.dumps([s.as_dict() for s in summaries], indent=1))
+    write_json(out / f"{task}_summary.json", [s.as_dict() for s in summaries], strict=False)
     return summaries
 
 

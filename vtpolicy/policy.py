@@ -26,6 +26,7 @@ from safetensors.torch import save_file
 
 from vtdata import latest
 from vtdata.contract import validator
+from vtdata.jsonio import write_json
 from vtdata.latest import LATEST
 from vtdata.tasks import task_names
 from vtmae.weights import load_checked, meta_shapes
@@ -86,8 +87,8 @@ def save_policy(path: str | Path, config: dict, net: MLP, obs_mean: np.ndarray, 
     tensors["obs_norm.mean"] = torch.as_tensor(np.asarray(obs_mean, np.float32))
     tensors["obs_norm.var"] = torch.as_tensor(np.asarray(obs_var, np.float32))
     save_file(tensors, str(tmp / WEIGHTS))
-    (tmp / POLICY_JSON).write_text(json.dumps(config, indent=1, sort_keys=True), encoding="utf-8")
-    (tmp / PROVENANCE).write_text(json.dumps(prov, indent=1, sort_keys=True), encoding="utf-8")
+    write_json(tmp / POLICY_JSON, config, sort_keys=True, strict=False)  # in the temporary folder
+    write_json(tmp / PROVENANCE, prov, sort_keys=True, strict=False)
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)

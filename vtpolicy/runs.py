@@ -10,10 +10,11 @@ the encoder's run cannot change it.
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from vtdata.jsonio import write_json
 
 if TYPE_CHECKING:
     from vtmae.checkpoint import EncoderRef
@@ -42,4 +43,4 @@ def start_run(out: Path, config_name: str, kind: str, overwrite: bool, error: ty
 
 
 def write_config(out: Path, config_name: str, cfg) -> None:
-    (out / config_name).write_text(json.dumps(dataclasses.asdict(cfg), indent=1), encoding="utf-8")
+    write_json(out / config_name, dataclasses.asdict(cfg), strict=False)

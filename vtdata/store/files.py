@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
+
+from vtdata.jsonio import json_text, write_json
+
+STORE_JSON = {"indent": 1, "sort_keys": True, "newline": True, "strict": False}
+"""How the store writes a JSON document (:mod:`vtdata.jsonio`'s options): manifests locally and on object
+storage alike."""
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -36,9 +41,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def json_bytes(doc: dict) -> bytes:
-    """A JSON document as the store writes it (manifests locally and on object storage alike)."""
-    return (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode()
+    """A JSON document as the store writes it (:data:`STORE_JSON`), to upload."""
+    return json_text(doc, **STORE_JSON).encode()
 
 
 def atomic_write_json(path: Path, doc: dict) -> None:
-    atomic_write_bytes(path, json_bytes(doc))
+    write_json(path, doc, **STORE_JSON, atomic=True)

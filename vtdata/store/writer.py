@@ -37,8 +37,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vtdata.ingest.record import SessionRecord
+from vtdata.jsonio import write_json
 from vtdata.names import check_session_id
-from vtdata.store.files import atomic_write_json, fsync_dir, json_bytes, sha256_file
+from vtdata.store.files import STORE_JSON, atomic_write_json, fsync_dir, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
 from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder, store_root
@@ -116,7 +117,7 @@ class Writer:
                 published = load_manifest(self.url)
                 self.root = staging_folder(self.url)
                 if published:
-                    (self.root / MANIFEST).write_bytes(json_bytes(published))
+                    write_json(self.root / MANIFEST, published, **STORE_JSON)
                 self._on_publish = Publisher(self.url, self.root, published or {"shards": [], "tables": []})
             else:
                 self.root = Path(root)

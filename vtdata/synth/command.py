@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
+from vtdata.jsonio import write_json
 from vtdata.recording import FORMATS
 from vtdata.synth import damage
 from vtdata.synth.glove import WORLDS, GloveWorld
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
                          reordered=truth.tactile_reordered, hovers_per_contact=round(truth.pad_hovers / max(truth.pad_contacts, 1), 2),
                          mb=round(size / 1e6, 2),
                          seconds=round(time.perf_counter() - t0, 2), note=note))
-        (args.out / f"{name}.truth.json").write_text(json.dumps(truth.summary(), indent=1, sort_keys=True))
+        write_json(args.out / f"{name}.truth.json", truth.summary(), sort_keys=True, strict=False)
     write_table(rows, sys.stdout)
     if args.preview:
         from vtdata.synth.preview import contact_sheet, world_stats

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from vtdata.jsonio import write_json
 from vtpolicy import policy as policy_io
 
 METRICS = "metrics.csv"
@@ -206,7 +207,7 @@ class ExpertMonitor(BaseCallback):
                  "task_successes": {t: list(v) for t, v in self.task_successes.items()}}
         if self.curriculum is not None:
             state["curriculum"] = self.curriculum.state()
-        (tmp / "resume" / "state.json").write_text(json.dumps(state), encoding="utf-8")
+        write_json(tmp / "resume" / "state.json", state, indent=None, strict=False)  # in the temporary folder
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)

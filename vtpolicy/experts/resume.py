@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
+from vtdata.jsonio import write_json
 from vtmae.checkpoint import flatten_optimizer, unflatten_optimizer
 from vtmae.weights import load_checked
 
@@ -43,7 +44,7 @@ def save(ppo, folder: Path) -> None:
     save_file({k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}, str(folder / TENSORS))
     doc = {"format": FORMAT, "version": 1, "num_timesteps": int(ppo.num_timesteps), "n_updates": int(ppo._n_updates),
            "optimizer": {"state": structure["state"]}}  # the param groups (lr, ...) come from the config
-    (folder / STATE).write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    write_json(folder / STATE, doc, strict=False)
 
 
 def expected_shapes(ppo) -> dict[str, tuple]:

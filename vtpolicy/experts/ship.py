@@ -16,6 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from vtdata.jsonio import write_json
 from vtpolicy import policy as policy_io
 
 MAX_BYTES = 2_000_000
@@ -61,7 +62,7 @@ def ship(policy: str | Path, evaluation: str | Path, out: str | Path, overwrite:
     summary["shipped_from"] = {"policy": str(src), "step": int(step) if step.isdigit() else None}
     for row in summary.get("results", []):
         row["config"] = out.name
-    (tmp / EVAL_JSON).write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    write_json(tmp / EVAL_JSON, summary, newline=True, strict=False)
     md = (ev / "results.md").read_text(encoding="utf-8") if (ev / "results.md").is_file() else ""
     (tmp / EVAL_MD).write_text(md, encoding="utf-8")
     policy_io.load(tmp)

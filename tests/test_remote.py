@@ -213,3 +213,24 @@ def test_a_failure_after_the_manifest_landed_does_not_fork_the_store(bucket, mon
     w.close()
     assert cli("validate", url, "--deep").stdout.startswith(f"{url}: ok (2 sessions")
     assert set(vtdata.open(url).sessions.session_id) == {a, b}
+
+
+def _mark_worker_env(img, rng):
+    """An augment run in the loader's workers: pixel (0, 0) says whether the worker sees the marker."""
+    img = img.copy()
+    img[0, 0, 0] = 255 if os.environ.get("VTDATA_TEST_WORKER_ENV") == "seen" else 0
+    return img
+
+
+def test_loader_workers_take_storage_settings_set_after_the_fork_server_started(recordings, tmp_path, monkeypatch):
+    """The fork server keeps the environment it started with; credentials or an endpoint set later (a
+    notebook, a test's S3 server) still reach the workers that read the shards."""
+    from multiprocessing import forkserver
+
+    cli("ingest", *recordings, "--out", tmp_path / "store", *INGEST)
+    loader = vtdata.open(tmp_path / "store").torch("train", fields=("image",), batch_size=2, num_workers=1, seed=0,
+                                                   augment=_mark_worker_env)
+    forkserver.ensure_running()  # started (or already running) before the setting exists
+    monkeypatch.setenv("VTDATA_TEST_WORKER_ENV", "seen")
+    batch = next(iter(loader))
+    assert (batch["image"][:, 0, 0, 0] == 255).all()

@@ -202,13 +202,15 @@ class ShardSamples(IterableDataset):
 
     State shared with the worker processes is passed in, never written into the config: ``ring`` (the
     image slots), ``epoch_box`` (a shared tensor the persistent workers read the epoch from) and
-    ``main_pid`` (the process iterating the loader; its workers end when it does).
+    ``main_pid`` (the process iterating the loader; its workers end when it does) and ``environ`` (the
+    object-storage settings of that process when it starts iterating: see :data:`WORKER_ENV`).
     """
 
     def __init__(self, sources: Sequence[ShardSource], cfg: LoaderConfig, ring: BatchRing | None = None,
                  epoch_box: torch.Tensor | None = None, main_pid: int | None = None):
         self.sources, self.cfg = list(sources), cfg
         self.ring, self.epoch_box, self.main_pid = ring, epoch_box, main_pid
+        self.environ: dict[str, str] = {}
         self.batch_size = cfg.batch_size
         self.rank, self.world = dist_info()
         self.num_workers = max(cfg.num_workers, 1)
@@ -269,10 +271,23 @@ def _as_is(batch: dict) -> dict:
     return batch
 
 
+WORKER_ENV = ("AWS_", "VTDATA_", "FSSPEC_", "GOOGLE_", "AZURE_")
+"""Prefixes of the environment variables a worker takes from the process iterating the loader when it
+starts: a fork server keeps the environment it was started with, so credentials or an endpoint set after
+it (in a notebook, by a test) would otherwise never reach the workers reading ``s3://`` shards."""
+
+
+def _worker_environ() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if k.startswith(WORKER_ENV)}
+
+
 def _init_worker(_worker_id: int) -> None:
-    """One OpenCV thread (the worker processes are the parallelism), and a watch on the main process."""
+    """One OpenCV thread (the worker processes are the parallelism), the storage settings of the main
+    process (:data:`WORKER_ENV`), and a watch on it."""
     cv2.setNumThreads(1)
     info = get_worker_info()
+    if info is not None:
+        os.environ.update(info.dataset.environ)
     main_pid = info.dataset.main_pid if info is not None else None
     if main_pid:
         watch(main_pid)
@@ -332,6 +347,8 @@ class StoreLoader:
         ring = self.dataset.ring
         if self.dataset.epoch_box is not None:
             self.dataset.main_pid = os.getpid()  # read by the workers when they start (first epoch)
+        if self.loader.num_workers > 0:
+            self.dataset.environ = _worker_environ()
         try:
             yield from self._batches(ring)
         except RuntimeError as exc:

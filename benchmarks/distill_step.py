@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 import vtdata
-from vtdata.ingest.record import SessionRecord
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 

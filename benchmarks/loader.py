@@ -31,8 +31,8 @@ import torch
 
 import vtdata
 from vtdata.images import decode_rgb
-from vtdata.ingest.record import SessionRecord
 from vtdata.store.manifest import MANIFEST
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from vtdata.ingest.record import SessionRecord
+from vtdata.store.record import SessionRecord
 
 
 def session_record(session_id: str, **overrides) -> SessionRecord:

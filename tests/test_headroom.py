@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 
 from tests.records import session_record
-from vtdata.ingest.record import SessionRecord
 from vtdata.store import Frame, Writer
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import npy_bytes
 from vtmae.cli import main
 

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pytest
 
 from vtdata.ingest.frames import Aligned, FrameCounts, Returning, frames_of
-from vtdata.ingest.record import WRITER_COLUMNS, SessionRecord, record_columns
+from vtdata.store.record import WRITER_COLUMNS, SessionRecord, record_columns
 from vtdata.tables import table_schema
 
 _PYTHON = {pa.string(): str, pa.bool_(): bool, pa.int32(): int, pa.int64(): int, pa.float64(): float}
@@ -45,7 +45,7 @@ def test_row_is_one_sessions_row_in_schema_order():
 
 
 def test_row_fails_for_a_column_the_record_lacks(monkeypatch):
-    import vtdata.ingest.record as record_module
+    import vtdata.store.record as record_module
 
     grown = table_schema("sessions").append(pa.field("new_column", pa.int64()))
     monkeypatch.setattr(record_module, "table_schema", lambda name: grown)

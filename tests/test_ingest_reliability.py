@@ -21,11 +21,11 @@ import pytest
 from tests import cli
 from tests.records import session_record
 from vtdata.ingest.options import IngestOptions
-from vtdata.ingest.record import SessionRecord
 from vtdata.ingest.run import ingest
 from vtdata.names import safe_name
 from vtdata.recording import open_recording
 from vtdata.store.lock import LOCK, RunId, StoreLock, StoreLocked, this_host
+from vtdata.store.record import SessionRecord
 from vtdata.store.rows import RowError
 from vtdata.store.validate import validate_store
 from vtdata.store.writer import StoreMismatch, Writer

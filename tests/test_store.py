@@ -15,8 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.records import session_record
-from vtdata.ingest.record import SessionRecord
 from vtdata.store import Frame, Writer
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import npy_bytes, ustar_header
 from vtdata.store.validate import validate_store
 from vtdata.store.writer import STREAM_ROWS
@@ -323,7 +323,7 @@ def test_unknown_row_keys_are_an_error_not_dropped(tmp_path):
         with pytest.raises(ValueError, match=r"unknown sessions field\(s\) \['sucess'\]"):
             w.add_session(_RowWith(_session(_ids(2)[1]), sucess=True), _frames(2, 0))
         w.add_session(_session(_ids(3)[2]), _frames(2, 0))  # the writer goes on after refusing
-        with pytest.raises(TypeError, match="takes a vtdata.ingest.record.SessionRecord, not dict"):
+        with pytest.raises(TypeError, match="takes a vtdata.store.record.SessionRecord, not dict"):
             w.add_session(_session(_ids(4)[3]).row(), _frames(2, 0))
     assert validate_store(tmp_path / "s") == []
 

@@ -34,9 +34,9 @@ from vtdata.ingest.align import (
 )
 from vtdata.ingest.frames import Aligned, streams_table
 from vtdata.ingest.options import Binarizer, IngestOptions
-from vtdata.ingest.record import check_session_info
 from vtdata.ingest.streams import collect
 from vtdata.layout import Layout
+from vtdata.store.record import check_session_info
 from vtdata.store.staged import StagedTable
 from vtdata.tasks import task_info
 

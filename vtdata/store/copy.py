@@ -1,5 +1,5 @@
 """One session of a store, read back as what :meth:`vtdata.Writer.add_session` takes: its sessions row
-(a :class:`~vtdata.ingest.record.SessionRecord`), its frames (rows and shard members) and its full-rate streams.
+(a :class:`~vtdata.store.record.SessionRecord`), its frames (rows and shard members) and its full-rate streams.
 
 Written to a store with another split, that session's parts are the bytes a writer given the
 original inputs would have written: the rows are the stored values (Parquet keeps them exactly) and
@@ -16,9 +16,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from vtdata.ingest.record import SessionRecord
 from vtdata.store.manifest import load_manifest
 from vtdata.store.reader import ShardFiles, member_index
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import BOOKKEEPING, Frame
 from vtdata.tables import table_schema
 

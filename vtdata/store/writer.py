@@ -36,12 +36,12 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vtdata.ingest.record import SessionRecord
 from vtdata.jsonio import write_json
 from vtdata.names import check_session_id
 from vtdata.store.files import STORE_JSON, atomic_write_json, fsync_dir, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
+from vtdata.store.record import SessionRecord
 from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder, store_root
 from vtdata.store.rows import FrameRows, session_table
 from vtdata.store.shard import (
@@ -193,13 +193,13 @@ class Writer:
                     streams: pa.Table | StagedTable | None = None) -> int:
         """Write one session; ``frames`` may be a generator (samples stream to the shard).
 
-        ``session`` is its ``sessions`` row as a :class:`~vtdata.ingest.record.SessionRecord`. Its
-        :meth:`~vtdata.ingest.record.SessionRecord.row` is taken (and checked against the schema) after
+        ``session`` is its ``sessions`` row as a :class:`~vtdata.store.record.SessionRecord`. Its
+        :meth:`~vtdata.store.record.SessionRecord.row` is taken (and checked against the schema) after
         ``frames`` is exhausted, so a producer can fill in its counts while it yields. Returns the number
         of frames written. Staged ``streams`` are discarded if it fails.
         """
         if not isinstance(session, SessionRecord):
-            raise TypeError(f"Writer.add_session takes a vtdata.ingest.record.SessionRecord, not {type(session).__name__}")
+            raise TypeError(f"Writer.add_session takes a vtdata.store.record.SessionRecord, not {type(session).__name__}")
         sid, split = session.session_id, session.split
         check_session_id(sid, f"{self.where}: a new session")
         if sid in self._known:

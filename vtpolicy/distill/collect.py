@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vtdata.ingest.record import SessionRecord
+from vtdata.store.record import SessionRecord
 from vtdata.store.shard import Frame, npy_bytes
 from vtdata.store.writer import Writer
 from vtdata.tasks import task_info

@@ -1,4 +1,5 @@
-"""A session's ``sessions`` row as a typed record, shared by ingest and the importers.
+"""A session's ``sessions`` row as a typed record: the one input of the writer, made by ingest, the importers
+and DAgger's rounds (here in the store layer, which every producer imports).
 
 The fields are the columns of ``schemas/tables/sessions.json`` but ``n_frames`` (the writer counts the
 frames it wrote). :meth:`SessionRecord.row` takes the column names from the schema, so a column the

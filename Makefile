@@ -23,7 +23,7 @@ lint: venv
 	$(VENV)/bin/ruff check .
 
 test: lint
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q -n 2 --dist loadfile
 
 clean:
 	rm -rf $(OUT) .pytest_cache

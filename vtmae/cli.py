@@ -1,5 +1,8 @@
 """``vtmae``: pretrain the visual-tactile fusion MAE, encode frames to h_IPL, draw reconstructions and
-IPL attention maps."""
+IPL attention maps.
+
+Nothing heavy at the top of this module: the loader's worker processes import the main module as they
+start (forkserver), and ``vtmae.model`` brings timm, torchvision and torch._dynamo (~5 s a worker)."""
 
 from __future__ import annotations
 
@@ -8,8 +11,6 @@ import dataclasses
 import sys
 import types
 import typing
-
-from vtmae.model import MODALITIES, MAEConfig
 
 MODEL_FLAGS = {  # flag -> (MAEConfig field, type, help)
     "--image-size": ("image_size", int, "input size in pixels (square)"),
@@ -64,6 +65,8 @@ def _train_parser(sub) -> None:
                                    "per epoch otherwise (or with --no-progress). Multi-GPU / multi-node: "
                                    "`torchrun --nproc-per-node N -m vtmae.cli train ...`.")
     add_config_options(p, TrainConfig)
+    from vtmae.model import MODALITIES, MAEConfig
+
     m = p.add_argument_group("model", "MAEConfig settings over the preset (sizes default to the preset's)")
     default = {f.name: f.default for f in dataclasses.fields(MAEConfig)}
     m.add_argument("--modalities", default=None, choices=MODALITIES,

@@ -54,8 +54,8 @@ def store(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def learn_store(tmp_path_factory) -> Path:
-    """12 sessions of 3 s: enough that tactile is learned from the pixels in a few epochs."""
-    return _store(tmp_path_factory.mktemp("mae-learn"), 12, 3.0)
+    """8 sessions of 3 s: enough that tactile is learned from the pixels in a few epochs."""
+    return _store(tmp_path_factory.mktemp("mae-learn"), 8, 3.0)
 
 
 def rows(run: Path, split: str = "train") -> dict[int, dict]:

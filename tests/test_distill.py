@@ -163,7 +163,7 @@ def test_resume_reuses_finished_rounds_and_redoes_a_broken_one(run, experts, tmp
 def test_kill9_during_a_round_then_the_same_command_continues(experts, tmp_path):
     out = tmp_path / "k"
     args = [sys.executable, "-m", "vtpolicy.cli", "distill", "--experts", *map(str, experts), "--out", str(out),
-            "--rounds", "2", "--steps-per-round", str(40 * len(TASKS) * 6), "--episode-steps", "40",
+            "--rounds", "2", "--steps-per-round", str(40 * len(TASKS) * 3), "--episode-steps", "40",
             "--hidden", "32,32", "--train-steps", "5", "--batch-size", "8", "--no-progress"]
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

@@ -222,8 +222,8 @@ def test_resume_after_kill9_continues_from_the_last_checkpoint(tmp_path):
     deadline = time.time() + 120
     try:
         while time.time() < deadline and proc.poll() is None:
-            ck = sorted((out / "checkpoints").glob("step_*[0-9]")) if (out / "checkpoints").exists() else []
-            if (out / "latest.json").exists() and ck and int(ck[-1].name[5:]) >= 512:
+            # what latest.json points to (a checkpoint folder appears before latest.json names it)
+            if (out / "latest.json").exists() and int(policy_io.resolve(out).name[5:]) >= 512:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]

@@ -77,7 +77,7 @@ def test_an_unknown_stream_is_refused_with_the_sessions_streams(stores):
 def test_a_small_store_gets_a_val_session_and_keeps_its_splits_on_append(stores, tmp_path):
     """4 sessions at --val-fraction 0.25, with a split seed whose hash puts all four in train: the last one
     goes to val; a fifth session appended later leaves the four as they are."""
-    from vtdata.ingest.session import split_for
+    from vtdata.store.split import split_for
 
     known = vtdata.open(stores[0]).sessions.sort_values("source_path")
     sources, ids = list(known.source_path), list(known.session_id)
@@ -93,7 +93,7 @@ def test_a_small_store_gets_a_val_session_and_keeps_its_splits_on_append(stores,
 
 
 def test_the_val_promotion_needs_another_session_and_a_val_fraction():
-    from vtdata.ingest.session import split_for
+    from vtdata.store.split import split_for
 
     sid = next(f"{k:016x}" for k in range(1000) if split_for(f"{k:016x}", 0, 0.25) == "train")
     assert split_for(sid, 0, 0.25, [], last=True) == "train"  # a store of one session

@@ -13,8 +13,10 @@ from vtdata.readers import probe as probe_command
 from vtdata.readers import profile_init as profile_command
 from vtdata.store import validate as validate_command
 from vtdata.synth import command as synth_command
+from vtdata.upkeep import command as upkeep_command
 
-COMMANDS = [synth_command, probe_command, profile_command, ingest_command, vtdexmanip_command, validate_command, info_command]
+COMMANDS = [synth_command, probe_command, profile_command, ingest_command, vtdexmanip_command, validate_command, info_command,
+            upkeep_command]
 
 
 def build_parser() -> argparse.ArgumentParser:

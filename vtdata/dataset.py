@@ -24,6 +24,7 @@ from vtdata.images import decode_rgb
 from vtdata.layout import store_layout_of
 from vtdata.names import BadName, check_session_ids
 from vtdata.store import remote
+from vtdata.store.copy import local_file
 from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.reader import SessionFrames, ShardFiles, StatsIndex, session_locations, shard_sources
 from vtdata.store.remote import is_url, store_root
@@ -45,10 +46,7 @@ class Store:
 
     def files(self, kind: str) -> list[str]:
         """Local paths of the ``kind`` table's parts (a remote store's are fetched into the cache)."""
-        entries = [t for t in self.manifest["tables"] if t["kind"] == kind]
-        if is_url(self.root):
-            return [str(remote.fetch(self.path(t["name"]), t["sha256"], t["bytes"])) for t in entries]
-        return [self.path(t["name"]) for t in entries]
+        return [str(local_file(self.root, t)) for t in self.manifest["tables"] if t["kind"] == kind]
 
     def shards(self, split: str | None = None) -> list[dict]:
         """The manifest's shard entries with their ``path`` (a URL for a remote store)."""

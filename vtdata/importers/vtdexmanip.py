@@ -37,10 +37,10 @@ from vtdata.ingest.flags import add_flags, option, options_from_args
 from vtdata.ingest.frames import Aligned, Returning, frames_of, streams_table
 from vtdata.ingest.options import shard_bytes_of, shard_mb
 from vtdata.ingest.run import IngestReport, SessionOutcome
-from vtdata.ingest.session import split_for
 from vtdata.layout import Layout, load_layout
 from vtdata.readers.records import Image
 from vtdata.store.record import SessionRecord
+from vtdata.store.split import split_for
 from vtdata.store.writer import Writer
 from vtdata.tasks import task_info, task_names
 

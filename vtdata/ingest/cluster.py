@@ -28,12 +28,13 @@ from pathlib import Path
 
 from vtdata.ingest.options import IngestOptions, open_writer
 from vtdata.ingest.run import IngestReport, SessionOutcome, checked_sources, ingest
-from vtdata.ingest.session import session_id_for, split_for
+from vtdata.ingest.session import session_id_for
 from vtdata.readers import open_source
 from vtdata.store.copy import session_parts
 from vtdata.store.lock import StoreLock
 from vtdata.store.remote import FAULT_ENV, RemoteLock, is_url
 from vtdata.store.rows import RowError
+from vtdata.store.split import split_for
 from vtdata.store.writer import Writer
 
 MAX_RETRIES = 2

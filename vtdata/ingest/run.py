@@ -21,7 +21,7 @@ from vtdata.ingest.frames import FrameCounts, Returning, frames_of
 from vtdata.ingest.images import FLUSH, ImagePool, ImageSpec, LocalImages
 from vtdata.ingest.options import Binarizer, IngestOptions, check_options, open_writer, store_layout
 from vtdata.ingest.pass2 import planned_camera
-from vtdata.ingest.session import Plan, plan_session, session_id_for, split_for, task_of
+from vtdata.ingest.session import Plan, plan_session, session_id_for, task_of
 from vtdata.memory import release_freed_memory
 from vtdata.profiles import ProfileMismatch, detect, load_profile
 from vtdata.readers import SourceError, open_source
@@ -31,6 +31,7 @@ from vtdata.store.manifest import MANIFEST, load_manifest
 from vtdata.store.record import SessionRecord, world_of
 from vtdata.store.remote import RemoteLock, is_url
 from vtdata.store.rows import RowError
+from vtdata.store.split import split_for
 from vtdata.store.staged import StagedTable
 from vtdata.store.writer import Writer
 

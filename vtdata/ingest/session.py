@@ -16,8 +16,6 @@ counts and why, in the ingest report.
 from __future__ import annotations
 
 import copy
-import hashlib
-from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,29 +68,6 @@ class Plan(Aligned):
 
 def session_id_for(source_sha256: str) -> str:
     return source_sha256[:16]
-
-
-def split_for(session_id: str, seed: int, val_fraction: float, others: Collection[str] = (), last: bool = False,
-              fixed: str | None = None) -> str:
-    """Seeded hash split: a session is never split, and the same seed gives the same assignment; ``fixed``
-    (``--split``) puts the session there instead.
-
-    A session is val when the hash of ``seed:session_id`` falls below ``val_fraction``. A small store could
-    draw no val session at all (4 sessions at 0.25: about one store in three), so when ``val_fraction > 0``,
-    the run's ``last`` recording goes to val if none of ``others`` (the splits of the sessions already in
-    the store and of those assigned before it in the same run; only whether there is one and whether one
-    is val counts) is val but there is one: a store of two or more sessions then has a val session. A hash
-    split that has a val session is never changed, and deterministic inputs give deterministic splits.
-    A session keeps the split it was stored with on later appends (ingest skips stored sessions, and the
-    split is in its shard and rows); so a promotion only ever adds a val session. If the run's last
-    recording is already stored or fails, the next run that adds a session makes up for it.
-    """
-    if fixed is not None:
-        return fixed
-    h = int(hashlib.sha256(f"{seed}:{session_id}".encode()).hexdigest()[:8], 16) / 2**32
-    if h < val_fraction or (last and val_fraction > 0 and others and "val" not in others):
-        return "val"
-    return "train"
 
 
 def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOptions, binarize: Binarizer,

@@ -3,58 +3,75 @@
 
 Written to a store with another split, that session's parts are the bytes a writer given the
 original inputs would have written: the rows are the stored values (Parquet keeps them exactly) and
-the members the stored bytes. The Ray ingest (:mod:`vtdata.ingest.cluster`) uses it: each task
-ingests one recording into a one-session store and the driver copies it into the real one.
+the members the stored bytes. Parts of an earlier schema version read as the current schema (the
+columns added since are null), so a copy is also a migration. The Ray ingest (:mod:`vtdata.ingest.cluster`)
+copies each task's one-session store into the real one; the store upkeep (:mod:`vtdata.upkeep`) copies
+the sessions it keeps out of the files it rewrites.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from vtdata.store import remote
 from vtdata.store.manifest import load_manifest
 from vtdata.store.reader import ShardFiles, member_index
 from vtdata.store.record import SessionRecord
+from vtdata.store.remote import is_url
 from vtdata.store.shard import BOOKKEEPING, Frame
 from vtdata.tables import table_schema
 
 
-def _table(root: Path, doc: dict, kind: str, session_id: str) -> pa.Table:
-    parts = [pq.read_table(root / t["name"], schema=table_schema(kind)) for t in doc["tables"] if t["kind"] == kind]
-    table = pa.concat_tables(parts) if parts else table_schema(kind).empty_table()
-    return table.filter(pc.equal(table["session_id"], session_id))
+def local_file(root: str | Path, entry: dict) -> Path:
+    """The local path of a file the manifest of the store at ``root`` lists (``entry``): the file itself,
+    or for a store on object storage its copy fetched into the cache (checked against the entry)."""
+    if is_url(root):
+        return remote.fetch(remote.join(root, entry["name"]), entry["sha256"], entry["bytes"])
+    return Path(root) / entry["name"]
 
 
-def session_parts(root: str | Path, session_id: str) -> tuple[SessionRecord, Iterator[Frame], pa.Table]:
-    """``(sessions row, frames, streams)`` of ``session_id`` in the store at ``root`` (a local folder).
-    The frames are a generator reading one sample at a time."""
-    root = Path(root)
-    doc = load_manifest(root)
+def _table(root, doc: dict, kind: str, session_id: str, parts: Collection[str] | None) -> pa.Table:
+    tables = [pq.read_table(local_file(root, t), schema=table_schema(kind), filters=[("session_id", "==", session_id)])
+              for t in doc["tables"] if t["kind"] == kind and (parts is None or t["name"] in parts)]
+    return pa.concat_tables(tables) if tables else table_schema(kind).empty_table()
+
+
+def session_parts(root: str | Path, session_id: str, doc: dict | None = None,
+                  parts: Collection[str] | None = None) -> tuple[SessionRecord, Iterator[Frame], pa.Table]:
+    """``(sessions row, frames, streams)`` of ``session_id`` in the store at ``root`` (a folder or a URL)
+    whose manifest is ``doc`` (default: read). ``parts``: the names of the table parts that hold the
+    session, when known (default: every part is looked at). The frames are a generator reading one sample
+    at a time."""
+    doc = load_manifest(root) if doc is None else doc
     if doc is None or session_id not in doc["sessions"]:
         raise KeyError(f"{root}: no session {session_id}")
-    rows = _table(root, doc, "sessions", session_id).to_pylist()
-    frames = _table(root, doc, "frames", session_id).sort_by("frame_index")
-    streams = _table(root, doc, "streams", session_id)
-    return SessionRecord.from_row(rows[0]), _frames(root, frames), streams
+    rows = _table(root, doc, "sessions", session_id, parts).to_pylist()
+    if len(rows) != 1:
+        raise ValueError(f"{root}: session {session_id} has {len(rows)} rows in the sessions table, not one "
+                         "(`vtdata validate` lists the problems)")
+    frames = _table(root, doc, "frames", session_id, parts).sort_by("frame_index")
+    streams = _table(root, doc, "streams", session_id, parts)
+    shards = {s["name"]: s for s in doc["shards"]}
+    return SessionRecord.from_row(rows[0]), _frames(lambda name: str(local_file(root, shards[name])), frames), streams
 
 
-def _frames(root: Path, table: pa.Table) -> Iterator[Frame]:
+def _frames(locate, table: pa.Table) -> Iterator[Frame]:
     files, members = ShardFiles(), {}
     own = [n for n in table.schema.names if n not in BOOKKEEPING]
     try:
         for row in table.to_pylist():
-            shard = str(root / row["shard"])
-            if shard not in members:
+            if row["shard"] not in members:
+                shard = locate(row["shard"])
                 by_key: dict[str, dict[str, tuple[int, int]]] = {}
                 for name, loc in member_index(shard).items():
                     key, _, ext = name.partition(".")
-                    by_key.setdefault(key, {})[ext] = loc
-                members[shard] = by_key
-            found = members[shard].get(row["key"], {})
-            yield Frame({k: row[k] for k in own}, {ext: files.read(shard, *loc) for ext, loc in found.items()})
+                    by_key.setdefault(key, {})[ext] = (shard, *loc)
+                members[row["shard"]] = by_key
+            found = members[row["shard"]].get(row["key"], {})
+            yield Frame({k: row[k] for k in own}, {ext: files.read(*loc) for ext, loc in found.items()})
     finally:
         files.close()

@@ -43,7 +43,15 @@ FAULT_ENV = "VTDATA_FAULT"
 """Fault injection for tests only: ``before-manifest`` ends the process (exit 137, as kill -9 would)
 after a publishing's parts are uploaded and before its manifest is put; ``after-manifest-once`` raises an
 OSError once, after a publishing's manifest PUT landed; ``task-dies-once:MARKER``
-ends the first Ray ingest task's worker (:mod:`vtdata.ingest.cluster`)."""
+ends the first Ray ingest task's worker (:mod:`vtdata.ingest.cluster`); ``before-commit`` and
+``after-commit`` end a transaction's process (exit 137) before its manifest is published and after
+(before the retired files are removed) (:class:`vtdata.store.writer.Writer` with ``atomic=True``)."""
+
+
+def fault(point: str) -> None:
+    """End the process as kill -9 would (exit 137) when :data:`FAULT_ENV` names ``point`` (tests only)."""
+    if os.environ.get(FAULT_ENV) == point:
+        os._exit(137)
 
 
 class RemoteError(OSError):
@@ -302,18 +310,23 @@ class Publisher:
         # by name and content: a part name reused after a failed publishing (counters go back) is uploaded again
         self.uploaded = {(e["name"], e["sha256"]) for e in (*published["shards"], *published["tables"])}
 
-    def __call__(self, manifest: dict) -> None:
+    def upload_parts(self, manifest: dict) -> None:
+        """Upload the parts ``manifest`` lists that are not on the storage yet (a transaction's, as it
+        writes them: unlisted until its manifest is put), and drop their staged copies."""
         new = [e for e in (*manifest["shards"], *manifest["tables"]) if (e["name"], e["sha256"]) not in self.uploaded]
         for entry in new:
             upload(self.staging / entry["name"], join(self.url, entry["name"]))
+            self.uploaded.add((entry["name"], entry["sha256"]))
         if os.environ.get(FAULT_ENV) == "before-manifest":
             os._exit(137)
+        for entry in new:
+            (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here
+
+    def __call__(self, manifest: dict) -> None:
+        self.upload_parts(manifest)
         from vtdata.store.manifest import MANIFEST
 
         put(join(self.url, MANIFEST), json_bytes(manifest))
-        for entry in new:
-            self.uploaded.add((entry["name"], entry["sha256"]))
-            (self.staging / entry["name"]).unlink(missing_ok=True)  # on the storage now: no second copy here
         if os.environ.get(FAULT_ENV) == "after-manifest-once" and not getattr(self, "_faulted", False):
             self._faulted = True
             raise OSError(errno.EIO, "injected: a failure after the manifest's PUT landed")

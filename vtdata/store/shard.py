@@ -12,6 +12,7 @@ Written by hand rather than with ``tarfile`` or ``webdataset.TarWriter``: see :c
 from __future__ import annotations
 
 import io
+import re
 import tarfile
 from dataclasses import dataclass
 from pathlib import PurePath
@@ -39,6 +40,31 @@ def parse_shard_name(name: str) -> str | None:
     """The split a shard's file name gives (``shards/train-000003.tar``: ``train``), None if it gives none."""
     prefix = PurePath(name).name.split("-", 1)[0]
     return prefix if prefix in _SPLITS else None
+
+
+def part_name(kind: str, n: int) -> str:
+    """The store-relative name of table ``kind``'s ``n``-th part: ``tables/frames/part-000003.parquet``
+    (the parts of one publishing share ``n`` across the tables)."""
+    return f"tables/{kind}/part-{n:06d}.parquet"
+
+
+_NUMBERED = re.compile(r"^(?:shards/(train|val)-|tables/(sessions|frames|streams)/part-)(\d{6,})\.(?:tar|parquet)$")
+
+
+def name_index(name: str) -> tuple[str, int] | None:
+    """``(group, n)`` of a shard or table part name (group: the split of a shard, the kind of a part), None
+    for any other name: :func:`shard_name` and :func:`part_name` read back."""
+    m = _NUMBERED.match(name)
+    return None if m is None else (m[1] or m[2], int(m[3]))
+
+
+def next_index(names, group: str) -> int:
+    """The first number after every ``group`` name in ``names`` (0 when none): a writer's next shard of a
+    split (``group`` the split) or next publishing (``group`` ``"sessions"``). After every name, not the
+    count of them: a store that lost a file to ``vtdata rm`` must not reuse a name still listed (or still
+    on disk until the manifest that drops it is published). In a store that only grew the two agree."""
+    found = [n for g, n in filter(None, map(name_index, names)) if g == group]
+    return max(found) + 1 if found else 0
 
 
 @dataclass

@@ -13,6 +13,12 @@ previous manifest, which lists only complete sessions. Names derive from counter
 so the same inputs in the same order give byte-identical stores. A session's streams may wait for
 their part staged on disk (``stage_streams``): the same bytes, less memory.
 
+A writer made with ``atomic=True`` is a transaction (``vtdata rm``, ``merge``, ``resplit``, ``migrate``): it
+starts from a given manifest (the stored one without some sessions and files), writes its parts under
+names that no stored manifest lists, publishes the manifest once, at :meth:`close`, and then deletes the
+files that the stored manifest listed and the new one does not: a kill at any moment leaves the old store
+or the new one, and files of neither (unlisted; removed by the next transaction).
+
 One writer at a time: a Writer holds the store's lock (:mod:`vtdata.store.lock`) from its creation to
 the end of its ``with`` block, and its temporary files carry its run, so that the clean-up of a killed
 run's temporaries never touches a live run's. Appending frames of another image size than the
@@ -42,7 +48,9 @@ from vtdata.store.files import STORE_JSON, atomic_write_json, fsync_dir, sha256_
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
 from vtdata.store.record import SessionRecord
-from vtdata.store.remote import Publisher, RemoteLock, is_url, staging_folder, store_root
+from vtdata.store.remote import Publisher, RemoteLock, fault, is_url, staging_folder, store_root
+from vtdata.store.remote import join as remote_join
+from vtdata.store.remote import remove as remote_remove
 from vtdata.store.rows import FrameRows, session_table
 from vtdata.store.shard import (
     BOOKKEEPING,
@@ -50,6 +58,9 @@ from vtdata.store.shard import (
     Frame,
     SampleTar,
     check_row,
+    name_index,
+    next_index,
+    part_name,
     shard_name,
     shard_temp_name,
     write_sample,
@@ -103,7 +114,11 @@ class Writer:
 
     def __init__(self, root: str | Path, shard_bytes: int = 256 << 20, layout: str = "glove20",
                  created_by: str = "vtdata", image_size: tuple[int, int] | None = None,
-                 lock: StoreLock | RemoteLock | None = None, layout_doc: dict | None = None):
+                 lock: StoreLock | RemoteLock | None = None, layout_doc: dict | None = None,
+                 atomic: bool = False, start: dict | None = None):
+        if start is not None and not atomic:
+            raise ValueError("Writer: start= is a transaction's first manifest; pass atomic=True with it")
+        self.atomic = atomic
         self.url = store_root(root) if is_url(root) else None
         self.where = self.url or str(root)  # what messages name
         self.shard_bytes = int(shard_bytes)
@@ -127,7 +142,15 @@ class Writer:
                 self.release()
             raise
         try:
-            self.manifest = load_manifest(self.root) or empty_manifest(layout, created_by, image_size, layout_doc)
+            stored = load_manifest(self.root)
+            self._stored = {e["name"] for e in (*stored["shards"], *stored["tables"])} if stored else set()
+            if start is not None:
+                missing = {e["name"] for e in (*start["shards"], *start["tables"])} - self._stored
+                if missing:
+                    raise ValueError(f"{self.where}: a transaction's start lists files the store does not: {sorted(missing)[:3]}")
+                self.manifest = copy.deepcopy(start)
+            else:
+                self.manifest = stored or empty_manifest(layout, created_by, image_size, layout_doc)
             self._check_matches(layout, image_size, layout_doc)
             (self.root / SHARD_DIR).mkdir(parents=True, exist_ok=True)
             for t in ("sessions", "frames", "streams"):
@@ -163,6 +186,8 @@ class Writer:
             for tmp in folder.glob(".*.tmp*"):
                 if stale_temporary(tmp.name, self._lock.run):
                     tmp.unlink(missing_ok=True)
+        if not self.url:
+            remove_unlisted(self.root, self._stored)
 
     def release(self) -> None:
         """Release the store's lock (if this writer took it); :meth:`close` first, or what is unpublished is
@@ -238,8 +263,12 @@ class Writer:
         try:
             for split in sorted(self._open):
                 self._close_shard(split)
+            if self.atomic:
+                self._commit()
         except BaseException:
             self.abort()
+            if self.atomic:
+                self._drop_unlisted()
             raise
         finally:
             self._discard_all_staged()  # staged for sessions that were never added
@@ -269,6 +298,11 @@ class Writer:
         # Complete sessions are published, also on Ctrl-C or an error in a later session: a failed
         # add_session has already cut its samples off the shard (or given up the shard's sessions).
         self._in_with = False
+        if self.atomic and exc_type is not None:  # a transaction that failed publishes nothing
+            self.abort()
+            self._drop_unlisted()
+            self.release()
+            return
         self.close()
 
     # -- samples --------------------------------------------------------------------------------------
@@ -280,7 +314,7 @@ class Writer:
 
     def _shard(self, split: str) -> _OpenShard:
         if split not in self._open:
-            n = sum(1 for s in self.manifest["shards"] if s["split"] == split)
+            n = next_index(self._names(), split)
             name = shard_name(split, n)
             tmp = self.root / shard_temp_name(split, n, self._temp)
             fh = open(tmp, "wb")  # noqa: SIM115 (owned by the shard; closed in _close_shard)
@@ -357,35 +391,72 @@ class Writer:
         self.manifest = on_disk
 
     # -- tables and manifest ------------------------------------------------------------------------------
+    def _names(self) -> set[str]:
+        """The names this writer must not reuse: the manifest's and (a transaction's) the stored one's."""
+        return {e["name"] for e in (*self.manifest["shards"], *self.manifest["tables"])} | self._stored
+
     def _publish(self, pending: list[_Pending]) -> None:
-        n = sum(1 for t in self.manifest["tables"] if t["kind"] == "sessions")
-        part = f"part-{n:06d}.parquet"
-        self._write_table("sessions", part, [p.row for p in pending])
-        self._write_table("frames", part, [p.frames for p in pending])
+        names = self._names()
+        n = max(next_index(names, kind) for kind in ("sessions", "frames", "streams"))
+        self._write_table("sessions", n, [p.row for p in pending])
+        self._write_table("frames", n, [p.frames for p in pending])
         streams = [p.streams for p in pending if p.streams is not None and p.streams.num_rows]
         if streams:
-            self._write_table("streams", part, streams)
+            self._write_table("streams", n, streams)
         self.manifest["sessions"].extend(p.session["session_id"] for p in pending)
         counts = self.manifest.setdefault("counts", {})
         counts["sessions"] = len(self.manifest["sessions"])
         counts["frames"] = counts.get("frames", 0) + sum(p.frames.num_rows for p in pending)
         self.manifest["schema_version"] = SCHEMA_VERSION  # parts of earlier versions stay readable as they are
         validate_manifest(self.manifest, source=str(self.root / MANIFEST))
-        if self._on_publish is not None:  # a remote store: its parts, then its manifest, uploaded first
-            self._on_publish(self.manifest)
-        atomic_write_json(self.root / MANIFEST, self.manifest)
+        if self.atomic:  # a transaction publishes at close; a remote one uploads its parts as they come
+            if self._on_publish is not None:
+                self._on_publish.upload_parts(self.manifest)
+        else:
+            self._write_manifest()
         for p in pending:
             if isinstance(p.streams, StagedTable):
                 self.discard_staged(p.streams)
 
-    def _write_table(self, kind: str, part: str, tables: list[pa.Table | StagedTable]) -> None:
+    def _write_manifest(self) -> None:
+        if self._on_publish is not None:  # a remote store: its parts, then its manifest, uploaded first
+            self._on_publish(self.manifest)
+        atomic_write_json(self.root / MANIFEST, self.manifest)
+
+    def _commit(self) -> None:
+        """A transaction's one publishing, then the removal of the files it retired (a kill in between
+        leaves them unlisted: the new store is whole)."""
+        self.manifest["counts"] = {**self.manifest.get("counts", {}), "sessions": len(self.manifest["sessions"])}
+        self.manifest["schema_version"] = SCHEMA_VERSION
+        validate_manifest(self.manifest, source=str(self.root / MANIFEST))
+        fault("before-commit")
+        self._write_manifest()
+        fault("after-commit")
+        listed = {e["name"] for e in (*self.manifest["shards"], *self.manifest["tables"])}
+        retired, self._stored = self._stored - listed, listed
+        for name in sorted(retired):
+            if self.url:
+                remote_remove(remote_join(self.url, name))
+            else:
+                (self.root / name).unlink(missing_ok=True)
+
+    def _drop_unlisted(self) -> None:
+        """A failed transaction: remove the files it wrote (listed in its manifest, not in the stored one)."""
+        for name in self._names() - self._stored:
+            (self.root / name).unlink(missing_ok=True)
+            if self.url:
+                with contextlib.suppress(OSError):
+                    remote_remove(remote_join(self.url, name))
+
+    def _write_table(self, kind: str, n: int, tables: list[pa.Table | StagedTable]) -> None:
         """One Parquet file; sessions and frames: one row group per session (each input table is one).
         Full-rate streams in row groups of at most STREAM_ROWS (each within one session, so the
         statistics still pick a session's rows): the writer buffers a whole row group, and a 30-minute
         session's streams in one were the peak of an ingest's memory."""
         schema = table_schema(kind)
-        final = self.root / "tables" / kind / part
-        tmp = final.with_name(f".{part}.{self._temp}")
+        name = part_name(kind, n)
+        final = self.root / name
+        tmp = final.with_name(f".{final.name}.{self._temp}")
         # dictionaries only for strings: on numbers they cost memory, time and bytes (streams 38 -> 31 MB)
         strings = [f.name for f in schema if pa.types.is_string(f.type)]
         try:
@@ -396,13 +467,28 @@ class Writer:
                         g = g if g.schema.equals(schema, check_metadata=True) else g.cast(schema)
                         w.write_table(g, row_group_size=max(g.num_rows, 1))
             os.replace(tmp, final)
-            entry = {"name": f"tables/{kind}/{part}", "kind": kind, "bytes": final.stat().st_size,
+            entry = {"name": name, "kind": kind, "bytes": final.stat().st_size,
                      "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)}
         except BaseException:  # neither file is listed yet (the part's name comes from the manifest's count)
             tmp.unlink(missing_ok=True)
             final.unlink(missing_ok=True)
             raise
         self.manifest["tables"].append(entry)
+
+
+def remove_unlisted(root: Path, listed: set[str]) -> list[str]:
+    """Delete the files of the local store at ``root`` that are named as its shards and table parts but
+    that its manifest (``listed``: the names it lists) does not list: left by a run killed after it wrote
+    them and before its manifest was published (or, a transaction, after it and before it removed the
+    files it retired). Never visible to a reader; call it holding the store's lock. Returns their names."""
+    gone = []
+    for folder in [root / SHARD_DIR, *(p for p in (root / "tables").glob("*") if p.is_dir())]:
+        for f in sorted(folder.glob("*")):
+            name = f.relative_to(root).as_posix()
+            if name_index(name) and name not in listed:
+                f.unlink(missing_ok=True)
+                gone.append(name)
+    return gone
 
 
 def _drop_file(shard: _OpenShard) -> None:

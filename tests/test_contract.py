@@ -76,12 +76,13 @@ def test_table_schemas_are_built_from_json():
     assert frames.field("tactile_raw").type == pa.list_(pa.float32())
     assert table_schema("frames", 2).field("tactile").type == pa.list_(pa.uint8(), 20)  # glove20 only until 2
     assert frames.field("timestamp_ns").type == pa.int64()
-    assert frames.metadata[b"vtdex.schema_version"] == b"5"
+    assert frames.metadata[b"vtdex.schema_version"] == b"6"
     v1 = table_schema("frames", 1)  # an earlier version: the fields added since left out, the rest unchanged
     assert "h_ipl" not in v1.names and "state" not in v1.names and v1.names == [n for n in frames.names if n in v1.names]
     assert frames.field("tactile").nullable and not table_schema("frames", 2).field("tactile").nullable  # nullable_since 3
-    with pytest.raises(ValueError, match="schema version 6"):
-        table_schema("frames", 6)
+    with pytest.raises(ValueError, match="schema version 7"):
+        table_schema("frames", 7)
+    assert table_schema("frames", 5).remove_metadata().equals(frames.remove_metadata())  # 6 changed the manifest only
     assert "world" in table_schema("sessions").names and "world" not in table_schema("sessions", 4).names
     for name in ("sessions", "frames", "streams"):
         doc = json.loads((schemas_dir() / "tables" / f"{name}.json").read_text())

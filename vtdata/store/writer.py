@@ -23,6 +23,10 @@ One writer at a time: a Writer holds the store's lock (:mod:`vtdata.store.lock`)
 the end of its ``with`` block, and its temporary files carry its run, so that the clean-up of a killed
 run's temporaries never touches a live run's. Appending frames of another image size than the
 manifest's, or of another layout, is refused (:class:`StoreMismatch`) before anything is written.
+
+Longer than ~400 lines on purpose: the publishing protocol (open shards, rewinds, parts, manifest,
+transactions and every failure path back to the manifest on disk) is one state machine whose invariants
+are easier to check in one file; the table parts' format is :mod:`vtdata.store.parts`.
 """
 
 from __future__ import annotations
@@ -40,13 +44,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from vtdata.jsonio import write_json
 from vtdata.names import check_session_id
 from vtdata.store.files import STORE_JSON, atomic_write_json, fsync_dir, sha256_file
 from vtdata.store.lock import StoreLock, stale_temporary
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, empty_manifest, load_manifest, validate_manifest
+from vtdata.store.parts import STREAM_ROWS, remove_unlisted, write_part
 from vtdata.store.record import SessionRecord
 from vtdata.store.remote import Publisher, RemoteLock, fault, is_url, staging_folder, store_root
 from vtdata.store.remote import join as remote_join
@@ -58,17 +62,13 @@ from vtdata.store.shard import (
     Frame,
     SampleTar,
     check_row,
-    name_index,
     next_index,
-    part_name,
     shard_name,
     shard_temp_name,
     write_sample,
 )
-from vtdata.store.staged import StagedTable, record_batches, stage_table
+from vtdata.store.staged import StagedTable, stage_table
 from vtdata.tables import table_schema
-
-STREAM_ROWS = 65_536
 
 
 @dataclass
@@ -449,46 +449,7 @@ class Writer:
                     remote_remove(remote_join(self.url, name))
 
     def _write_table(self, kind: str, n: int, tables: list[pa.Table | StagedTable]) -> None:
-        """One Parquet file; sessions and frames: one row group per session (each input table is one).
-        Full-rate streams in row groups of at most STREAM_ROWS (each within one session, so the
-        statistics still pick a session's rows): the writer buffers a whole row group, and a 30-minute
-        session's streams in one were the peak of an ingest's memory."""
-        schema = table_schema(kind)
-        name = part_name(kind, n)
-        final = self.root / name
-        tmp = final.with_name(f".{final.name}.{self._temp}")
-        # dictionaries only for strings: on numbers they cost memory, time and bytes (streams 38 -> 31 MB)
-        strings = [f.name for f in schema if pa.types.is_string(f.type)]
-        try:
-            with pq.ParquetWriter(tmp, schema, compression="zstd", write_statistics=True, use_dictionary=strings) as w:
-                for t in tables:
-                    groups = (pa.Table.from_batches([b]) for b in record_batches(t, STREAM_ROWS)) if kind == "streams" else [t]
-                    for g in groups:
-                        g = g if g.schema.equals(schema, check_metadata=True) else g.cast(schema)
-                        w.write_table(g, row_group_size=max(g.num_rows, 1))
-            os.replace(tmp, final)
-            entry = {"name": name, "kind": kind, "bytes": final.stat().st_size,
-                     "sha256": sha256_file(final), "rows": sum(t.num_rows for t in tables)}
-        except BaseException:  # neither file is listed yet (the part's name comes from the manifest's count)
-            tmp.unlink(missing_ok=True)
-            final.unlink(missing_ok=True)
-            raise
-        self.manifest["tables"].append(entry)
-
-
-def remove_unlisted(root: Path, listed: set[str]) -> list[str]:
-    """Delete the files of the local store at ``root`` that are named as its shards and table parts but
-    that its manifest (``listed``: the names it lists) does not list: left by a run killed after it wrote
-    them and before its manifest was published (or, a transaction, after it and before it removed the
-    files it retired). Never visible to a reader; call it holding the store's lock. Returns their names."""
-    gone = []
-    for folder in [root / SHARD_DIR, *(p for p in (root / "tables").glob("*") if p.is_dir())]:
-        for f in sorted(folder.glob("*")):
-            name = f.relative_to(root).as_posix()
-            if name_index(name) and name not in listed:
-                f.unlink(missing_ok=True)
-                gone.append(name)
-    return gone
+        self.manifest["tables"].append(write_part(self.root, kind, n, tables, self._temp))
 
 
 def _drop_file(shard: _OpenShard) -> None:

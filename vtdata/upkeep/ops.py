@@ -16,9 +16,10 @@ from pathlib import Path
 from vtdata.store.copy import session_parts
 from vtdata.store.lock import StoreLock
 from vtdata.store.manifest import MANIFEST, SCHEMA_VERSION, load_manifest
+from vtdata.store.parts import remove_unlisted
 from vtdata.store.remote import RemoteLock, is_url, store_root
 from vtdata.store.split import SPLIT_BY, assign_splits
-from vtdata.store.writer import Writer, remove_unlisted
+from vtdata.store.writer import Writer
 from vtdata.upkeep.plan import Rewrite, StoreIndex, plan_rewrite
 from vtdata.upkeep.where import compile_where
 

@@ -267,3 +267,10 @@ def test_upkeep_on_object_storage(bucket, tmp_path):
     assert r.returncode == 137 and _content(url) == got and validate_store(url, deep=True) == []
     with remote.RemoteLock(url), pytest.raises(StoreLocked, match=f"pid {os.getpid()}"):
         remove_sessions(url, [ids[0]])
+    # a store of an earlier version on the storage, migrated there
+    old = f"{bucket}/v4"
+    fs.put(str(FIXTURES / "store_v4"), old.split("://", 1)[1], recursive=True)
+    want = _content(FIXTURES / "store_v4")
+    assert "schema version 4 ->" in run_cli("vtdata", "migrate", old, check=True).stdout
+    assert load_manifest(old)["schema_version"] == SCHEMA_VERSION and _content(old) == want
+    assert validate_store(old, deep=True) == []

@@ -216,6 +216,7 @@ def test_resplit_moves_sessions_and_the_loader_follows(tmp_path):
     assert {s: v[3] for s, v in after.items()} == want
     assert all(after[s][:3] == before[s][:3] for s in ids)  # the same rows and bytes, in the other split
     assert load_manifest(root)["split"] == {"by": "session", "val_fraction": 0.5, "split_seed": 3}
+    assert "(drawn by resplit: by session, val fraction 0.5, seed 3)" in run_cli("vtdata", "info", root, "--no-sensors").stdout
     ds = vtdata.open(root)
     assert set(ds.frames(filter={"split": "val"}, pandas=True).session_id) == {s for s, v in want.items() if v == "val"}
     n_val = 4 * sum(v == "val" for v in want.values())

@@ -84,7 +84,7 @@ def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
         ("sessions", str(sm["sessions"])),
         ("frames", str(sm["frames"])),
         ("duration", format_duration(sm["duration_s"])),
-        ("splits", counts_text(sm["splits"])),
+        ("splits", counts_text(sm["splits"]) + _drawn(ds)),
         ("tasks", counts_text(sm["tasks"])),
         ("image size", ", ".join(sm["image_sizes"]) or "-"),
     ]
@@ -103,6 +103,13 @@ def write_info(ds, out, max_sessions: int = 50, sensors: bool = True) -> None:
     if sensors and sm["sessions"]:
         out.write("\nsensors (activation = share of frames in contact; segments = contact runs)\n")
         write_table(sensor_rows(ds.stats(), unicode=_can_write(out, "█▏·")), out, right="numbers")
+
+
+def _drawn(ds) -> str:
+    """How the splits were drawn, where `vtdata resplit` recorded it (the manifest's ``split``)."""
+    drawn = [s.manifest["split"] for s in ds.stores if "split" in s.manifest]
+    return "".join(f"\n(drawn by resplit: by {d['by']}, val fraction {d['val_fraction']:g}, seed {d['split_seed']})"
+                   for d in drawn[:1])
 
 
 def _with_clock_offsets(rows: list[dict], sessions) -> list[dict]:

@@ -6,8 +6,10 @@ import argparse
 import sys
 
 from vtdata import info as info_command
+from vtdata import view as view_command
 from vtdata.edge import run_edge
 from vtdata.export import command as export_command
+from vtdata.export import lerobot_import as lerobot_import_command
 from vtdata.importers import vtdexmanip as vtdexmanip_command
 from vtdata.ingest import command as ingest_command
 from vtdata.readers import probe as probe_command
@@ -17,7 +19,7 @@ from vtdata.synth import command as synth_command
 from vtdata.upkeep import command as upkeep_command
 
 COMMANDS = [synth_command, probe_command, profile_command, ingest_command, vtdexmanip_command, validate_command, info_command,
-            upkeep_command, export_command]
+            upkeep_command, export_command, lerobot_import_command, view_command]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -51,7 +51,8 @@ def dagger(tmp_path_factory):
                            "proprio": rng.random(24).astype(np.float32).tolist(),
                            "action": rng.random(20).astype(np.float32).tolist(),
                            "expert_action": rng.random(20).astype(np.float32).tolist(),
-                           "reward": float(i), "is_last": i == n - 1}
+                           "reward": float(i), "is_last": i == n - 1,
+                           "state": rng.random(14).astype(np.float32).tolist()}
                     img = cv2.imencode(".jpg", rng.integers(0, 255, (32, 32, 3), dtype=np.uint8))[1].tobytes()
                     yield Frame(row, {"jpg": img, "tactile.npy": npy_bytes(tac)})
             w.add_session(session_record(sid, kind="dagger", task="lever" if k else "faucet", world="sim"), frames())
@@ -70,7 +71,7 @@ def _store_frames(store) -> tuple:
 def test_export_writes_the_v3_layout(glove, tmp_path):
     out = tmp_path / "lr"
     r = run_cli("vtdata", "export", glove, "--format", "lerobot", "--out", out, check=True)
-    assert "2 episode(s)" in r.stdout and "left out (not in every frame): action" in r.stdout
+    assert "2 episode(s)" in r.stdout and "action (action)" in r.stdout.split("left out (not in every frame):")[1]
     info = json.loads((out / fmt.INFO).read_text())
     assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 2 and info["splits"] == {"train": "0:2"}
     ds, frames = _store_frames(glove)
@@ -121,7 +122,7 @@ def test_round_trip_keeps_frames_joints_actions_and_tactile(glove, dagger, tmp_p
         assert list(a.sessions.session_id) == list(b.sessions.session_id)  # the export's ids
         assert a.sessions[["task", "split", "kind", "subject", "world"]].equals(b.sessions[["task", "split", "kind", "subject", "world"]])
         assert fa.timestamp_ns.tolist() == fb.timestamp_ns.tolist()
-        for column in ("tactile", "tactile_raw", "proprio", "expert_action", "reward", "is_last"):
+        for column in ("tactile", "tactile_raw", "proprio", "expert_action", "reward", "is_last", "state"):
             if fa[column].notna().all():
                 assert np.array_equal(np.stack(fa[column]), np.stack(fb[column])), column
         sid = fa.session_id.iloc[0]

@@ -11,6 +11,7 @@ true camera time is the ``time_ns`` feature. Features (those every exported fram
   ``observation.tactile_window`` (K, sensors): the K most recent raw samples of the full-rate stream at or
   before the frame (K: the most samples between two frames of a session, so every sample up to the last
   frame lies in some window; rows before the first sample are NaN) with ``observation.tactile_window_dt`` (K) their times before the frame in seconds;
+- ``observation.environment_state`` (a simulator's privileged state, ``state``), ``observation.h_ipl``;
 - ``action`` (DAgger rounds: the expert's label; sim rollouts: the action applied), ``next.reward``,
   ``next.done``, ``time_ns``.
 
@@ -129,6 +130,8 @@ def _plan(frames: pd.DataFrame, sessions: pd.DataFrame, layout, doc: dict, windo
             features["observation.tactile_window"] = {"dtype": "float32", "shape": [window, len(layout)],
                                                       "names": ["sample", *layout.names]}
             features["observation.tactile_window_dt"] = {"dtype": "float32", "shape": [window], "names": None}
+    vector("observation.environment_state", "state")  # LeRobot's name for a simulator's privileged state
+    vector("observation.h_ipl", "h_ipl")
     label = "expert_action" if frames["expert_action"].notna().all() and len(frames) else "action"
     vector("action", label)
     for key, column, dtype in (("next.reward", "reward", "float32"), ("next.done", "is_last", "bool")):
@@ -216,6 +219,7 @@ def _episode_rows(record, frames: list, streams: pa.Table, plan: dict, ep: int, 
             "episode_index": [ep] * n, "index": list(range(start, start + n)),
             "task_index": [tasks[_task(record.task)]] * n, "time_ns": t_ns.tolist()}
     sources = {"observation.state": "proprio", "observation.tactile": "tactile", "observation.tactile_raw": "tactile_raw",
+               "observation.environment_state": "state", "observation.h_ipl": "h_ipl",
                "action": plan["label"], "next.reward": "reward", "next.done": "is_last"}
     for key, column in sources.items():
         if key in feats:

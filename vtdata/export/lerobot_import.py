@@ -225,6 +225,7 @@ def _session(sid, ep, rows, pictures, features, layout, vtdex, tasks, size, spli
     task_id = task_info(task).id if task in task_names() else None
     label = "expert_action" if vtdex.get("action_from") == "expert_action" else "action"
     action, reward, done = column("action"), rows.get("next.reward"), rows.get("next.done")
+    extra = {key: column(key) for key in ("observation.environment_state", "observation.h_ipl")}
 
     def frames():
         for i in range(n):
@@ -235,6 +236,9 @@ def _session(sid, ep, rows, pictures, features, layout, vtdex, tasks, size, spli
                 frame.row["reward"] = float(reward.iloc[i])
             if done is not None:
                 frame.row["is_last"] = bool(done.iloc[i])
+            for key, column in (("observation.environment_state", "state"), ("observation.h_ipl", "h_ipl")):
+                if extra[key] is not None:
+                    frame.row[column] = extra[key][i].tolist()
             yield frame
 
     streams = _streams(sid, rows, t_ns, len(layout)) if len(layout) else None

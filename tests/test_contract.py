@@ -178,9 +178,9 @@ def test_tasks_have_stable_ids():
 @pytest.mark.parametrize("edit, key", [
     (lambda d: d["roles"]["camera"].update(typez=["x/y"]), "roles/camera"),
     (lambda d: d["roles"].update(force={"topic": "/ft", "types": ["geometry_msgs/msg/WrenchStamped"]}), "roles"),
-    (lambda d: d["roles"]["tactile"].update(topic="glove/tactile"), "roles/tactile/topic"),
+    (lambda d: d["roles"]["tactile"].update(topic="/glove//tactile"), "roles/tactile/topic"),  # relative names are legal
     (lambda d: d.update(layout="glove99"), "layout"),
-    (lambda d: d["roles"].pop("camera"), "roles"),
+    (lambda d: [d["roles"].pop(r) for r in ("camera", "tactile")], "roles"),  # without a camera, touch is needed
 ])
 def test_a_profile_file_with_a_mistake_is_refused_naming_the_key(tmp_path, edit, key):
     from vtdata.ingest.options import IngestOptions, OptionError, check_options

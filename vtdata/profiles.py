@@ -20,6 +20,10 @@ from vtdata.rosmsg import normalize_type
 
 _EXTRA_CAMERA = re.compile(r"camera_(?!info$)([a-z][a-z0-9]*)")
 
+TOPIC_RULE = ("names separated by single '/', the leading '/' optional (ROS1 relative names have none), "
+              "no whitespace, control characters or empty names such as '//' or a trailing '/'")
+"""What ``schemas/profile.schema.json`` allows as a role's topic, in words (its refusals say it)."""
+
 
 def extra_camera(role: str) -> str | None:
     """The camera's name of a ``camera_<name>`` role (a camera beside the frame clock), else None.
@@ -51,6 +55,13 @@ class Profile:
     segmentation_labels: dict[str, int]
     layout: str = "glove20"
     """The tactile layout of the stores made with this profile (``schemas/layouts``); ``none``: no tactile."""
+    frame_rate: float | None = None
+    """Without a camera role: frames at this rate over the touch stream (None: one per touch message)."""
+
+    @property
+    def has_camera(self) -> bool:
+        """Whether the frame clock is a camera (else the touch stream: a store without images)."""
+        return "camera" in self.roles
 
     def topic(self, role: str) -> str:
         return self.roles[role].topic
@@ -73,7 +84,9 @@ def check_profile(doc, source: str, near: Path | None = None) -> None:
         e = errors[0]
         where = "/".join(map(str, e.absolute_path)) or "(top level)"
         more = f" (and {len(errors) - 1} more problem{'s' * (len(errors) > 2)})" if len(errors) > 1 else ""
-        raise ValueError(f"{source}: {where}: {e.message}{more}; see docs/profiles.md")
+        what = (f"{e.instance!r} is not a topic name: {TOPIC_RULE}"
+                if e.validator == "pattern" and list(e.absolute_path)[-1:] == ["topic"] else e.message)
+        raise ValueError(f"{source}: {where}: {what}{more}; see docs/profiles.md")
     layouts = {p.stem for p in (schemas_dir() / "layouts").glob("*.json")}
     name = doc.get("layout", "glove20")
     if name not in layouts and not (near is not None and (Path(near) / f"{name}.json").is_file()):
@@ -88,8 +101,11 @@ def _from_doc(doc: dict, source: str = "profile", near: Path | None = None) -> P
                    bool(r.get("hinted_only", extra_camera(name) is not None)), tuple(r.get("fields", ())))
         for name, r in doc["roles"].items()
     }
+    if "camera" not in roles and doc.get("layout", "glove20") == "none":
+        raise ValueError(f"{source}: roles: no camera and layout none: such a profile stores nothing (a profile "
+                         "without a camera has touch or force: a tactile role and a layout)")
     return Profile(doc["name"], int(doc.get("ros_version", 2)), roles, dict(doc.get("segmentation_labels", {})),
-                   str(doc.get("layout", "glove20")))
+                   str(doc.get("layout", "glove20")), doc.get("frame_rate"))
 
 
 @functools.cache
@@ -98,7 +114,11 @@ def load_profile(name_or_path: str = "glove-ros2") -> Profile:
     path = Path(name_or_path)
     if path.suffix == ".json" and path.exists():
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
+            text = path.read_text(encoding="utf-8")
+            if not text.strip():  # `vtdata profile init REC > FILE` that could not draft leaves FILE empty
+                raise ValueError(f"{path}: the file is empty, not a profile; make one with `vtdata profile init "
+                                 f"RECORDING > {path}` (where it cannot draft one it leaves the file empty and says why)")
+            doc = json.loads(text)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{path}: not JSON ({exc}); a profile is a JSON object (docs/profiles.md)") from None
         return _from_doc(doc, str(path), path.parent)
@@ -126,6 +146,38 @@ def detect(topics: dict[str, str], profile: Profile | None = None, source: str =
     raise errors[0]
 
 
+def other_spelling(role: Role, topics: dict[str, str]) -> str | None:
+    """The recording's topic of an accepted type that is the role's topic with the leading '/' added or
+    removed (``a/b`` for ``/a/b``), when the role's topic itself is not there. ROS1 resolves a relative name
+    against its node's namespace, so the two are never taken for the same topic; this only lets a refusal
+    or a warning say so."""
+    if role.topic in topics:
+        return None
+    other = role.topic[1:] if role.topic.startswith("/") else "/" + role.topic
+    return other if other in topics and role.accepts(topics[other]) else None
+
+
+def _spelling_note(role: Role, other: str) -> str:
+    return (f"the profile's {role.name} topic {role.topic!r} is not in the recording, but {other!r} is (a relative "
+            "ROS name is resolved against its node's namespace, so the two are not taken for the same topic: "
+            "write the recording's spelling in the profile)")
+
+
+def spelling_warnings(topics: dict[str, str], profile: Profile, roles: dict[str, str]) -> list[str]:
+    """One line per role of ``profile`` whose topic the recording spells with or without the leading '/'
+    instead: the role took that topic by its type alone, or was left out (``roles`` is :func:`detect`'s)."""
+    out = []
+    for role in profile.roles.values():
+        other = other_spelling(role, topics)
+        if other is None:
+            continue
+        got = roles.get(role.name)
+        what = (f"took {got!r} by its type" if got == other else
+                f"took {got!r} instead" if got else "left out")
+        out.append(f"role {role.name}: {what}: {_spelling_note(role, other)}")
+    return out
+
+
 def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, str]:
     chosen: dict[str, str] = {}
     exact = {r.name: r.topic for r in profile.roles.values() if r.topic in topics and r.accepts(topics[r.topic])}
@@ -144,9 +196,11 @@ def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, s
         if len(candidates) == 1:
             chosen[role.name] = candidates[0]
         elif len(candidates) > 1 and role.required:
+            other = other_spelling(role, topics)
             raise ProfileMismatch(
                 f"{source}: role {role.name!r} is ambiguous between topics {candidates} "
                 f"(profile {profile.name!r} expects {role.topic!r}); pass --profile FILE to choose"
+                + (f"; {_spelling_note(role, other)}" if other else "")
             )
     missing = [r for r in profile.roles.values() if r.required and r.name not in chosen]
     if missing:
@@ -154,7 +208,8 @@ def _match(topics: dict[str, str], profile: Profile, source: str) -> dict[str, s
         wanted = "; ".join(f"{r.name}: a topic of type {' or '.join(r.types)} (e.g. {r.topic})" for r in missing)
         hint = (" A recording without touch: --profile camera-ros2 (a store of layout none)."
                 if [r.name for r in missing] == ["tactile"] and profile.layout != "none" else "")
-        raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}.{hint}")
+        notes = "".join(f" Note: {_spelling_note(r, o)}." for r in missing if (o := other_spelling(r, topics)))
+        raise ProfileMismatch(f"{source}: no topic for required role(s) {wanted}. Found: {found}.{hint}{notes}")
     return chosen
 
 

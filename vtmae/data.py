@@ -37,9 +37,12 @@ def to_rgb(x: torch.Tensor) -> np.ndarray:
     return (x.float().cpu() * std + mean).clamp(0, 1).permute(1, 2, 0).numpy()
 
 
-def prepare_batch(batch: dict, device: torch.device, num_tactile: int = 20) -> tuple[torch.Tensor, torch.Tensor]:
+def prepare_batch(batch: dict, device: torch.device, num_tactile: int = 20) -> tuple[torch.Tensor | None, torch.Tensor]:
     """A loader batch (uint8 CHW images, binary tactile) -> (normalised images, tactile 0/1 float) on ``device``.
-    A batch without tactile (an image model on a store without touch) gives zeros, which a V model never reads."""
+    A batch without tactile (an image model on a store without touch) gives zeros, which a V model never reads;
+    one without images (a T model: a store without camera) gives None, which a T model never reads."""
+    if "image" not in batch:
+        return None, batch["tactile"].to(device, non_blocking=True).float()
     images = normalise(batch["image"], device)
     if "tactile" not in batch:
         return images, torch.zeros(images.shape[0], num_tactile, device=device)

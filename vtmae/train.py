@@ -198,7 +198,12 @@ def make_loaders(tc: TrainConfig, cfg: MAEConfig, world: int):
                          "layout file and ingest again, or train with --modalities V")
     if touch and len(ds.layout) != cfg.num_tactile:
         raise SetupError(f"store layout {ds.layout.id} has {len(ds.layout)} sensors; the model expects {cfg.num_tactile}")
-    common = dict(fields=("image", "tactile") if touch else ("image",), image_size=cfg.image_size,
+    sight = "V" in cfg.modalities
+    cameraless = [str(s.root) for s in ds.stores if not s.manifest.get("image_size") and s.manifest["sessions"]]
+    if sight and cameraless:
+        raise SetupError(f"--data {cameraless[0]}: the store holds no camera frames (its modalities: T, tactile "
+                         f"{ds.layout.id}); a {cfg.modalities} model needs images: train it with --modalities T")
+    common = dict(fields=(("image",) if sight else ()) + (("tactile",) if touch else ()), image_size=cfg.image_size,
                   tactile="binary", seed=tc.seed)
     train = ds.torch("train", batch_size=tc.batch_size, num_workers=tc.num_workers,
                      shuffle_buffer=tc.shuffle_buffer, **common)

@@ -16,14 +16,46 @@ class SyncStats:
     messages_reordered: int = 0
 
 
-STAMP_TRUSTED, STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED = 0, 1, 2, 3
+STAMP_TRUSTED, STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED, STAMP_FROZEN, STAMP_CONSTANT = 0, 1, 2, 3, 4, 5
 """Why a camera frame has the time it has (:func:`camera_times`): its header stamp, or its log time
-because the header stamp is 0 (unset), went backwards, or jumped ahead of the recorder's clock."""
+because the header stamp is 0 (unset), went backwards, jumped ahead of the recorder's clock, is frozen
+(:func:`frozen_stamps`), or is one stamp for every frame of the camera (constant)."""
+
+FROZEN_RUN = 3
+"""Frames of one header stamp in a row (arrival order) from which on the stamp is frozen
+(:func:`frozen_stamps`); two frames of one stamp are kept, 1 ns apart (:func:`strictly_increasing`)."""
 
 STAMP_JUMP_NS = 1_000_000_000
 """A header stamp that runs ahead of the recorder's log time by more than this from one frame to the
 next is a clock step, not a frame (a stall delays frames, so it makes stamps run ahead by at most the
 frame intervals of the burst, one interval per frame)."""
+
+
+def frozen_stamps(stamp: np.ndarray, log: np.ndarray, unset: np.ndarray) -> np.ndarray:
+    """Per frame (arrival order): its header stamp is frozen, a repeat of a stamp that stopped moving.
+
+    A run is a stretch of frames in a row with one (set) header stamp. In a run of at least
+    :data:`FROZEN_RUN` frames, a frame logged more than half a frame period after the run's first frame
+    is frozen (the frame period: the median of the log-time steps that go forward). The run's first
+    frame keeps its stamp (it was new then), and so do the frames logged with it (within half a period:
+    a burst, a duplicate): they are moved 1 ns apart later. False everywhere when no stamp repeats the
+    one before it (the common case: one vectorised check)."""
+    s, g = np.asarray(stamp, np.int64), np.asarray(log, np.int64)
+    out = np.zeros(len(s), bool)
+    if len(s) < FROZEN_RUN:
+        return out
+    rep = np.zeros(len(s), bool)
+    rep[1:] = (s[1:] == s[:-1]) & ~unset[1:] & ~unset[:-1]
+    if not rep.any():
+        return out
+    dg = np.diff(g)
+    if not (dg > 0).any():
+        return out  # no recorder's clock to judge by
+    period = int(np.median(dg[dg > 0]))
+    starts = np.flatnonzero(~rep)  # each run of one stamp begins at a frame that is no repeat
+    length = np.diff(np.append(starts, len(s)))
+    first_log, run_len = np.repeat(g[starts], length), np.repeat(length, length)
+    return rep & (run_len >= FROZEN_RUN) & (2 * (g - first_log) > period)
 
 
 def camera_times(stamp: np.ndarray, log: np.ndarray, header: np.ndarray | None = None,
@@ -35,12 +67,17 @@ def camera_times(stamp: np.ndarray, log: np.ndarray, header: np.ndarray | None =
 
     - the stamp is 0 or below (unset: a driver that never fills it in),
     - the stamp went backwards from the frame before it (arrival order) while the log time went forward
-      (a camera clock stepping back, e.g. a driver restart), or
+      (a camera clock stepping back, e.g. a driver restart),
     - the stamp ran ahead of the frame before it by more than ``jump_ns`` beyond what the log time did
-      (a clock stepping forward; without this one glitch would make every later stamp "go backwards").
+      (a clock stepping forward; without this one glitch would make every later stamp "go backwards"),
+    - the stamp is frozen (:func:`frozen_stamps`: the same stamp for 3 or more frames in a row, logged
+      more than half a frame period after the first of them, which keeps it), or
+    - every frame that has a stamp has the same one, and some of them are frozen (constant: the stamps
+      carry no time at all, so none is kept, the first frame's neither).
 
     Those frames take their log time, moved onto the camera clock by the latency (log - stamp) of the
-    latest frame that kept its stamp (the first one for frames before it; 0 when none did). Where the
+    latest frame that kept its stamp (the first one for frames before it; 0 when none did: a constant
+    stamp puts the camera on the recorder's clock, as stamps that are all unset do). Where the
     log time did not go forward (the file is not in time order, or one log time for several messages),
     the recorder's clock cannot judge the stamps: they are kept, and the frames are put in stamp order
     later (the sort of the plan). The common case (every stamp kept) is one vectorised check."""
@@ -50,13 +87,20 @@ def camera_times(stamp: np.ndarray, log: np.ndarray, header: np.ndarray | None =
     if len(s) == 0:
         return s.copy(), why
     ds, dg = np.diff(s), np.diff(g)
-    if not unset.any() and not ((dg > 0) & ((ds < 0) | (ds - dg > jump_ns))).any():
+    frozen = frozen_stamps(s, g, unset)
+    if not unset.any() and not frozen.any() and not ((dg > 0) & ((ds < 0) | (ds - dg > jump_ns))).any():
         return s.copy(), why  # compared with the stamp before: exact while every stamp is kept
+    if frozen.any() and len(np.unique(s[~unset])) == 1:  # one stamp for every frame: constant
+        why[~unset] = STAMP_CONSTANT
     t = s.copy()
     lat = None  # log - stamp of the latest frame that kept its stamp
     for i in range(len(s)):
         if unset[i]:
             why[i] = STAMP_UNSET
+        elif why[i] == STAMP_CONSTANT:
+            pass
+        elif frozen[i]:
+            why[i] = STAMP_FROZEN
         elif lat is not None and g[i] > g[i - 1]:  # a clock to compare with, and the recorder's went forward
             d = int(s[i]) - int(t[i - 1])
             if d < 0:

@@ -86,7 +86,7 @@ def options_from_args(cls, args: argparse.Namespace, prog: str, **extra):
     for f, meta, flag in _flags(cls):
         value = getattr(args, _dest(flag))
         low_high = meta["within"]
-        if low_high is not None and not low_high[0] <= value <= low_high[1]:
+        if low_high is not None and value is not None and not low_high[0] <= value <= low_high[1]:
             usage_error(prog, f"{flag} must be within {low_high[0]}..{low_high[1]}")
         if meta["convert"] is not None and value is not None:
             try:

@@ -61,10 +61,10 @@ class Returning(Generic[T, R]):
         self.value = yield from self._gen
 
 
-def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: int | None, jpg: bytes,
+def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: int | None, jpg: bytes | None,
                png: bytes | None = None, original: bytes | None = None) -> Frame:
     """Sample ``index`` of a session, from candidate frame ``r``: its frames row and its shard members."""
-    members = {"jpg": jpg}
+    members = {"jpg": jpg} if jpg is not None else {}  # None: a store without camera
     if aligned.tactile is not None:
         members["tactile.npy"] = npy_bytes(aligned.tactile[r])
     if aligned.tactile_raw is not None:
@@ -91,13 +91,14 @@ def make_frame(aligned: Aligned, r: int, index: int, session_id: str, task_id: i
 
 
 def frames_of(encoded: Iterable[tuple[int, bytes | None, bytes | None, bytes | None]], aligned: Aligned,
-              session_id: str, task_id: int | None) -> Generator[Frame, None, FrameCounts]:
+              session_id: str, task_id: int | None, camera: bool = True) -> Generator[Frame, None, FrameCounts]:
     """A session's samples from its candidate frames' pictures, ``(rank, jpg, png, original)`` in time
     order; a frame whose ``jpg`` is None (undecodable) is counted and left out, one whose ``png`` is empty
-    (a recorded mask that could not be stored) is counted and stored without a mask. Returns the counts."""
+    (a recorded mask that could not be stored) is counted and stored without a mask. Without a ``camera``
+    (the touch stream is the clock) every frame is stored without a picture. Returns the counts."""
     written, dropped, masks_dropped, first, last = 0, 0, 0, None, None
     for r, jpg, png, original in encoded:
-        if jpg is None:
+        if jpg is None and camera:
             dropped += 1
             continue
         if png is not None and not png:  # images.MASK_DROPPED: a mask recorded, not stored

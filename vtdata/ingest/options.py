@@ -72,6 +72,10 @@ class IngestOptions:
                                choices=("train", "val"))
     shard_bytes: int = option(256 << 20, "target shard size in MB (shards close at session boundaries)",
                               flag="--shard-mb", type=float, shown=shard_mb, convert=shard_bytes_of)
+    frame_rate: float | None = option(None, "a profile without a camera: frames at this rate (Hz) over the touch "
+                                      "stream, each with the window-max since the frame before (default: the "
+                                      "profile's frame_rate, else one frame per touch message)", type=float,
+                                      within=(0.01, 10000))
 
     def fingerprint(self) -> dict:
         """The options that shape a session's content (stored with the session)."""
@@ -79,6 +83,8 @@ class IngestOptions:
         d.pop("shard_bytes")
         if d["split"] is None:  # the hash split: the fingerprint of stores written before --split existed
             d.pop("split")
+        if d["frame_rate"] is None:  # likewise, before stores without a camera
+            d.pop("frame_rate")
         return d
 
 
@@ -102,9 +108,19 @@ def store_layout(opts: IngestOptions) -> Layout:
 def open_writer(store: str | Path, opts: IngestOptions, lock: StoreLock | RemoteLock) -> Writer:
     """The :class:`~vtdata.store.writer.Writer` of an ingest run into ``store`` (a folder or a URL) whose
     lock the run holds already (``lock``): shard size, image size and layout from ``opts``."""
+    from vtdata.profiles import load_profile
+    from vtdata.store.writer import StoreMismatch
+
     layout = store_layout(opts)
-    return Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size), lock=lock,
-                  layout=layout.id, layout_doc=layout.doc)
+    camera = not opts.profile or load_profile(opts.profile).has_camera
+    writer = Writer(store, shard_bytes=opts.shard_bytes, image_size=(opts.image_size, opts.image_size) if camera else None,
+                    lock=lock, layout=layout.id, layout_doc=layout.doc)
+    held = writer.manifest["sessions"]
+    if held and camera != bool(writer.manifest.get("image_size")):
+        writer.release()
+        raise StoreMismatch(f"{store}: the store holds {'no camera frames' if camera else 'camera frames'}; recordings "
+                            f"{'with' if camera else 'without'} a camera go into another --out")
+    return writer
 
 
 def check_options(opts: IngestOptions, layout: Layout | None = None) -> None:

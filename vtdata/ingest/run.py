@@ -23,7 +23,7 @@ from vtdata.ingest.options import Binarizer, IngestOptions, check_options, open_
 from vtdata.ingest.pass2 import planned_camera
 from vtdata.ingest.session import Plan, plan_session, session_id_for, task_of
 from vtdata.memory import release_freed_memory
-from vtdata.profiles import ProfileMismatch, detect, load_profile
+from vtdata.profiles import ProfileMismatch, detect, load_profile, spelling_warnings
 from vtdata.readers import SourceError, open_source
 from vtdata.readers.discover import Found, survey
 from vtdata.store.lock import StoreLock
@@ -123,6 +123,8 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
             roles.pop("tactile", None)
         binarize = Binarizer(layout, opts)
         plan = plan_session(source, roles, layout, opts, binarize, sid)  # checks the session info (ValueError)
+        if profile is not None:  # a profile topic '/a/b' where the recording has 'a/b' (or the other way round)
+            plan.warnings += spelling_warnings(source.topics, profile, roles)
     except (SourceError, ProfileMismatch, ValueError, OSError) as exc:
         return SessionOutcome(str(path), "failed", message=str(exc))
     except Exception as exc:  # noqa: BLE001 (a hostile file can break a decoder in any way; the run goes on)
@@ -138,7 +140,8 @@ def prepare(path: Path, opts: IngestOptions, known: Callable[[str], bool],
 def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan) -> Prepared | SessionOutcome:
     """:func:`prepare` after pass 1: refuse a plan with no frames, stage its streams, make its record."""
     if len(plan.frame_stamps) == 0:
-        why = "no camera frames" if plan.counts.get("camera", 0) == 0 else (
+        why = ("no touch messages to make frames of (a profile without a camera)" if "camera" not in roles else
+               "no camera frames") if plan.counts.get("camera", 0) == 0 else (
             f"none of {plan.counts['camera']} camera frames has a tactile sample within {opts.tolerance_ms} ms "
             f"({plan.counts['tactile']} valid tactile messages)")
         return SessionOutcome(str(path), "failed", sid, message=f"{path}: nothing to store: {why}",
@@ -168,7 +171,7 @@ def _planned(path, opts, stage, source, roles, sha, sid, layout, binarize, plan)
         messages_reordered=plan.sync.messages_reordered, tactile_gap_max_ns=plan.sync.tactile_gap_max_ns,
         clock_offset_ns=plan.sync.clock_offset_ns, frames_stamp_fallback=plan.counts["frames_stamp_fallback"],
         frames_stamp_nudged=plan.counts["frames_stamp_nudged"], roles_lost=json.dumps(plan.roles_lost) if plan.roles_lost else None,
-        image_height=opts.image_size, image_width=opts.image_size,
+        image_height=opts.image_size if "camera" in roles else 0, image_width=opts.image_size if "camera" in roles else 0,
         options=json.dumps(opts.fingerprint(), sort_keys=True), world=world_of(plan.session_info),
     )
     return Prepared(source, roles, plan, record)
@@ -341,7 +344,10 @@ def _pass2_inputs(sources, opts: IngestOptions, writer: Writer, planner: ThreadP
         if k + 1 < len(sources) and not isinstance(prep, _StoreFailed):
             upcoming = planner.submit(prepare, sources[k + 1], opts, writer.has_session, writer.stage_streams)
         end = _SessionEnd()
-        if isinstance(prep, Prepared):
+        if isinstance(prep, Prepared) and "camera" not in prep.roles:  # frames without pictures: nothing to read
+            for r in range(len(prep.plan.frame_stamps)):
+                yield (k, prep, (r, None)), None, None
+        elif isinstance(prep, Prepared):
             camera = Returning(planned_camera(prep.source, prep.roles, prep.plan))
             for planned, image, mask in camera:
                 yield (k, prep, planned), image, mask
@@ -377,7 +383,7 @@ def _write_session(path: Path, group: Iterator[tuple], writer: Writer, opts: Ing
         raise AssertionError("the image pipeline lost a session's end marker")
 
     pictures = Returning(encoded())
-    frames = Returning(frames_of(pictures, prep.plan, record.session_id, record.task_id))
+    frames = Returning(frames_of(pictures, prep.plan, record.session_id, record.task_id, camera="camera" in prep.roles))
     bar = tqdm(frames, total=len(prep.plan.frame_stamps), desc=path.name[:30], unit="frame", leave=False, disable=disable)
 
     produced: list[BaseException] = []  # what the frames raised (reading the recording), not the writer

@@ -4,7 +4,7 @@ pass 2 reads its camera frames in that plan's order (:func:`vtdata.ingest.pass2.
 
 Every camera frame pass 1 reads is either stored or counted: pass 1 gives each frame a time
 (:func:`~vtdata.ingest.align.camera_times`: the header stamp, or the log time where the stamp is 0,
-went backwards or jumped ahead; counted as ``frames_stamp_fallback``), sorts the frames by it and moves a frame whose
+went backwards, jumped ahead, froze or is one for every frame; counted as ``frames_stamp_fallback``), sorts the frames by it and moves a frame whose
 time equals an earlier one's 1 ns after it (``frames_stamp_nudged``: two frames never merge); frames
 without tactile within tolerance are ``frames_dropped_sync``. Pass 2 meets the frames in the file's
 order and hands them on in the plan's: a frame that came before an earlier one waits (in memory up to
@@ -23,6 +23,8 @@ import pyarrow as pa
 
 from vtdata.ingest.align import (
     STAMP_BACKWARDS,
+    STAMP_CONSTANT,
+    STAMP_FROZEN,
     STAMP_JUMPED,
     STAMP_UNSET,
     SyncStats,
@@ -104,14 +106,20 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
     counts["joints_bad"] += dropped
     *act, dropped = got.actions.finite()
     counts["actions_bad"] += dropped
+    if "camera" not in roles:  # the touch stream is the frame clock: a store without images
+        cam_stamp_a = cam_raw_a = cam_log_a = touch_frames(tac[0], frame_rate(opts))
+        cam_header_a, cam_why = np.ones(len(cam_stamp_a), bool), np.zeros(len(cam_stamp_a), np.int8)
     touch = "tactile" in roles  # a session without touch keeps every camera frame (nothing to align them to)
     tol = int(opts.tolerance_ms * 1e6)
     offset = None if opts.clock_offset_ms is None else int(opts.clock_offset_ms * 1e6)
+    if "camera" not in roles:
+        offset = 0  # frames on the touch's own clock
     al = align_frames((cam_stamp_a, cam_log_a), bool(cam_header_a.all()), tuple(tac), tuple(jnt), tuple(act), touch,
                       offset, tol, opts.tactile_align)
     streams = streams_table(session_id, *(al.tactile if touch else (None, None, None)),
                             *(al.joints or (None, None, None)))
-    fallback = {why: int((cam_why == why).sum()) for why in (STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED)}
+    fallback = {why: int((cam_why == why).sum())
+                for why in (STAMP_UNSET, STAMP_BACKWARDS, STAMP_JUMPED, STAMP_FROZEN, STAMP_CONSTANT)}
     jnt_v, act_v = jnt[2], act[2]
     counts.update(camera=len(got.camera), tactile=len(tac[2]), joints=len(jnt_v) if jnt_v is not None else 0,
                   actions=len(act_v) if act_v is not None else 0, frames_stamp_fallback=sum(fallback.values()),
@@ -128,12 +136,37 @@ def plan_session(source, roles: dict[str, str], layout: Layout, opts: IngestOpti
                 roles_lost=got.roles_lost, action=al.action)
 
 
+def frame_rate(opts: IngestOptions) -> float | None:
+    """The frame rate of a recording without a camera: ``--frame-rate``, else the profile's ``frame_rate``."""
+    if opts.frame_rate:
+        return opts.frame_rate
+    if opts.profile:
+        from vtdata.profiles import load_profile
+
+        return load_profile(opts.profile).frame_rate
+    return None
+
+
+def touch_frames(touch_stamps: np.ndarray, rate: float | None) -> np.ndarray:
+    """The frame times of a session without a camera, on the touch's own clock: one per touch message
+    (its stamp), or with ``rate`` one every 1/rate s from the first touch sample to the last (each frame
+    then holds the window-max of the touch since the frame before)."""
+    t = np.unique(np.asarray(touch_stamps, np.int64))
+    if rate is None or len(t) == 0:
+        return t
+    period = 1e9 / float(rate)
+    n = int((t[-1] - t[0]) // period) + 1
+    return t[0] + np.round(np.arange(n) * period).astype(np.int64)
+
+
 def _camera_warnings(where: str, counts: dict, fallback: dict, dropped_sync: int, tol_ns: int) -> list[str]:
     """The report's lines on what pass 1 did to the camera frames' times (each names its count's key)."""
     n, out = counts["camera"], []
     why = {STAMP_UNSET: "a header stamp of 0 (unset)", STAMP_BACKWARDS: "a header stamp that went backwards "
            "while the log time went forward", STAMP_JUMPED: "a header stamp that jumped ahead of the log time "
-           "by more than 1 s"}
+           "by more than 1 s", STAMP_FROZEN: "a frozen header stamp (the stamp of the frame before it, 3 or more "
+           "frames in a row, logged more than half a frame period after the first of them)",
+           STAMP_CONSTANT: "one header stamp for every frame (constant: the camera is on the recorder's clock)"}
     parts = [f"{k} with {why[w]}" for w, k in fallback.items() if k]
     if parts:
         out.append(f"{where}: {counts['frames_stamp_fallback']} of {n} camera frames take their log time instead of "

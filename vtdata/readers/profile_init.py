@@ -5,7 +5,11 @@ Each role of the built-in profiles takes the topic that detection would give it,
 the recordings named, with the message type found there. A role that has no topic is left out, and the
 draft's ``description`` says why (a JSON file has no comments). Without a tactile topic the draft is a
 ``camera-ros2`` one, for a store of layout ``none``. The draft is checked against the profile schema
-before it is printed.
+before it is printed. Topics keep the recording's spelling (a ROS1 relative name stays relative).
+
+When no draft can be made (no recording, no camera topic, a topic no profile can name) nothing is
+printed on stdout: one line on stderr says why, and the exit status is 1 (2 for paths that hold no
+recording), so ``vtdata profile init REC > FILE`` leaves FILE empty and ``--profile FILE`` says so.
 """
 
 from __future__ import annotations
@@ -74,7 +78,12 @@ def draft(topics: dict[str, str], counts: dict[str, int], name: str) -> dict:
 def run(args: argparse.Namespace) -> int:
     topics: dict[str, str] = {}
     counts: dict[str, int] = {}
-    paths = find_sources(args.paths)
+    # nothing reaches stdout unless a whole draft does: `profile init REC > FILE` leaves FILE empty otherwise
+    try:
+        paths = find_sources(args.paths)
+    except SourceError as exc:
+        print(f"vtdata profile init: {exc}", file=sys.stderr)
+        return 2
     if not paths:
         print(f"vtdata profile init: no recordings (*.mcap, *.bag, rosbag2 folders) in {', '.join(map(str, args.paths))}",
               file=sys.stderr)
@@ -87,16 +96,23 @@ def run(args: argparse.Namespace) -> int:
                         print(f"vtdata profile init: {path}: topic {topic} is {ty} here and {topics[topic]} in an earlier "
                               "recording; the draft keeps the first", file=sys.stderr)
                     counts[topic] = counts.get(topic, 0) + src.counts.get(topic, 0)
-        except (SourceError, OSError) as exc:
-            print(f"vtdata profile init: {exc}", file=sys.stderr)
+        except (SourceError, OSError, ValueError) as exc:
+            print(f"vtdata profile init: no draft: {exc}", file=sys.stderr)
             return 1
     doc = draft(topics, counts, args.name)
     if "camera" not in doc["roles"]:
-        print("vtdata profile init: no camera topic (sensor_msgs/CompressedImage or sensor_msgs/Image) in "
-              f"{len(paths)} recording(s): a store needs one; topics found: "
-              f"{', '.join(f'{t} [{ty}]' for t, ty in sorted(topics.items())) or 'none'}", file=sys.stderr)
+        print("vtdata profile init: no draft: no camera topic (sensor_msgs/CompressedImage or sensor_msgs/Image) in "
+              f"{len(paths)} recording(s), and a store needs one; topics found: "
+              f"{', '.join(f'{t} [{ty}]' for t, ty in sorted(topics.items())) or 'none'}; give recordings with a "
+              "camera, or write a profile by hand (docs/profiles.md)", file=sys.stderr)
         return 1
-    check_profile(doc, "the draft")
+    try:
+        check_profile(doc, "the draft")
+    except ValueError as exc:  # a topic name no profile can hold (a space in an MCAP's channel name)
+        builtin = "camera-ros2" if doc["layout"] == "none" else "glove-ros2"
+        print(f"vtdata profile init: no draft: {exc}; write a profile by hand, or ingest with --profile {builtin} "
+              "(it takes topics by their type)", file=sys.stderr)
+        return 1
     try:
         sys.stdout.write(json.dumps(doc, indent=1) + "\n")
         sys.stdout.flush()

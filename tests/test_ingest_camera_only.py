@@ -98,12 +98,17 @@ def test_profile_init_drafts_a_profile_that_ingests(tmp_path):
     r = cli("ingest", tmp_path / "rec", "--out", tmp_path / "store", "--profile", tmp_path / "arm.json",
             "--image-size", "32", "--no-progress")
     assert "1 ingested" in r.stdout
-    # a glove recording: a glove20 draft; no camera at all: one line, exit 1
+    # a glove recording: a glove20 draft; touch without a camera: a draft of it; neither: one line, exit 1
     cli("synth", "--sessions", 1, "--seconds", 0.5, "--out", tmp_path / "glove")
     glove = __import__("json").loads(cli("profile", "init", tmp_path / "glove").stdout)
     assert glove["layout"] == "glove20" and glove["roles"]["camera"]["topic"].endswith("image_raw/compressed")
     assert glove["roles"]["segmentation"]["topic"].startswith("/camera/segmentation")
     with open_recording(tmp_path / "nocam.mcap", "mcap") as rec:
         rec.tactile(0, np.zeros(20, np.float32))
-    r = cli("profile", "init", tmp_path / "nocam.mcap", check=False)
+    touch_only = __import__("json").loads(cli("profile", "init", tmp_path / "nocam.mcap").stdout)
+    assert set(touch_only["roles"]) == {"tactile"} and touch_only["layout"] == "glove20"
+    with open_recording(tmp_path / "neither.mcap", "mcap") as rec:
+        rec.session_info({"task": "lever"})
+    r = cli("profile", "init", tmp_path / "neither.mcap", check=False)
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "no camera topic" in r.stderr
+    assert "and no touch" in r.stderr and r.stdout == ""

@@ -77,6 +77,17 @@ def test_one_frame_per_touch_message(recording, tmp_path):
         next(iter(ds.torch("train", fields=("image", "tactile"), batch_size=8)))
 
 
+def test_profile_init_drafts_a_profile_without_a_camera(recording, tmp_path):
+    path, values = recording
+    r = run("vtdata", "profile", "init", path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert set(doc["roles"]) == {"tactile", "joints"} and "the touch stream is the frame clock" in doc["description"]
+    (tmp_path / "draft.json").write_text(r.stdout)
+    run("vtdata", "ingest", path, "--profile", tmp_path / "draft.json", "--out", tmp_path / "s", "--no-progress", check=True)
+    assert len(vtdata.open(tmp_path / "s").frames(pandas=True)) == len(values)
+
+
 def test_frame_rate_takes_the_window_max(recording, tmp_path):
     path, values = recording
     store = tmp_path / "store30"

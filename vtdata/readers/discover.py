@@ -22,8 +22,26 @@ def _is_storage(name: str) -> bool:
     return name.endswith(STORAGE_SUFFIXES)
 
 
+_SPLIT = re.compile(r"(.+)_(\d+)\.(db3|mcap)(\.zstd)?")
+
+
+def _one_bag(names: Sequence[str]) -> bool:
+    """Storage files that are one rosbag2 recording whatever their folder is called (renamed, or its
+    metadata.yaml lost): all of one name, and either file-compressed (``*.db3.zstd``, ``*.mcap.zstd``: never
+    a recording alone) or two or more sqlite3 splits ``<name>_<n>.db3``. Plain MCAP files stay recordings of
+    their own (``take_0.mcap``, ``take_1.mcap`` may well be separate takes)."""
+    storage = [n for n in names if _is_storage(n)]
+    parsed = [_SPLIT.fullmatch(n) for n in storage]
+    stems = {m.group(1) if m else n.split(".", 1)[0] for n, m in zip(storage, parsed, strict=True)}
+    if len(stems) != 1:
+        return False
+    return any(n.endswith(".zstd") for n in storage) or (
+        len(storage) > 1 and all(m is not None and m.group(3) == "db3" and not m.group(4) for m in parsed))
+
+
 def is_bag_dir(path: Path) -> bool:
-    """A rosbag2 folder: it has metadata.yaml, or storage files named like rosbag2's splits."""
+    """A rosbag2 folder: it has metadata.yaml, storage files named like rosbag2's splits, or storage files
+    that can only be one bag (:func:`_one_bag`)."""
     try:  # a folder we may not enter is no bag here: listing it fails and is reported by the walk
         if not path.is_dir():
             return False
@@ -32,7 +50,7 @@ def is_bag_dir(path: Path) -> bool:
         names = os.listdir(path)
     except OSError:
         return False
-    return any(_split_name(path, n) for n in names)
+    return any(_split_name(path, n) for n in names) or _one_bag(names)
 
 
 EXPECTED = "expected a recording file or a folder of recordings"
@@ -161,8 +179,9 @@ def _holds_any(folder: Path, found: set[Path], refused: dict[Path, Refused]) -> 
 def find_sources(paths: Sequence[str | Path]) -> list[Path]:
     """Recordings under ``paths``: *.mcap, *.bag and rosbag2 folders, sorted and deduplicated.
 
-    A folder with metadata.yaml (or storage files named ``<folder>_<n>.db3|mcap``) is one rosbag2 source;
-    its storage files are not sources of their own. Other *.db3 files are single-file rosbag2 sources,
+    A folder with metadata.yaml (or storage files named ``<folder>_<n>.db3|mcap``, or, whatever the folder is
+    called, zstd-compressed storage files or sqlite3 splits ``<name>_<n>.db3`` of one name) is one rosbag2
+    source; its storage files are not sources of their own. Other *.db3 files are single-file rosbag2 sources,
     other *.mcap files MCAP sources. A path given that is not a regular file or a folder (missing, a
     dangling symbolic link, a FIFO...) raises :class:`SourceError`; such an entry found in a folder is
     listed, and :func:`open_source` refuses it with one line (:func:`survey` tells them apart).
@@ -199,4 +218,4 @@ def open_source(path: str | Path) -> Source:
         return Ros1Source(path)
     if kind == "sqlite3":
         return Rosbag2Source(path)
-    raise SourceError(f"{path}: is a zstd-compressed file; open the rosbag2 folder that holds it (with its metadata.yaml)")
+    raise SourceError(f"{path}: is a zstd-compressed file; open the rosbag2 folder that holds it")

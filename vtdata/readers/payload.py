@@ -8,6 +8,8 @@ Everything below goes through :func:`get`, so a new backend needs no new extract
 from __future__ import annotations
 
 import base64
+import functools
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -98,15 +100,48 @@ def tactile(msg: Any) -> Tactile:
     return Tactile(values, layout if isinstance(layout, str) else None)
 
 
+FIELD_STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[(?:\*|[0-9]+)\])*)")
+
+
+@functools.cache
+def field_path(path: str) -> tuple[tuple[str, tuple[int | None, ...]], ...]:
+    """A profile's field path parsed: ``tactiles[*].electrodes`` -> (("tactiles", (None,)), ("electrodes", ())).
+    ``[N]`` takes element N of an array, ``[*]`` every element in order; the schema checks the syntax."""
+    steps = []
+    for part in path.split("."):
+        m = FIELD_STEP.fullmatch(part)
+        if m is None:
+            raise PayloadError(f"field path {path!r}: {part!r} is not NAME, NAME[N] or NAME[*]")
+        index = tuple(None if i == "*" else int(i) for i in re.findall(r"\[(\*|[0-9]+)\]", m[2]))
+        steps.append((m[1], index))
+    return tuple(steps)
+
+
+def _leaves(obj: Any, steps) -> list:
+    if not steps:
+        return [obj]
+    (name, index), rest = steps[0], steps[1:]
+    items = [get(obj, name)]
+    for i in index:
+        if i is None:
+            items = [e for item in items for e in item]
+        else:
+            try:
+                items = [item[i] for item in items]
+            except IndexError:
+                raise PayloadError(f"field {name}: element {i} of {len(items[0])}") from None
+    return [leaf for item in items for leaf in _leaves(item, rest)]
+
+
 def values_at(msg: Any, paths: tuple[str, ...]) -> np.ndarray:
-    """The float32 values of the fields at dotted ``paths`` of a decoded message, in order (an array field
-    gives all its values): a tactile layout read from any message type (``wrench.force.x``, ...)."""
+    """The float32 values of the fields at ``paths`` of a decoded message, in order: dotted names
+    (``wrench.force.x``), ``[N]`` for element N and ``[*]`` for every element of an array of messages
+    (``tactiles[*].electrodes``: each fingertip's electrodes in turn); a numeric array field gives all its
+    values. A tactile layout read from any message type."""
     out = []
     for path in paths:
-        obj = msg
-        for part in path.split("."):
-            obj = get(obj, part)
-        out.append(np.asarray(obj, dtype=np.float32).reshape(-1))
+        for leaf in _leaves(msg, field_path(path)):
+            out.append(np.asarray(leaf, dtype=np.float32).reshape(-1))
     return np.concatenate(out) if out else np.zeros(0, np.float32)
 
 

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any, TextIO
 
-from vtdata.profiles import ProfileMismatch, detect, load_profile
+from vtdata.profiles import ProfileMismatch, detect, load_profile, spelling_warnings
 from vtdata.readers.discover import find_sources, is_bag_dir, open_source
 from vtdata.readers.source import SourceError
 from vtdata.textable import write_table
@@ -41,13 +41,16 @@ def probe(path: Path, profile: str | None = None) -> dict[str, Any]:
                                declared=src.counts.get(topic, 0), rate_hz=s.rate_hz if s else None))
         result: dict[str, Any] = dict(path=str(path), format=src.format, duration_s=src.duration_ns() / 1e9,
                                       messages=sum(t["count"] for t in topics), topics=topics,
+                                      compression=getattr(src, "compression", None),  # rosbag2 only
                                       stats={k: v for k, v in vars(src.stats).items() if not k.startswith("_")})
         try:
             prof = load_profile(profile) if profile else None
             result["roles"] = detect(src.topics, prof, source=str(path))
             result["profile_error"] = None
+            # a --profile topic spelled with a leading '/' the recording's lacks (or the other way round)
+            result["profile_warnings"] = spelling_warnings(src.topics, prof, result["roles"]) if prof else []
         except ProfileMismatch as exc:
-            result["roles"], result["profile_error"] = None, str(exc)
+            result["roles"], result["profile_error"], result["profile_warnings"] = None, str(exc), []
         return result
 
 
@@ -57,6 +60,8 @@ def print_report(r: dict[str, Any], out: TextIO) -> None:
     flags += [f"{st[name]} {name.replace('_', ' ')}" for name in ("messages_lost", "chunks_skipped", "undecodable") if st[name]]
     out.write(f"{r['path']}\n  format {r['format']}, {r['messages']} messages, {r['duration_s']:.3f} s"
               f"{', ' + ', '.join(flags) if flags else ''}\n")
+    if r.get("compression") not in (None, "none"):
+        out.write(f"  compression: {r['compression']}\n")
     rows = []
     for t in r["topics"]:
         count = str(t["count"]) if t["count"] == t["declared"] else f"{t['count']} (declared {t['declared']})"
@@ -69,12 +74,17 @@ def print_report(r: dict[str, Any], out: TextIO) -> None:
             out.write(f"    {role:<13} -> {topic}\n")
     else:
         out.write(f"  profile: no match: {r['profile_error']}\n")
-    for w in st["warnings"]:
+    for w in [*r.get("profile_warnings", ()), *st["warnings"]]:
         out.write(f"  warning: {w}\n")
 
 
 def run(args: argparse.Namespace) -> int:
     status = 0
+    if args.profile:  # an unknown name or a file with a mistake (empty, a bad topic name): one line, before any reading
+        try:
+            load_profile(args.profile)
+        except (KeyError, ValueError) as exc:
+            raise SystemExit(f"vtdata probe: --profile: {exc.args[0]}") from None
     targets: list[Path] = []
     for path in args.paths:
         if path.is_dir() and not is_bag_dir(path):

@@ -5,10 +5,16 @@ topics to storage connections by QoS and serialization format too, and silently 
 they disagree; so every storage file is opened directly (rosbags' sqlite3 storage reader, our MCAP
 walk for .mcap files), metadata.yaml is only cross-checked, and any disagreement is reported and
 marked ``repaired``. Split bags are merged in time order.
+
+Compression is found from the files, not from metadata.yaml: a ``*.db3.zstd`` / ``*.mcap.zstd`` storage file
+is zstd per file (decompressed to a temporary file), and a sqlite3 payload that starts with the zstd frame
+magic is zstd per message (decompressed, bounded by :data:`MAX_UNZSTD_BYTES`, before CDR decoding). A CDR
+payload cannot start with that magic (its encapsulation header starts with a zero byte).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import heapq
 import re
@@ -21,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from vtdata.readers.mcap_reader import McapFile
-from vtdata.readers.sniff import STORAGE_SUFFIXES, sniff
+from vtdata.readers.sniff import STORAGE_SUFFIXES, ZSTD_MAGIC, sniff
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
 from vtdata.readers.stamps import cdr_stamp, ros1_stamp
 from vtdata.rosmsg import ROS2, normalize_type, typestore
@@ -116,6 +122,7 @@ class _Storage:
     end_ns: int | None = None
     mcap: McapFile | None = None
     msgdefs: dict[str, tuple[str, str]] = field(default_factory=dict)  # msgtype -> (format, text)
+    payloads: str = ""  # sqlite3: "zstd" when the first messages are zstd frames, "plain", "" when none were seen
 
 
 def _split_index(p: Path) -> tuple[int, str]:
@@ -130,6 +137,52 @@ def _qos(text: Any) -> Any:
         return parse_qos(text or [])
     except Exception:  # noqa: BLE001 (unparseable QoS is compared as text)
         return str(text).strip()
+
+
+MAX_UNZSTD_BYTES = MAX_RECORD_BYTES
+"""Largest size a zstd-compressed message (rosbag2's ``compression_mode: message``) may decompress to. A
+frame that declares more is refused unread; one that declares no size is decompressed in bounded steps and
+refused once past it: a declared size is never allocated as such."""
+
+MIN_FREE_AFTER_UNZSTD = 1 << 30
+"""Free space a decompressed storage file (``*.db3.zstd``, written to a temporary folder) must leave on that
+disk; decompression that would take more is refused (a zstd file of a few KB can stand for terabytes)."""
+
+
+def _zstd_declared(data: bytes) -> int:
+    """The content size a zstd frame declares; -1 when it declares none or the header is unreadable."""
+    import zstandard
+
+    try:
+        return zstandard.frame_content_size(data)
+    except zstandard.ZstdError:
+        return -1
+
+
+def _unzstd(data: bytes, limit: int, what: str, head: int | None = None) -> bytes:
+    """A zstd frame's content through zstandard's streaming decompressor, at most ``limit`` bytes (or only
+    its first ``head`` bytes): SourceError naming ``what`` past the limit, ValueError for a damaged frame.
+    Each step allocates the declared size bounded by 1 MiB, never more."""
+    import zstandard
+
+    declared = _zstd_declared(data)
+    step = 1 << 20 if declared < 0 else max(64, min(declared + 1, 1 << 20))
+    want = limit + 1 if head is None else head
+    out = bytearray()
+    try:
+        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+            while len(out) < want and (chunk := reader.read(min(step, want - len(out)))):
+                out += chunk
+    except zstandard.ZstdError as exc:
+        raise ValueError(f"zstd payload does not decompress ({exc})") from None
+    if head is None and len(out) > limit:
+        raise SourceError(f"{what} decompresses (zstd) to more than {limit} bytes, the limit; refused")
+    return bytes(out)
+
+
+def _zstd_stamp(data: bytes) -> int:
+    """The header stamp of a zstd-compressed CDR message: only its first bytes are decompressed."""
+    return cdr_stamp(_unzstd(data, MAX_UNZSTD_BYTES, "", head=64))
 
 
 MAX_METADATA_BYTES = 16 << 20
@@ -164,16 +217,18 @@ def load_metadata_yaml(path: Path) -> Any:
 
 class Rosbag2Source(Source):
     """A rosbag2 folder (sqlite3 or mcap storage, split or not, with or without metadata.yaml) or one
-    bare .db3 storage file."""
+    bare .db3 storage file. ``compression`` says what was found: "none", or e.g. "zstd per message
+    (detected; no metadata.yaml)"."""
 
     def __init__(self, path: Path):
         super().__init__(path)
         self._base = ReadStats()
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._cleanup: Any = None
-        self._message_zstd = False
+        self._meta_mode = ""  # compression_mode in metadata.yaml ("file", "message"; "" for none)
         meta = self._load_metadata()
         self._storages = [self._open_storage(p, meta) for p in self._storage_paths(meta)]
+        self.compression = self._compression(meta)
         kinds = {s.kind for s in self._storages}
         self.format = "ros2-mcap" if kinds == {"mcap"} else "ros2-sqlite3"
         merged: dict[str, _Topic] = {}
@@ -208,7 +263,7 @@ class Rosbag2Source(Source):
     def _load_metadata(self) -> dict | None:
         # Without metadata.yaml nothing is repaired: rosbag2 keeps topics, types and messages in the storage
         # itself (the .db3's tables, the MCAP's channels), which is what is read in any case.
-        kind = "database" if self.path.suffix == ".db3" or any(self.path.glob("*.db3")) else "storage file"
+        kind = "database" if self.path.suffix == ".db3" or any(self.path.glob("*.db3*")) else "storage file"
         if self.path.is_file():
             self._note(f"{self.path}: a bare rosbag2 storage file without metadata.yaml; topics and types were read from "
                        f"the {kind} itself")
@@ -230,7 +285,7 @@ class Rosbag2Source(Source):
         if mode and mode != "none":
             if fmt != "zstd":
                 raise SourceError(f"{self.path}: compression format {fmt!r} ({mode} mode) is not supported, expected zstd")
-            self._message_zstd = mode == "message"
+            self._meta_mode = mode
         return meta
 
     def _storage_paths(self, meta: dict | None) -> list[Path]:
@@ -250,7 +305,31 @@ class Rosbag2Source(Source):
             paths = sorted([p for p in listed if p.is_file()] + extra, key=_split_index)
         if not paths:
             raise SourceError(f"{self.path}: rosbag2 folder without storage files (expected *.db3 or *.mcap)")
+        if meta is None and len(paths) > 1:
+            index = [_split_index(p)[0] for p in paths]
+            gaps = sorted(set(range(index[0], index[-1] + 1)) - set(index))
+            self._note(f"{self.path}: {len(paths)} storage files read as the splits of one recording, in the order of "
+                       f"their _N index ({paths[0].name} .. {paths[-1].name})"
+                       + (f"; split {', '.join(map(str, gaps))} missing" if gaps else ""))
         return paths
+
+    def _compression(self, meta: dict | None) -> str:
+        """What ``vtdata probe`` says of compression: found in the files, and whether metadata.yaml said so."""
+        seen = {s.payloads for s in self._storages} - {""}
+        if meta is not None and seen and (self._meta_mode == "message") != ("zstd" in seen):
+            self._note(f"{self.path}: metadata.yaml says compression_mode {self._meta_mode or 'none'!r}, but the messages "
+                       f"are {'zstd frames' if 'zstd' in seen else 'not compressed'}; each message is read as stored",
+                       repaired=True)
+        kinds = [k for k, on in (("file", any(s.path.name.endswith(".zstd") for s in self._storages)),
+                                 ("message", "zstd" in seen or (not seen and self._meta_mode == "message"))) if on]
+        if not kinds:
+            return "none"
+        found = "zstd per " + " and per ".join(kinds)
+        if meta is None:
+            return f"{found} (detected; no metadata.yaml)"
+        if self._meta_mode in kinds:
+            return f"{found} (metadata.yaml)"
+        return f"{found} (detected; metadata.yaml says compression_mode {self._meta_mode or 'none'!r})"
 
     def _decompressed(self, path: Path) -> Path:
         import zstandard
@@ -259,9 +338,21 @@ class Rosbag2Source(Source):
             self._tmp = tempfile.TemporaryDirectory(prefix="vtdata-bag-")
             self._cleanup = weakref.finalize(self, self._tmp.cleanup)
         out = Path(self._tmp.name) / path.name.removesuffix(".zstd")
+        room, written = 0, 0
         try:
             with open(path, "rb") as src, zstandard.ZstdDecompressor().stream_reader(src) as reader, open(out, "wb") as dst:
-                shutil.copyfileobj(reader, dst, 1 << 20)
+                while block := reader.read(1 << 20):
+                    if len(block) > room:  # free space is looked at every 256 MiB, not trusted from the file
+                        room = shutil.disk_usage(self._tmp.name).free - MIN_FREE_AFTER_UNZSTD
+                        if len(block) > room:
+                            out.unlink(missing_ok=True)
+                            raise SourceError(
+                                f"{path}: decompressing it (zstd; {written} bytes so far) would leave less than "
+                                f"{MIN_FREE_AFTER_UNZSTD >> 20} MiB free in {self._tmp.name}; refused")
+                        room = min(room, 256 << 20)
+                    dst.write(block)
+                    room -= len(block)
+                    written += len(block)
         except zstandard.ZstdError as exc:
             raise SourceError(f"{path}: zstd decompression failed ({exc})") from None
         return out
@@ -299,6 +390,23 @@ class Rosbag2Source(Source):
                 s.start_ns, s.end_ns = reader.metadata.start_time, reader.metadata.end_time - 1
         finally:
             reader.close()
+        s.payloads = self._payload_kind(s)
+
+    @staticmethod
+    def _payload_kind(s: _Storage) -> str:
+        """"zstd" when the first stored messages are zstd frames (rosbag2's per-message compression), "plain"
+        when they are not, "" when there are none to look at (or the table cannot be read: the read says why)."""
+        import apsw
+
+        try:
+            db = apsw.Connection(f"file:{s.read_path}?immutable=1", flags=apsw.SQLITE_OPEN_READONLY | apsw.SQLITE_OPEN_URI)
+            try:
+                heads = [bytes(h or b"") for (h,) in db.execute("SELECT substr(data, 1, 4) FROM messages ORDER BY id LIMIT 8")]
+            finally:
+                db.close()
+        except apsw.Error:
+            return ""
+        return "" if not heads else "zstd" if any(h == ZSTD_MAGIC for h in heads) else "plain"
 
     def _mcap_info(self, s: _Storage) -> None:
         assert s.mcap is not None
@@ -385,18 +493,26 @@ class Rosbag2Source(Source):
                 if data is None and size:
                     raise SourceError(f"{s.path}: a message on {name} of {size} bytes exceeds the limit of {MAX_RECORD_BYTES}")
                 done += 1
-                yield RawMessage(name, int(t), functools.partial(self._decode_cdr, store, data or b"", typ),
-                                 None if self._message_zstd or not heads[tid] else functools.partial(cdr_stamp, data or b""))
+                data = bytes(data or b"")
+                zst = data[:4] == ZSTD_MAGIC  # rosbag2's per-message compression, with or without metadata.yaml
+                if zst:
+                    declared = _zstd_declared(data)
+                    if declared > MAX_UNZSTD_BYTES:
+                        raise SourceError(f"{s.path}: a message on {name} decompresses (zstd) to {declared} bytes, more "
+                                          f"than the limit of {MAX_UNZSTD_BYTES}; refused")
+                    if declared < 0:  # no declared size: decompressed here, so that the bound refuses the recording
+                        with contextlib.suppress(ValueError):  # a damaged frame: counted as undecodable when decoded
+                            data, zst = _unzstd(data, MAX_UNZSTD_BYTES, f"{s.path}: a message on {name}"), False
+                stamp = None if not heads[tid] else functools.partial(_zstd_stamp if zst else cdr_stamp, data)
+                yield RawMessage(name, int(t), functools.partial(self._decode_cdr, store, data, typ, zst, s.path), stamp)
         except apsw.Error as exc:
             raise SourceError(f"{s.path}: cannot be read as rosbag2 sqlite3 storage ({type(exc).__name__}: {exc})") from None
         finally:
             db.close()
 
-    def _decode_cdr(self, store: Any, data: bytes, msgtype: str) -> Any:
-        if self._message_zstd:
-            import zstandard
-
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=MAX_RECORD_BYTES)
+    def _decode_cdr(self, store: Any, data: bytes, msgtype: str, zst: bool = False, where: Path | None = None) -> Any:
+        if zst:
+            data = _unzstd(data, MAX_UNZSTD_BYTES, f"{where or self.path}: a {msgtype} message")
         if normalize_type(msgtype) not in store.types:
             raise SourceError(f"no definition of {msgtype} in the bag or the standard/vtdex types")
         return store.deserialize_cdr(data, normalize_type(msgtype))

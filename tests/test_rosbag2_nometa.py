@@ -17,7 +17,7 @@ import zstandard
 
 import vtdata
 from tests.cli import run
-from vtdata.readers import SourceError, find_sources, open_source, rosbags_reader
+from vtdata.readers import SourceError, find_sources, open_source, rosbag2_files
 from vtdata.recording import open_recording
 
 T0 = 1_700_000_000_000_000_000
@@ -186,7 +186,7 @@ LIMIT = 64 << 10
 
 
 def test_a_zstd_payload_beyond_the_bound_is_refused_in_one_line(bags, tmp_path, monkeypatch):
-    monkeypatch.setattr(rosbags_reader, "MAX_UNZSTD_BYTES", LIMIT)
+    monkeypatch.setattr(rosbag2_files, "MAX_UNZSTD_BYTES", LIMIT)
     big = b"\0\1\0\0" + bytes(4 * LIMIT)  # a CDR header and zeros: a few hundred bytes compressed, the size declared
     bomb = _rewrite(bags["plain"], tmp_path / "bomb", "message", big=big)
     (bomb / "metadata.yaml").unlink()
@@ -208,6 +208,6 @@ def test_a_zstd_payload_beyond_the_bound_is_refused_in_one_line(bags, tmp_path, 
                                           f"\\(zstd\\) to more than {LIMIT} bytes, the limit; refused"):
         list(src.read({"camera": "/camera/color/image_raw/compressed"}))
 
-    monkeypatch.setattr(rosbags_reader, "MIN_FREE_AFTER_UNZSTD", 1 << 62)  # no disk has that much room
+    monkeypatch.setattr(rosbag2_files, "MIN_FREE_AFTER_UNZSTD", 1 << 62)  # no disk has that much room
     with pytest.raises(SourceError, match=r"rec_0\.db3\.zstd: decompressing it \(zstd; 0 bytes so far\) would leave less than"):
         open_source(bags["zstd_splits"])

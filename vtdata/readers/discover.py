@@ -196,7 +196,8 @@ def find_sources(paths: Sequence[str | Path]) -> list[Path]:
 def open_source(path: str | Path) -> Source:
     """Open one recording (file or rosbag2 folder) by its content, not its name."""
     from vtdata.readers.mcap_reader import McapSource
-    from vtdata.readers.rosbags_reader import Ros1Source, Rosbag2Source
+    from vtdata.readers.ros1_reader import Ros1Source
+    from vtdata.readers.rosbags_reader import Rosbag2Source
 
     path = Path(path)
     why = refusal(path)  # os.stat only: a FIFO or device is refused without being opened

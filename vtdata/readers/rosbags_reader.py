@@ -1,4 +1,4 @@
-"""ROS1 bags (v2.0, indexed) and rosbag2 folders/storage files, through rosbags.
+"""rosbag2 folders and storage files, through rosbags (ROS1 bags: :mod:`.ros1_reader`).
 
 rosbag2: we never trust metadata.yaml for what to read. rosbags' directory reader matches metadata
 topics to storage connections by QoS and serialization format too, and silently yields nothing when
@@ -8,7 +8,7 @@ marked ``repaired``. Split bags are merged in time order.
 
 Compression is found from the files, not from metadata.yaml: a ``*.db3.zstd`` / ``*.mcap.zstd`` storage file
 is zstd per file (decompressed to a temporary file), and a sqlite3 payload that starts with the zstd frame
-magic is zstd per message (decompressed, bounded by :data:`MAX_UNZSTD_BYTES`, before CDR decoding). A CDR
+magic is zstd per message (decompressed, bounded by :data:`~vtdata.readers.rosbag2_files.MAX_UNZSTD_BYTES`, before CDR decoding). A CDR
 payload cannot start with that magic (its encapsulation header starts with a zero byte).
 """
 
@@ -26,78 +26,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vtdata.readers import rosbag2_files as bagfiles
 from vtdata.readers.mcap_reader import McapFile
+from vtdata.readers.ros1_reader import starts_with_header
 from vtdata.readers.sniff import STORAGE_SUFFIXES, ZSTD_MAGIC, sniff
 from vtdata.readers.source import MAX_RECORD_BYTES, RawMessage, ReadStats, Source, SourceError
-from vtdata.readers.stamps import cdr_stamp, ros1_stamp
+from vtdata.readers.stamps import cdr_stamp
 from vtdata.rosmsg import ROS2, normalize_type, typestore
-
-
-class Ros1Source(Source):
-    """A ROS1 bag, format 2.0 with its index (rosbags reads only those)."""
-
-    format = "ros1"
-
-    def __init__(self, path: Path):
-        super().__init__(path)
-        reader = self._open()
-        try:
-            for conn in reader.connections:
-                self.topics[conn.topic] = normalize_type(conn.msgtype)
-                self.counts[conn.topic] = self.counts.get(conn.topic, 0) + conn.msgcount
-            if sum(self.counts.values()):
-                self.start_ns, self.end_ns = reader.start_time, reader.end_time - 1  # rosbags: last + 1
-        finally:
-            reader.close()
-        self._opened()
-
-    def _open(self) -> Any:
-        from rosbags.highlevel import AnyReader
-
-        try:
-            reader = AnyReader([self.path])
-            reader.open()
-        except Exception as exc:  # noqa: BLE001 (rosbags raises several error types on bad bags)
-            raise SourceError(
-                f"{self.path}: cannot be read as a ROS1 bag v2.0 ({type(exc).__name__}: {exc}); only indexed bags "
-                "are supported: a truncated or unfinished bag needs `rosbag reindex` first"
-            ) from None
-        return reader
-
-    def _messages(self, topics: set[str] | None) -> Iterator[RawMessage]:
-        reader = self._open()
-        try:
-            conns = [c for c in reader.connections if topics is None or c.topic in topics]
-            if not conns:
-                return
-            done = 0
-            peek = {c.id: _starts_with_header(reader.typestore, c.msgtype) for c in conns}
-            stream = reader.messages(connections=conns)
-            while True:
-                try:
-                    conn, t, raw = next(stream)
-                except StopIteration:
-                    break
-                except Exception as exc:  # noqa: BLE001 (rosbags' errors on a damaged chunk end its iterator)
-                    self._stop_damaged(exc, sum(c.msgcount for c in conns) - done)
-                    break
-                if len(raw) > MAX_RECORD_BYTES:
-                    raise SourceError(f"{self.path}: a message on {conn.topic} of {len(raw)} bytes exceeds the limit of {MAX_RECORD_BYTES}")
-                done += 1
-                yield RawMessage(conn.topic, int(t), functools.partial(reader.deserialize, raw, conn.msgtype),
-                                 functools.partial(ros1_stamp, raw) if peek[conn.id] else None)
-        finally:
-            reader.close()
-
-
-def _starts_with_header(store: Any, msgtype: str) -> bool:
-    """Whether a type's first field is a std_msgs Header (its stamp can then be read without decoding)."""
-    try:
-        fields = store.fielddefs[normalize_type(msgtype)][1]
-    except (KeyError, AttributeError):
-        return False
-    return bool(fields) and fields[0][1][-1] in ("std_msgs/msg/Header", "std_msgs/Header")
-
 
 # -- rosbag2 -----------------------------------------------------------------------------------------
 
@@ -137,82 +72,6 @@ def _qos(text: Any) -> Any:
         return parse_qos(text or [])
     except Exception:  # noqa: BLE001 (unparseable QoS is compared as text)
         return str(text).strip()
-
-
-MAX_UNZSTD_BYTES = MAX_RECORD_BYTES
-"""Largest size a zstd-compressed message (rosbag2's ``compression_mode: message``) may decompress to. A
-frame that declares more is refused unread; one that declares no size is decompressed in bounded steps and
-refused once past it: a declared size is never allocated as such."""
-
-MIN_FREE_AFTER_UNZSTD = 1 << 30
-"""Free space a decompressed storage file (``*.db3.zstd``, written to a temporary folder) must leave on that
-disk; decompression that would take more is refused (a zstd file of a few KB can stand for terabytes)."""
-
-
-def _zstd_declared(data: bytes) -> int:
-    """The content size a zstd frame declares; -1 when it declares none or the header is unreadable."""
-    import zstandard
-
-    try:
-        return zstandard.frame_content_size(data)
-    except zstandard.ZstdError:
-        return -1
-
-
-def _unzstd(data: bytes, limit: int, what: str, head: int | None = None) -> bytes:
-    """A zstd frame's content through zstandard's streaming decompressor, at most ``limit`` bytes (or only
-    its first ``head`` bytes): SourceError naming ``what`` past the limit, ValueError for a damaged frame.
-    Each step allocates the declared size bounded by 1 MiB, never more."""
-    import zstandard
-
-    declared = _zstd_declared(data)
-    step = 1 << 20 if declared < 0 else max(64, min(declared + 1, 1 << 20))
-    want = limit + 1 if head is None else head
-    out = bytearray()
-    try:
-        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
-            while len(out) < want and (chunk := reader.read(min(step, want - len(out)))):
-                out += chunk
-    except zstandard.ZstdError as exc:
-        raise ValueError(f"zstd payload does not decompress ({exc})") from None
-    if head is None and len(out) > limit:
-        raise SourceError(f"{what} decompresses (zstd) to more than {limit} bytes, the limit; refused")
-    return bytes(out)
-
-
-def _zstd_stamp(data: bytes) -> int:
-    """The header stamp of a zstd-compressed CDR message: only its first bytes are decompressed."""
-    return cdr_stamp(_unzstd(data, MAX_UNZSTD_BYTES, "", head=64))
-
-
-MAX_METADATA_BYTES = 16 << 20
-"""Largest metadata.yaml read (rosbag2 writes a few KB; thousands of topics stay far below)."""
-
-
-def load_metadata_yaml(path: Path) -> Any:
-    """A rosbag2 ``metadata.yaml``, parsed safely and without YAML aliases: rosbag2 never writes them, and
-    a 400-byte file of nested aliases ("billion laughs") stands for billions of nodes that any walk over
-    the document would visit. Raises ValueError (an alias, a file over :data:`MAX_METADATA_BYTES`) and
-    ruamel's YAML errors; the caller names the file."""
-    from ruamel.yaml import YAML
-    from ruamel.yaml.composer import Composer
-    from ruamel.yaml.events import AliasEvent
-
-    class NoAliases(Composer):
-        def compose_node(self, parent: Any, index: Any) -> Any:
-            if self.parser.check_event(AliasEvent):
-                event = self.parser.peek_event()
-                raise ValueError(f"YAML alias *{event.anchor} at line {event.start_mark.line + 1}; aliases are not "
-                                 "accepted in metadata.yaml")
-            return super().compose_node(parent, index)
-
-    with open(path, "rb") as fh:
-        data = fh.read(MAX_METADATA_BYTES + 1)
-    if len(data) > MAX_METADATA_BYTES:
-        raise ValueError(f"larger than {MAX_METADATA_BYTES >> 20} MB, not a rosbag2 metadata file")
-    yaml = YAML(typ="safe", pure=True)  # the pure-Python composer: the C one cannot be told to refuse aliases
-    yaml.Composer = NoAliases
-    return yaml.load(data.decode("utf-8"))
 
 
 class Rosbag2Source(Source):
@@ -273,7 +132,7 @@ class Rosbag2Source(Source):
             self._note(f"{self.path}: no metadata.yaml; topics and types were read from the {kind} itself")
             return None
         try:
-            doc = load_metadata_yaml(yaml_path)
+            doc = bagfiles.load_metadata_yaml(yaml_path)
             meta = doc["rosbag2_bagfile_information"]
             if not isinstance(meta, dict):
                 raise TypeError("rosbag2_bagfile_information is not a mapping")
@@ -343,12 +202,12 @@ class Rosbag2Source(Source):
             with open(path, "rb") as src, zstandard.ZstdDecompressor().stream_reader(src) as reader, open(out, "wb") as dst:
                 while block := reader.read(1 << 20):
                     if len(block) > room:  # free space is looked at every 256 MiB, not trusted from the file
-                        room = shutil.disk_usage(self._tmp.name).free - MIN_FREE_AFTER_UNZSTD
+                        room = shutil.disk_usage(self._tmp.name).free - bagfiles.MIN_FREE_AFTER_UNZSTD
                         if len(block) > room:
                             out.unlink(missing_ok=True)
                             raise SourceError(
                                 f"{path}: decompressing it (zstd; {written} bytes so far) would leave less than "
-                                f"{MIN_FREE_AFTER_UNZSTD >> 20} MiB free in {self._tmp.name}; refused")
+                                f"{bagfiles.MIN_FREE_AFTER_UNZSTD >> 20} MiB free in {self._tmp.name}; refused")
                         room = min(room, 256 << 20)
                     dst.write(block)
                     room -= len(block)
@@ -476,7 +335,7 @@ class Rosbag2Source(Source):
             if not ids:
                 return
             store = self._store()
-            heads = {tid: _starts_with_header(store, typ) for tid, (_, typ) in ids.items()}
+            heads = {tid: starts_with_header(store, typ) for tid, (_, typ) in ids.items()}
             query = (f"SELECT topic_id, timestamp, CASE WHEN length(data) <= {MAX_RECORD_BYTES} THEN data END, length(data) "
                      f"FROM messages WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY id")
             rows, done = db.execute(query, tuple(ids)), 0
@@ -496,14 +355,14 @@ class Rosbag2Source(Source):
                 data = bytes(data or b"")
                 zst = data[:4] == ZSTD_MAGIC  # rosbag2's per-message compression, with or without metadata.yaml
                 if zst:
-                    declared = _zstd_declared(data)
-                    if declared > MAX_UNZSTD_BYTES:
+                    declared = bagfiles.zstd_declared(data)
+                    if declared > bagfiles.MAX_UNZSTD_BYTES:
                         raise SourceError(f"{s.path}: a message on {name} decompresses (zstd) to {declared} bytes, more "
-                                          f"than the limit of {MAX_UNZSTD_BYTES}; refused")
+                                          f"than the limit of {bagfiles.MAX_UNZSTD_BYTES}; refused")
                     if declared < 0:  # no declared size: decompressed here, so that the bound refuses the recording
                         with contextlib.suppress(ValueError):  # a damaged frame: counted as undecodable when decoded
-                            data, zst = _unzstd(data, MAX_UNZSTD_BYTES, f"{s.path}: a message on {name}"), False
-                stamp = None if not heads[tid] else functools.partial(_zstd_stamp if zst else cdr_stamp, data)
+                            data, zst = bagfiles.unzstd(data, bagfiles.MAX_UNZSTD_BYTES, f"{s.path}: a message on {name}"), False
+                stamp = None if not heads[tid] else functools.partial(bagfiles.zstd_stamp if zst else cdr_stamp, data)
                 yield RawMessage(name, int(t), functools.partial(self._decode_cdr, store, data, typ, zst, s.path), stamp)
         except apsw.Error as exc:
             raise SourceError(f"{s.path}: cannot be read as rosbag2 sqlite3 storage ({type(exc).__name__}: {exc})") from None
@@ -512,7 +371,7 @@ class Rosbag2Source(Source):
 
     def _decode_cdr(self, store: Any, data: bytes, msgtype: str, zst: bool = False, where: Path | None = None) -> Any:
         if zst:
-            data = _unzstd(data, MAX_UNZSTD_BYTES, f"{where or self.path}: a {msgtype} message")
+            data = bagfiles.unzstd(data, bagfiles.MAX_UNZSTD_BYTES, f"{where or self.path}: a {msgtype} message")
         if normalize_type(msgtype) not in store.types:
             raise SourceError(f"no definition of {msgtype} in the bag or the standard/vtdex types")
         return store.deserialize_cdr(data, normalize_type(msgtype))

@@ -172,14 +172,14 @@ class RecordingWriter:
         self._emit("tactile", "vtdex_msgs/msg/Tactile", msg, stamp_ns if log_ns is None else log_ns)
 
     def joints(self, stamp_ns: int, names: Sequence[str], position: np.ndarray, velocity: np.ndarray | None = None,
-               log_ns: int | None = None, role: str = "joints", frame_id: str = "glove") -> None:
+               log_ns: int | None = None, role: str = "joints", frame_id: str = "glove", topic: str | None = None) -> None:
         position = np.asarray(position, dtype=np.float64)
         velocity = np.zeros_like(position) if velocity is None else np.asarray(velocity, dtype=np.float64)
         msg = self._types["sensor_msgs/msg/JointState"](
             header=self._header(stamp_ns, frame_id), name=list(names), position=position, velocity=velocity,
             effort=np.zeros(0, dtype=np.float64),
         )
-        self._emit(role, "sensor_msgs/msg/JointState", msg, stamp_ns if log_ns is None else log_ns)
+        self._emit(role, "sensor_msgs/msg/JointState", msg, stamp_ns if log_ns is None else log_ns, topic=topic)
 
     def actions(self, stamp_ns: int, names: Sequence[str], values: np.ndarray, log_ns: int | None = None) -> None:
         """Commanded joint targets on the ``actions`` role (a JointState: names + positions, no velocities)."""

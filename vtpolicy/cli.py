@@ -53,7 +53,7 @@ def _demos(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vtpolicy import humanlike
+    from vtpolicy import humanlike, replay
     from vtpolicy.distill import command as distill_command
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.experts import command as expert_command
@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     distill_command.register(sub)
     eval_command.register(sub)
     humanlike.register(sub)
+    replay.register(sub)
     return p
 
 

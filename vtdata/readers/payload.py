@@ -146,7 +146,10 @@ def values_at(msg: Any, paths: tuple[str, ...]) -> np.ndarray:
 
 
 def joints(msg: Any) -> Joints:
-    return Joints([str(n) for n in get(msg, "name")], np.asarray(get(msg, "position"), dtype=np.float64).reshape(-1))
+    names = [str(n) for n in get(msg, "name")]
+    velocity = np.asarray(get(msg, "velocity", default=()), dtype=np.float64).reshape(-1)
+    return Joints(names, np.asarray(get(msg, "position"), dtype=np.float64).reshape(-1),
+                  velocity if len(velocity) == len(names) and len(names) else None)
 
 
 def camera_info(msg: Any) -> CameraInfo:

@@ -57,6 +57,7 @@ class Tactile:
 class Joints:
     names: list[str]
     position: np.ndarray
+    velocity: np.ndarray | None = None  # when the message has one velocity per name (the store keeps positions)
 
 
 @dataclass

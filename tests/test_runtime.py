@@ -52,7 +52,7 @@ def _episode(pol, path):
     env = make("lever", image_size=32, episode_steps=STEPS)
     law = load_layout("glove20").calibration
     obs, _ = env.reset(seed=4)
-    actions = []
+    actions, seen = [], []
     with RecordingWriter(path, "mcap") as rec:
         rec.session_info({"task": "lever", "kind": "sim", "tactile_threshold_n": float(env._threshold)})
         for k in range(STEPS):
@@ -63,9 +63,10 @@ def _episode(pol, path):
             rec.joints(t, env.joint_names, obs["proprio"][:n], obs["proprio"][n:])
             a = pol.act(obs)
             actions.append(a)
+            seen.append({k: np.copy(obs[k]) for k in ("image", "tactile", "proprio")})
             obs, *_ = env.step(a)
     env.close()
-    return np.stack(actions)
+    return np.stack(actions), seen
 
 
 @pytest.mark.parametrize("obs_type", ["vt", "t"])
@@ -74,10 +75,16 @@ def test_replay_gives_the_actions_the_policy_chose_in_the_env(tmp_path, obs_type
 
     enc = _tiny_encoder(tmp_path, {"vt": "VT", "t": "T"}[obs_type])
     pol = _policy(tmp_path, obs_type, enc)
-    want = _episode(pol, tmp_path / "ep.mcap")
-    got = replay(pol, tmp_path / "ep.mcap")
+    want, seen = _episode(pol, tmp_path / "ep.mcap")
+    got = replay(pol, tmp_path / "ep.mcap", keep_observations=True)
     assert len(got.commands) == STEPS and not any(c.held for c in got.commands)
-    np.testing.assert_allclose(np.stack([c.targets for c in got.commands]), want, atol=1e-5)
+    for k, (live, rt) in enumerate(zip(seen, got.observations)):  # stage by stage: which one parts, if any
+        assert np.array_equal(rt["proprio"], live["proprio"]), f"step {k}: joints (order, positions, velocities)"
+        assert np.array_equal(rt["tactile"], live["tactile"]), f"step {k}: touch (binarisation, window)"
+        if obs_type == "vt":
+            assert np.array_equal(rt["image"], live["image"]), f"step {k}: picture (decode, crop, resize, colour)"
+    np.testing.assert_allclose(np.stack([c.targets for c in got.commands]), want, atol=1e-5,
+                               err_msg="the policy on equal inputs (encoder, normalisation, network)")
     # the command: a summary, and the targets beside the inputs
     r = run("vtpolicy", "replay", "--policy", pol.path, "--recording", tmp_path / "ep.mcap", "--out", tmp_path / "out.mcap")
     assert r.returncode == 0, r.stderr
@@ -87,6 +94,31 @@ def test_replay_gives_the_actions_the_policy_chose_in_the_env(tmp_path, obs_type
     with open(tmp_path / "out.mcap", "rb") as fh:
         topics = {c.topic for c in make_reader(fh).get_summary().channels.values()}
     assert "/policy/joint_targets" in topics and "/glove/tactile" in topics
+
+
+def test_the_joint_schema_is_the_sim_hands_order_and_the_shadow_names(tmp_path):
+    from vtdata.synth.motion import JOINT_NAMES
+    from vtpolicy.envs import make
+    from vtpolicy.runtime import hand_joints
+
+    env = make("lever", image_size=0)
+    assert [j["sim"] for j in hand_joints()] == list(env.joint_names)
+    env.close()
+    assert [j["shadow"] for j in hand_joints()] == list(JOINT_NAMES)  # the synthetic glove names them so
+
+
+def test_replay_of_a_synthetic_glove_recording(tmp_path):
+    """A recording that was never a simulation: a 64x48 JPEG camera, glove volts at 200 Hz, joints by the
+    Shadow Hand's names at their own rate: every frame after the first inputs gives a step."""
+    enc = _tiny_encoder(tmp_path)
+    pol = _policy(tmp_path, "vt", enc)
+    run("vtdata", "synth", "--sessions", 1, "--seconds", 1, "--size", "64x48", "--seed", 2, "--task", "lever",
+        "--out", tmp_path / "rec", check=True)
+    rec = next((tmp_path / "rec").glob("*.mcap"))
+    r = run("vtpolicy", "replay", "--policy", pol.path, "--recording", rec)
+    assert r.returncode == 0, r.stderr
+    frames, steps = (int(x) for x in __import__("re").search(r"(\d+) frames at .*?; (\d+) steps", r.stdout).groups())
+    assert frames >= 25 and steps >= frames - 3, r.stdout  # a hold only before the first touch and joint messages
 
 
 def test_stale_or_missing_inputs_hold(tmp_path):

@@ -29,6 +29,9 @@ class Replay:
     stamps: list[int] = field(default_factory=list)
     commands: list = field(default_factory=list)
     session_info: dict = field(default_factory=dict)
+    observations: list = field(default_factory=list)
+    """With ``keep_observations``: the observation each step acted on (None where it held), for finding the
+    stage where a replay and a live run part (picture, touch, joints)."""
 
     def summary(self) -> dict:
         lat = np.array([c.latency_s for c in self.commands if not c.held]) * 1e3
@@ -45,9 +48,9 @@ class Replay:
 
 
 def replay(policy, recording, task: str | None = None, joint_names=None, profile: str | None = None,
-           out: str | Path | None = None, **runtime_options) -> Replay:
+           out: str | Path | None = None, keep_observations: bool = False, **runtime_options) -> Replay:
     """Replay ``recording`` through a runtime of ``policy`` (see the module); ``task`` defaults to the
-    recording's session info, ``joint_names`` to the sim hand's."""
+    recording's session info, ``joint_names`` to ``schemas/hand_joints.json``'s."""
     from vtdata.profiles import detect, load_profile
     from vtdata.readers.discover import open_source
     from vtdata.readers.payload import values_at
@@ -64,7 +67,7 @@ def replay(policy, recording, task: str | None = None, joint_names=None, profile
         raise ValueError(f"{recording}: no task in its session info; give --task")
     fields = prof.roles["tactile"].fields if prof and "tactile" in prof.roles else ()
     runtime_options.setdefault("tactile_threshold_n", info.get("tactile_threshold_n"))
-    rt = Runtime(policy, task, joint_names or _sim_joint_names(task), **runtime_options)
+    rt = Runtime(policy, task, joint_names, **runtime_options)
     result = Replay(session_info=info)
     timed = sorted((r.stamp_ns if r.stamp_ns is not None else r.log_ns, k, r) for k, r in enumerate(records)
                    if r.role != "session_info")
@@ -85,20 +88,12 @@ def replay(policy, recording, task: str | None = None, joint_names=None, profile
             i += 1
         if frame:
             result.stamps.append(t)
+            if keep_observations:
+                result.observations.append(rt.observation(t)[0])
             result.commands.append(rt.step(t))
     if out is not None:
         _write(Path(out), Path(recording), roles, result, rt)
     return result
-
-
-def _sim_joint_names(task: str) -> list[str]:
-    from vtpolicy.envs import make
-
-    env = make(task, image_size=0)
-    try:
-        return list(env.joint_names)
-    finally:
-        env.close()
 
 
 def _write(out: Path, recording: Path, roles: dict, result: Replay, rt) -> None:

@@ -10,8 +10,8 @@ training data, never a copy of it:
 - touch: the layout's :class:`vtdata.ingest.options.Binarizer` (calibration law, thresholds, a session's
   ``tactile_threshold_n``) and ingest's window-max since the previous step
   (:func:`vtdata.ingest.align.tactile_per_frame`);
-- joints: reordered by name to the order the policy was trained on (the sim hand's joints), positions then
-  velocities as ``proprio``.
+- joints: reordered by name to the order the policy was trained on (``schemas/hand_joints.json``: the sim
+  hand's MuJoCo names, or the Shadow Hand's published ones), positions then velocities as ``proprio``.
 
 :meth:`Runtime.step` at a time ``now`` gives a :class:`Command`: the policy's joint targets (clipped to its
 action range, optionally smoothed), or -- when the picture, the touch or the joints are missing or older
@@ -27,7 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
+from vtdata.contract import load_json
 from vtdata.tasks import task_names
+
+
+def hand_joints() -> list[dict]:
+    """The hand's joints in the policies' order, each ``{"sim": MuJoCo name, "shadow": published name}``."""
+    return load_json("hand_joints.json")["joints"]
 
 
 @dataclass
@@ -45,13 +51,14 @@ class Runtime:
     """A policy (a policy directory or run, or a loaded :class:`vtpolicy.policy.Policy`) for ``task``, fed
     by :meth:`image`, :meth:`tactile` and :meth:`joints` messages stamped in ns on one clock.
 
-    ``joint_names``: the policy's joint order (the sim hand's, ``env.joint_names``); a joint message
-    naming them in another order is reordered, one lacking a name is refused. ``layout`` (default
+    ``joint_names``: the policy's joint order (default: ``schemas/hand_joints.json``, the sim hand's); a
+    joint message naming them in another order, or by the Shadow Hand's published names, is reordered,
+    one lacking a name is refused. ``layout`` (default
     glove20), ``threshold`` / ``calibration`` (as ``vtdata ingest --threshold`` / ``--calibration``) and
     ``tactile_threshold_n`` binarise the raw tactile as ingest does. ``smoothing`` in [0, 1): the share of
     the previous targets kept (exponential smoothing; 0: none)."""
 
-    def __init__(self, policy, task: str, joint_names: Sequence[str], *, layout: str = "glove20",
+    def __init__(self, policy, task: str, joint_names: Sequence[str] | None = None, *, layout: str = "glove20",
                  threshold: Sequence[float] | None = None, calibration: str | None = None,
                  tactile_threshold_n: float | None = None, crop: str = "center", jpeg_quality: int | None = None,
                  tolerance_s: float = 0.2, smoothing: float = 0.0, device: str = "cpu"):
@@ -68,7 +75,9 @@ class Runtime:
         if not 0 <= smoothing < 1:
             raise ValueError(f"smoothing {smoothing}: expected a share in [0, 1)")
         self.task_id = task_names().index(task)
-        self.joint_names = list(joint_names)
+        self.joint_names = list(joint_names) if joint_names is not None else [j["sim"] for j in hand_joints()]
+        aliases = {j["sim"]: j["shadow"] for j in hand_joints()}
+        self._aliases = {n: aliases.get(n) for n in self.joint_names}
         self.tolerance_ns = int(tolerance_s * 1e9)
         self.smoothing, self.jpeg_quality = float(smoothing), jpeg_quality
         size = self.policy.image_size
@@ -121,6 +130,9 @@ class Runtime:
     def joints(self, stamp_ns: int, names: Sequence[str], position, velocity=None) -> None:
         """A joint state: positions (and velocities) by name, reordered to the policy's joint order."""
         index = {n: i for i, n in enumerate(names)}
+        for n, alias in self._aliases.items():  # the Shadow Hand's published name of a sim joint
+            if n not in index and alias in index:
+                index[n] = index[alias]
         missing = [n for n in self.joint_names if n not in index]
         if missing:
             raise ValueError(f"joint state at {stamp_ns}: no {missing[0]!r} (and {len(missing) - 1} more) among "

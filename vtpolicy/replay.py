@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,6 +76,7 @@ def replay(policy, recording, task: str | None = None, joint_names=None, profile
     while i < len(timed):
         t = timed[i][0]
         frame = False
+        t0 = time.perf_counter()
         while i < len(timed) and timed[i][0] == t:  # every message of this time before the step
             rec = timed[i][2]
             if rec.role == "camera":
@@ -90,7 +92,9 @@ def replay(policy, recording, task: str | None = None, joint_names=None, profile
             result.stamps.append(t)
             if keep_observations:
                 result.observations.append(rt.observation(t)[0])
-            result.commands.append(rt.step(t))
+            command = rt.step(t)
+            command.latency_s = time.perf_counter() - t0  # the frame's messages (decode, fit) and the step
+            result.commands.append(command)
     if out is not None:
         _write(Path(out), Path(recording), roles, result, rt)
     return result

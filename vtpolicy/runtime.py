@@ -39,7 +39,8 @@ def hand_joints() -> list[dict]:
 @dataclass
 class Command:
     """What :meth:`Runtime.step` decided: ``targets`` (None: nothing to send yet), whether it ``held`` the
-    last targets and ``why``, and the step's compute time."""
+    last targets and ``why``, and the step's compute time (the picture's decode happens in
+    :meth:`Runtime.image`, when it arrives: ``vtpolicy replay`` times both)."""
 
     targets: np.ndarray | None
     held: bool = False
@@ -159,6 +160,9 @@ class Runtime:
             frames = np.array([self._last_step if self._last_step is not None else -(1 << 62), now_ns], np.int64)
             t = np.asarray(self._tac_t, np.int64)
             v = np.stack(self._tac_v) if self._tac_v else np.zeros((0, len(self.layout)), np.float32)
+            if len(t) > 1 and (np.diff(t) < 0).any():  # samples that came out of stamp order: the window sorts them
+                order = np.argsort(t, kind="stable")
+                t, v = t[order], v[order]
             raw, valid = tactile_per_frame(frames, t, v, "window-max", self.tolerance_ns)  # ingest's window
             if not valid[1]:
                 return None, self._stale("tactile", int(t[-1]) if len(t) else None, now_ns)

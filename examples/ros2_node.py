@@ -34,11 +34,6 @@ def stamp_ns(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def image_format(fmt: str) -> str:
-    """CompressedImage.format is free text ("jpeg", "rgb8; jpeg compressed bgr8", "png"): -> jpeg / png."""
-    return "png" if "png" in fmt.lower() else "jpeg"
-
-
 class PolicyNode(Node):
     def __init__(self) -> None:
         super().__init__("vtdex_policy")
@@ -83,7 +78,7 @@ class PolicyNode(Node):
         if self.frame is not None:
             msg, self.frame = self.frame, None
             try:
-                self.rt.image(stamp_ns(msg.header), bytes(msg.data), image_format(msg.format))
+                self.rt.image(stamp_ns(msg.header), bytes(msg.data), msg.format)  # free text: read as ingest does
             except ValueError as exc:  # an undecodable frame: the step holds once the last one is stale
                 self.get_logger().warning(str(exc), throttle_duration_sec=1.0)
         now = self.now_ns()

@@ -134,7 +134,7 @@ def test_stale_or_missing_inputs_hold(tmp_path):
     import cv2
 
     jpg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
-    rt.image(T0, jpg)  # 64x48: centre-cropped and resized to the encoder's 32 px, as ingest does
+    rt.image(T0, jpg, "bgr8; jpeg compressed bgr8")  # a CompressedImage's format, 64x48: fitted to 32 px as ingest does
     rt.tactile(T0, np.full(20, 0.05, np.float32))
     c = rt.step(T0 + 10_000_000)
     assert not c.held and c.targets.shape == (20,) and np.abs(c.targets).max() <= 1

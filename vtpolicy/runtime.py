@@ -101,15 +101,19 @@ class Runtime:
     # -- messages ------------------------------------------------------------------------------------
     def image(self, stamp_ns: int, data: bytes, fmt: str = "jpeg", height: int | None = None,
               width: int | None = None, encoding: str | None = None) -> None:
-        """A camera frame: compressed (``fmt`` jpeg or png) or raw (``fmt`` raw with its height, width and
-        ROS encoding); decoded and fitted now (one frame held: the latest)."""
+        """A camera frame: compressed (``fmt`` jpeg or png, or a CompressedImage's free-text ``format`` such
+        as ``bgr8; jpeg compressed bgr8``, read as ingest reads it) or raw (``fmt`` raw with its height,
+        width and ROS encoding); decoded and fitted now (one frame held: the latest)."""
         import cv2
 
         from vtdata.images import decode_rgb, jpeg_bytes
+        from vtdata.readers.payload import image_format
         from vtdata.readers.records import Image
 
         if self.fitter is None:
             return
+        if fmt != "raw":
+            fmt = image_format(fmt, bytes(data[:8]))
         fitted = self.fitter(Image(fmt, bytes(data), height, width, encoding))  # BGR, the encoder's side
         if fitted is None:
             raise ValueError(f"camera frame at {stamp_ns}: cannot be decoded as {fmt} (or exceeds the size bounds)")

@@ -72,7 +72,7 @@ def as_bytes(value: Any) -> bytes | memoryview:
     return bytes(bytearray(value))
 
 
-def _image_format(fmt: str, data: bytes) -> str:
+def image_format(fmt: str, data: bytes) -> str:
     """CompressedImage.format is free text ("jpeg", "bgr8; jpeg compressed bgr8", ...): -> jpeg/png."""
     low = fmt.lower()
     if "png" in low:
@@ -91,7 +91,7 @@ def image(msg: Any) -> Image:
     encoding = get(msg, "encoding", default=None)
     if encoding is not None and get(msg, "width", default=None) is not None:  # sensor_msgs/Image
         return Image("raw", data, int(get(msg, "height")), int(get(msg, "width")), str(encoding))
-    return Image(_image_format(str(get(msg, "format", default="")), data), data)
+    return Image(image_format(str(get(msg, "format", default="")), data), data)
 
 
 def tactile(msg: Any) -> Tactile:

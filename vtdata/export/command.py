@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from vtdata.store.remote import store_arg
 
@@ -29,22 +28,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vtdata.export.errors import ExportError
+    from vtdata.export.errors import ExportError, report
 
-    try:
+    def work() -> list[str]:
         if args.format == "lerobot":
             from vtdata.export.lerobot import export_lerobot
 
-            report = export_lerobot(args.store, args.out, sessions=args.session, video=args.video, repo_id=args.repo_id)
-        else:
-            if args.video:
-                raise ExportError("--video: only with --format lerobot (an MCAP export keeps the stored JPEGs)")
-            from vtdata.export.mcap import export_mcap
+            return export_lerobot(args.store, args.out, sessions=args.session, video=args.video, repo_id=args.repo_id)
+        if args.video:
+            raise ExportError("--video: only with --format lerobot (an MCAP export keeps the stored JPEGs)")
+        from vtdata.export.mcap import export_mcap
 
-            report = export_mcap(args.store, args.out, sessions=args.session)
-    except ExportError as exc:
-        print(f"vtdata export: {exc}", file=sys.stderr)
-        return 1
-    for line in report:
-        print(line)
-    return 0
+        return export_mcap(args.store, args.out, sessions=args.session)
+
+    return report("vtdata export", work)

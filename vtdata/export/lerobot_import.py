@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from vtdata.export import lerobot_format as fmt
-from vtdata.export.errors import ExportError
+from vtdata.export.errors import ExportError, report
 from vtdata.images import ImageFitter, jpeg_bytes, jpeg_size
 from vtdata.ingest.frames import Aligned, make_frame, streams_table
 from vtdata.layout import Layout, layout_from_doc, load_layout
@@ -289,11 +288,5 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    try:
-        lines = import_lerobot(args.dataset, args.out, args.image_size, args.val_fraction, args.split_seed)
-    except ExportError as exc:
-        print(f"vtdata import-lerobot: {exc}", file=sys.stderr)
-        return 1
-    for line in lines:
-        print(line)
-    return 0
+    return report("vtdata import-lerobot", lambda: import_lerobot(args.dataset, args.out, args.image_size,
+                                                                  args.val_fraction, args.split_seed))

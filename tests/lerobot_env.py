@@ -1,7 +1,8 @@
 """The virtual environment in which LeRobot's own reader checks our exports.
 
 LeRobot pins an older torch than vtdex, so it cannot live in vtdex's environment. This one is made once
-and cached (``$VTDEX_LEROBOT_VENV``, default ``~/.cache/vtdex/lerobot-<version>-<key>``): ``lerobot``
+and cached (``$VTDEX_LEROBOT_VENV``, default ``~/.cache/vtdex/lerobot-<version>-<key of the recipe>``, one for
+every checkout: the ``.pth`` is pointed at the running checkout's environment on each use): ``lerobot``
 without its dependencies, the packages its dataset reader imports (datasets, huggingface-hub, accelerate,
 torchcodec and PyAV for video), and vtdex's own environment on the path after them for torch, torchvision,
 numpy, pyarrow and pandas (a ``.pth`` file), so that nothing of several GB is downloaded. Made under a
@@ -26,11 +27,17 @@ def lerobot_python() -> tuple[Path | None, str]:
     """The environment's Python, made if missing; ``(None, why)`` when it cannot be made (no network,
     no such package): the caller skips with that reason."""
     site = sysconfig.get_paths()["purelib"]
-    key = hashlib.sha256("\n".join([LEROBOT, *PACKAGES, site, sys.version]).encode()).hexdigest()[:12]
+    key = hashlib.sha256("\n".join([LEROBOT, *PACKAGES, sys.version]).encode()).hexdigest()[:12]
     root = Path(os.environ.get("VTDEX_LEROBOT_VENV") or Path.home() / ".cache" / "vtdex" / f"lerobot-0.4.4-{key}")
     python = root / "bin" / "python"
-    if python.exists():
+    if python.exists():  # one environment for every checkout: its .pth names this checkout's packages
+        pth = next(root.glob("lib/python*/site-packages/zz_vtdex_env.pth"), None)
+        if pth is not None and pth.read_text().strip() != site:
+            pth.write_text(site + "\n")
         return python, ""
+    for old in root.parent.glob("lerobot-*"):  # environments of earlier keys (another recipe or checkout)
+        if old != root and not old.name.startswith("."):
+            shutil.rmtree(old, ignore_errors=True)
     tmp = root.with_name(f".{root.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)

@@ -173,3 +173,37 @@ def test_eval_on_ray_gives_the_episodes_of_one_machine(tmp_path):
         out[ray] = pd.read_csv(tmp_path / str(ray) / "episodes.csv")
     pd.testing.assert_frame_equal(out[False], out[True])
     assert out[True]["object"].nunique() > 1  # several groups, several tasks
+
+
+def test_wilson_intervals_and_paired_comparisons(tmp_path):
+    from vtpolicy.evaluation.intervals import paired_bootstrap, wilson
+
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)  # not empty at 0 of 10
+    assert wilson(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert all(np.isnan(wilson(0, 0)))
+    mean, lo, hi = paired_bootstrap(np.zeros(20), np.repeat([0, 1], 10))
+    assert (mean, lo, hi) == (0.0, 0.0, 0.0)
+    # two policies on the same 2 seeds x 10 episodes: a succeeds on 15, b on 5, always where a did too
+    base = [dict(task="lever", split="train", object="lever_a", seed=s, episode=e, reset_seed=100 * s + e,
+                 sweep="nominal", steps=10, **{"return": 0.0}) for s in (0, 1) for e in range(10)]
+    a = pd.DataFrame([dict(r, policy="a", config="runs/a", success=int(r["episode"] < 8 or r["seed"] == 0)) for r in base])
+    b = pd.DataFrame([dict(r, policy="b", config="runs/b", success=int(r["episode"] < 3 and r["seed"] == 1)
+                           or int(r["episode"] < 2 and r["seed"] == 0)) for r in base])
+    for name, df in (("ea", a), ("eb", b)):
+        (tmp_path / name).mkdir()
+        df.to_csv(tmp_path / name / "episodes.csv", index=False)
+    r = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "eb", "--out", tmp_path / "cmp.csv")
+    assert r.returncode == 0, r.stderr
+    row = pd.read_csv(tmp_path / "cmp.csv").iloc[0]
+    assert row.episodes == 20 and row.success_a == pytest.approx(0.9) and row.success_b == pytest.approx(0.25)
+    assert row["diff"] == pytest.approx(0.65) and 0 < row.diff_lo < 0.65 < row.diff_hi <= 1 and row.verdict == "a better"
+    assert "| lever | train | 2 | 20 | 0.90 | 0.25 | +0.65 (" in r.stdout
+    same = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "ea")
+    assert "+0.00 (+0.00 to +0.00) | no difference measured |" in same.stdout
+    # episodes that are not the same episodes: refused in one line
+    other = a.assign(reset_seed=a.reset_seed + 1)
+    other.to_csv(tmp_path / "eb" / "episodes.csv", index=False)
+    r = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "eb")
+    assert r.returncode == 1 and "share no episode" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     from vtpolicy import humanlike, replay
     from vtpolicy.distill import command as distill_command
     from vtpolicy.evaluation import command as eval_command
+    from vtpolicy.evaluation import compare as compare_command
     from vtpolicy.experts import command as expert_command
     from vtpolicy.experts import ship
 
@@ -67,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     ship.register(sub)
     distill_command.register(sub)
     eval_command.register(sub)
+    compare_command.register(sub)
     humanlike.register(sub)
     replay.register(sub)
     return p

@@ -1,7 +1,8 @@
 """Evaluation tables and charts from per-episode results, and the writers of the files in ``--out``.
 
 Per policy run, task and object split: success rate as the mean over evaluation seeds with its standard
-error across seeds; success completion time (mean duration of the successful episodes, the episode length
+error across seeds and its 95 % Wilson interval over the episodes (:mod:`.intervals`; the chart's error
+bars); success completion time (mean duration of the successful episodes, the episode length
 when none succeeds, as in the paper); mean return; how fast things moved (the median over episodes of
 each episode's peak part speed, and the fastest hand joint of any episode, at control steps: the speeds
 a real hand would have to reach). Several runs of one configuration (the paper's training
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from vtpolicy.evaluation.intervals import wilson
 from vtpolicy.figures import pyplot, save_figure
 
 CONTROL_HZ = 60.0
@@ -35,8 +37,11 @@ def per_run(df: pd.DataFrame, episode_steps: int | dict[str, int]) -> pd.DataFra
         ok = g[g["success"] == 1]
         length = episode_steps[task] if isinstance(episode_steps, dict) else episode_steps
         steps = float(ok["steps"].mean()) if len(ok) else float(length)
+        k = int(g["success"].sum())
+        lo, hi = wilson(k, len(g))
         rows.append({"config": config, "policy": policy, "task": task, "split": split, "seeds": len(by_seed),
                      "episodes": len(g), "success": float(by_seed.mean()), "success_se": se,
+                     "successes": k, "success_lo": lo, "success_hi": hi,
                      "completion_steps": steps, "completion_s": steps / CONTROL_HZ,
                      "mean_return": float(g["return"].mean()), **_speeds(g)})
     return pd.DataFrame(rows)
@@ -57,13 +62,19 @@ def across_runs(runs: pd.DataFrame) -> pd.DataFrame:
     for (config, task, split), g in runs.groupby(["config", "task", "split"], sort=False):
         n = len(g)
         se = g["success_se"]
+        lo, hi = wilson(int(g["successes"].sum()), int(g["episodes"].sum()))  # the runs' episodes pooled
         rows.append({"config": config, "task": task, "split": split, "runs": n, "seeds": int(g["seeds"].max()),
                      "episodes": int(g["episodes"].sum()), "success": float(g["success"].mean()),
+                     "success_lo": lo, "success_hi": hi,
                      "success_se": float(np.sqrt((se ** 2).sum()) / n) if se.notna().all() else float("nan"),
                      "success_std_runs": float(g["success"].std(ddof=1)) if n > 1 else float("nan"),
                      "completion_s": float(g["completion_s"].mean()), "mean_return": float(g["mean_return"].mean()),
                      **_speeds(g, "part_speed_peak_median", "hand_speed_peak_max")})
     return pd.DataFrame(rows)
+
+
+def _ci(lo: float, hi: float) -> str:
+    return "–" if math.isnan(lo) else f"{lo:.2f}–{hi:.2f}"
 
 
 def _pm(mean: float, spread: float) -> str:
@@ -72,17 +83,19 @@ def _pm(mean: float, spread: float) -> str:
 
 def markdown(runs: pd.DataFrame, agg: pd.DataFrame, header: str) -> str:
     lines = [header, "", "| configuration | task | objects | runs | seeds | episodes | success (± SE over seeds) | "
-             "spread across runs (std) | completion time (s) | return |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "95 % interval (Wilson, episodes) | spread across runs (std) | completion time (s) | return |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in agg.itertuples():
         spread = "–" if math.isnan(r.success_std_runs) else f"{r.success_std_runs:.2f}"
         lines.append(f"| {r.config} | {r.task} | {r.split} | {r.runs} | {r.seeds} | {r.episodes} | "
-                     f"{_pm(r.success, r.success_se)} | {spread} | {r.completion_s:.2f} | {r.mean_return:.2f} |")
+                     f"{_pm(r.success, r.success_se)} | {_ci(r.success_lo, r.success_hi)} | {spread} | "
+                     f"{r.completion_s:.2f} | {r.mean_return:.2f} |")
     if runs["policy"].nunique() > 1:
-        lines += ["", "Per run:", "", "| policy | task | objects | success (± SE) | completion time (s) | return |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["", "Per run:", "", "| policy | task | objects | success (± SE) | 95 % interval | completion time (s) | "
+                  "return |", "|---|---|---|---|---|---|---|"]
         for r in runs.itertuples():
             lines.append(f"| {r.policy} | {r.task} | {r.split} | {_pm(r.success, r.success_se)} | "
-                         f"{r.completion_s:.2f} | {r.mean_return:.2f} |")
+                         f"{_ci(r.success_lo, r.success_hi)} | {r.completion_s:.2f} | {r.mean_return:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -117,7 +130,7 @@ def bar_layout(agg: pd.DataFrame, gap: float = 0.6) -> tuple[list[tuple[float, s
 
 def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
     """Success per task: one colour per configuration, train objects solid, held-out objects hatched;
-    error bars: the spread across runs where there are several, else the SE over evaluation seeds."""
+    error bars: the 95 % Wilson interval over the episodes (of all runs of a configuration)."""
     import textwrap
 
     from matplotlib.patches import Patch
@@ -129,14 +142,15 @@ def success_chart(agg: pd.DataFrame, path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(min(max(0.32 * len(bars) + 4.5, 7.0), 24.0), 3.6))
     for x, task, config, split in bars:
         row = agg[(agg["task"] == task) & (agg["config"] == config) & (agg["split"] == split)].iloc[0]
-        err = row["success_std_runs"] if pd.notna(row["success_std_runs"]) else row["success_se"]
-        ax.bar(x, row["success"], 0.9, yerr=0 if pd.isna(err) else err, capsize=2, color=colours[config],
+        lo, hi = row.get("success_lo", float("nan")), row.get("success_hi", float("nan"))  # older results: none
+        err = [[0.0], [0.0]] if pd.isna(lo) else [[max(row["success"] - lo, 0.0)], [max(hi - row["success"], 0.0)]]
+        ax.bar(x, row["success"], 0.9, yerr=err, capsize=2, color=colours[config],
                hatch="///" if split != "train" else None, edgecolor="white" if split != "train" else None,
                linewidth=0)
         if row["success"] == 0:  # a bar of height 0 is no bar: say it is a measured 0
             ax.text(x, 0.01, "0", ha="center", va="bottom", fontsize=6, color=colours[config])
     ax.set_xticks(centres, list(dict.fromkeys(agg["task"])), rotation=15)
-    ax.set(ylabel="success rate", ylim=(0, 1.05))
+    ax.set(ylabel="success rate (95 % interval)", ylim=(0, 1.05))
     ax.set_title(textwrap.shorten(title, 110, placeholder=" …"), fontsize=9)
     handles = [Patch(color=colours[c], label=n) for c, n in names.items()]
     splits = list(dict.fromkeys(agg["split"]))

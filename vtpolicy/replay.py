@@ -96,29 +96,28 @@ def replay(policy, recording, task: str | None = None, joint_names=None, profile
             command.latency_s = time.perf_counter() - t0  # the frame's messages (decode, fit) and the step
             result.commands.append(command)
     if out is not None:
-        _write(Path(out), Path(recording), roles, result, rt)
+        _write(Path(out), records, fields, result, rt.layout.id)
     return result
 
 
-def _write(out: Path, recording: Path, roles: dict, result: Replay, rt) -> None:
-    """The recording's camera, tactile and joint messages (copied) and the targets, in one MCAP."""
-    from vtdata.readers.discover import open_source
+def _write(out: Path, records: list, fields: tuple, result: Replay, layout: str) -> None:
+    """The recording's camera, tactile and joint messages (those the replay read) and the targets, in one MCAP."""
+    from vtdata.readers.payload import values_at
     from vtdata.recording import RecordingWriter
 
-    names = [f"target_{i:02d}" for i in range(len(result.commands[0].targets if result.commands and
-                                                   result.commands[0].targets is not None else []))]
-    with RecordingWriter(out, "mcap") as rec, open_source(recording) as src:
-        for r in src.read({k: v for k, v in roles.items() if k in ("camera", "tactile", "joints")}):
+    with RecordingWriter(out, "mcap") as rec:
+        for r in records:
             t = r.stamp_ns if r.stamp_ns is not None else r.log_ns
             if r.role == "camera" and r.payload.format in ("jpeg", "jpg"):
                 rec.image(t, r.payload.data, log_ns=r.log_ns)
             elif r.role == "tactile":
-                rec.tactile(t, np.asarray(r.payload.values, np.float32), log_ns=r.log_ns, layout=rt.layout.id)
+                values = values_at(r.payload, fields) if fields else r.payload.values
+                rec.tactile(t, np.asarray(values, np.float32), log_ns=r.log_ns, layout=layout)
             elif r.role == "joints":
                 rec.joints(t, r.payload.names, r.payload.position, r.payload.velocity, log_ns=r.log_ns)
         for t, c in zip(result.stamps, result.commands):
             if c.targets is not None:
-                names = names or [f"target_{i:02d}" for i in range(len(c.targets))]
+                names = [f"target_{i:02d}" for i in range(len(c.targets))]
                 rec.joints(t, names, c.targets, None, frame_id="policy", topic=TARGETS_TOPIC)
 
 

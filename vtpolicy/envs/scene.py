@@ -74,12 +74,14 @@ def attach_hand(scene: mujoco.MjSpec, palm_pos, palm_up: bool) -> None:
 def set_options(scene: mujoco.MjSpec, control_hz: float, physics_timestep: float, image_size: int,
                 render_size: int) -> int:
     """Set the physics step (an integer number of substeps per control step, at most ``physics_timestep``
-    nominally) and an offscreen buffer large enough for the images; returns the substeps."""
+    nominally) and an offscreen buffer of the images' size; returns the substeps.
+
+    The buffer is exactly the rendered size (the env's one renderer): a 64 px render into a 640x480 buffer
+    gives the same pixels and costs ~15 % more with Mesa's llvmpipe (measured; issue 26 item 1)."""
     control_dt = 1.0 / control_hz
     substeps = max(1, round(control_dt / physics_timestep))
     scene.option.timestep = control_dt / substeps
     scene.option.iterations = 20
-    size = max(image_size, render_size)
-    scene.visual.global_.offwidth = max(640, size)
-    scene.visual.global_.offheight = max(480, size)
+    size = image_size or render_size  # the one renderer's size (DexTaskEnv._ego)
+    scene.visual.global_.offwidth = scene.visual.global_.offheight = max(1, size)
     return substeps

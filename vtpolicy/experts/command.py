@@ -95,6 +95,11 @@ def register(sub) -> None:
     p.add_argument("--curriculum-promote", type=float, default=0.5, metavar="RATE", help="(default: 0.5)")
     p.add_argument("--checkpoint-every", type=int, default=50_000, metavar="STEPS")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--encode-in", default="auto", choices=["auto", "workers", "main"],
+                   help="where --obs vt|v|t features are computed: each env's worker process encodes its own "
+                        "observation (the CPU's choice: rendering and encoding overlap across the cores), or "
+                        "one batched forward in the main process (an accelerator's); auto: workers with "
+                        "--device cpu, else main (same features either way, to float rounding)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -132,7 +137,8 @@ def run(args) -> int:
                        ent_coef=args.ent_coef, log_std_init=args.log_std_init, init=args.init, randomize=not args.no_randomize, env=env,
                        goal_curriculum=args.goal_curriculum, curriculum_step=args.curriculum_step,
                        curriculum_promote=args.curriculum_promote,
-                       checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress)
+                       checkpoint_every=args.checkpoint_every, device=args.device, encode_in=args.encode_in,
+                       progress=not args.no_progress)
     try:
         final = train_expert(cfg, resume=args.resume, overwrite=args.overwrite, command=["vtpolicy", *sys.argv[1:]],
                              steps_given=steps_given)

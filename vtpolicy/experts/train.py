@@ -79,6 +79,15 @@ class ExpertConfig:
     device: str = "cpu"
     threads: int = 1
     """torch threads of the main process (the MLP is small; more threads contend with the env workers)."""
+    encode_in: str = "auto"
+    """Where ``vt|v|t`` features are computed: ``workers`` (each env's worker encodes its observation: the
+    CPU's choice), ``main`` (one batched forward in the main process: an accelerator's), ``auto``: workers
+    on the CPU, main otherwise (:mod:`vtpolicy.experts.vecenv`)."""
+
+    def encode_place(self) -> str:
+        if self.encode_in == "auto":
+            return "workers" if self.device == "cpu" else "main"
+        return self.encode_in
     progress: bool = True
     subprocess: bool = True
     init: str | None = None
@@ -277,7 +286,7 @@ def train_expert(cfg: ExpertConfig, resume: bool = False, overwrite: bool = Fals
     features = _features(cfg, encoder)
     env_kwargs = cfg.env_kwargs(features.image_size)
     venv = vecenv.build(cfg.tasks if cfg.multitask else cfg.task, features, cfg.envs, env_kwargs, cfg.seed,
-                        cfg.subprocess, cfg.gamma)
+                        cfg.subprocess, cfg.gamma, encode_in=cfg.encode_place())
     start = None
     try:
         ppo = make_ppo(cfg, venv)

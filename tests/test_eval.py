@@ -199,7 +199,7 @@ def test_wilson_intervals_and_paired_comparisons(tmp_path):
     row = pd.read_csv(tmp_path / "cmp.csv").iloc[0]
     assert row.episodes == 20 and row.success_a == pytest.approx(0.9) and row.success_b == pytest.approx(0.25)
     assert row["diff"] == pytest.approx(0.65) and 0 < row.diff_lo < 0.65 < row.diff_hi <= 1 and row.verdict == "a better"
-    assert "| lever | train | 2 | 20 | 0.90 | 0.25 | +0.65 (" in r.stdout
+    assert "| lever | train | 1 | 2 | 20 | 0.90 | 0.25 | +0.65 (" in r.stdout
     same = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "ea")
     assert "+0.00 (+0.00 to +0.00) | no difference measured |" in same.stdout
     # episodes that are not the same episodes: refused in one line
@@ -207,3 +207,17 @@ def test_wilson_intervals_and_paired_comparisons(tmp_path):
     other.to_csv(tmp_path / "eb" / "episodes.csv", index=False)
     r = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "eb")
     assert r.returncode == 1 and "share no episode" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # several training runs a side: paired by training seed (not every run with every run), the bootstrap
+    # over the training seeds
+    runs_a = pd.concat([a.assign(policy=f"a_s{t}", train_seed=t, success=a.success if t else 1) for t in (0, 1)])
+    runs_b = pd.concat([b.assign(policy=f"b_s{t}", train_seed=t) for t in (0, 1)])
+    runs_a.to_csv(tmp_path / "ea" / "episodes.csv", index=False)
+    runs_b.to_csv(tmp_path / "eb" / "episodes.csv", index=False)
+    r = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "eb", "--out", tmp_path / "cmp.csv")
+    assert r.returncode == 0, r.stderr
+    row = pd.read_csv(tmp_path / "cmp.csv").iloc[0]
+    assert (row.runs, row.episodes) == (2, 40) and row["diff"] == pytest.approx((0.75 + 0.65) / 2)
+    assert 0 < row.diff_lo < 0.65 and 0.75 < row.diff_hi <= 1  # wider than the two runs' means: episodes resampled
+    runs_b.drop(columns="train_seed").to_csv(tmp_path / "eb" / "episodes.csv", index=False)
+    r = run_cli("vtpolicy", "compare", tmp_path / "ea", tmp_path / "eb")
+    assert r.returncode == 1 and "carry no training seed" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -58,13 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.evaluation import compare as compare_command
     from vtpolicy.experts import command as expert_command
-    from vtpolicy.experts import ship
+    from vtpolicy.experts import curves, ship
 
     p = argparse.ArgumentParser(prog="vtpolicy", description="vtdex simulation: Shadow Hand tasks with camera and "
                                 "touch, per-task PPO experts, distillation into one student, evaluation.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _register_demos(sub)
     expert_command.register(sub)
+    curves.register(sub)
     ship.register(sub)
     distill_command.register(sub)
     eval_command.register(sub)

@@ -41,8 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="paired differences between two policies on the same episodes",
                        description="Success of policy a minus policy b on the episodes both were evaluated on (same "
                        "task, objects, seed, episode and reset seed), per task and objects, with a 95 %% interval "
-                       "(bootstrap over seeds, then episodes) and the verdict: a better, b better, or no difference "
-                       "measured (the interval covers 0).")
+                       "(bootstrap over seeds, then episodes; with several training runs a side, the runs paired by "
+                       "training seed and the bootstrap over training seeds, then episodes) and the verdict: a better, "
+                       "b better, or no difference measured (the interval covers 0).")
     p.add_argument("evals", nargs="+", type=Path, metavar="EVAL", help="one or two `vtpolicy eval --out` folders")
     p.add_argument("--a", help="policy a (a run's path or name; default: the first folder's only policy)")
     p.add_argument("--b", help="policy b (default: the second folder's only policy)")
@@ -70,10 +71,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"vtpolicy compare: {exc}", file=sys.stderr)
         return 1
     print(f"a = {a_name}\nb = {b_name}\n")
-    print("| task | objects | seeds | episodes | success a | success b | a - b (95 % interval) | verdict |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| task | objects | training runs | seeds | episodes | success a | success b | a - b (95 % interval) | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in table.itertuples():
-        print(f"| {r.task} | {r.split} | {r.seeds} | {r.episodes} | {r.success_a:.2f} | {r.success_b:.2f} | "
+        print(f"| {r.task} | {r.split} | {r.runs} | {r.seeds} | {r.episodes} | {r.success_a:.2f} | {r.success_b:.2f} | "
               f"{r.diff:+.2f} ({r.diff_lo:+.2f} to {r.diff_hi:+.2f}) | {r.verdict} |")
     if args.out:
         table.assign(a=a_name, b=b_name).to_csv(args.out, index=False)

@@ -4,7 +4,10 @@ paired differences between two policies on the same episodes with a bootstrap in
 Wilson (score) interval, not the normal approximation: it stays inside [0, 1] and is not empty at 0 or
 10 of 10. A difference between two policies is computed on paired episodes (same task, objects, seed,
 episode and reset seed: the same initial state), its interval by a hierarchical bootstrap (seeds
-resampled, then episodes within each seed), so that the evaluation seeds' spread is in it. Written by
+resampled, then episodes within each seed), so that the evaluation seeds' spread is in it. Where a side
+holds several runs of one configuration (training seeds), runs are paired by training seed and the
+bootstrap resamples the training seeds first (then episodes): the spread between training runs is then in
+the interval, which is what "VT learns better than V" is a statement about. Written by
 hand: a few lines of numpy; scipy's ``bootstrap`` neither pairs nor resamples in two levels.
 """
 
@@ -44,6 +47,10 @@ def paired_bootstrap(diff: np.ndarray, seeds: np.ndarray, resamples: int = 2000,
     return float(diff.mean()), float(lo), float(hi)
 
 
+def _runs(df: pd.DataFrame) -> int:
+    return int(df["policy"].nunique()) if "policy" in df else 1
+
+
 class CompareError(ValueError):
     """Two evaluations that cannot be compared; the message is one line saying why."""
 
@@ -56,16 +63,26 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, resamples: int = 2000) -> pd.DataF
 
     a, b = nominal(a), nominal(b)
     keys = list(PAIR_KEYS)
+    by_run = max(_runs(a), _runs(b)) > 1
+    if by_run:
+        for side, df in (("a", a), ("b", b)):
+            if "train_seed" not in df or df["train_seed"].isna().any():
+                raise CompareError(f"policy {side} has several runs but its episodes carry no training seed to pair "
+                                   "them by (evaluations before train_seed was recorded): evaluate again")
+        keys.append("train_seed")
     pairs = a[keys + ["success"]].merge(b[keys + ["success"]], on=keys, suffixes=("_a", "_b"))
     if pairs.empty:
-        raise CompareError("the two evaluations share no episode (same task, objects, seed, episode and reset seed): "
-                           "evaluate both with the same --tasks, --objects, --seeds and --episodes")
+        raise CompareError("the two evaluations share no episode (same task, objects, seed, episode and reset seed"
+                           f"{', training seed' if by_run else ''}): evaluate both with the same --tasks, --objects, "
+                           "--seeds and --episodes")
+    top = "train_seed" if by_run else "seed"
     rows = []
     for (task, split), g in pairs.groupby(["task", "split"], sort=False):
         d = (g["success_a"] - g["success_b"]).to_numpy(np.float64)
-        mean, lo, hi = paired_bootstrap(d, g["seed"].to_numpy(), resamples)
+        mean, lo, hi = paired_bootstrap(d, g[top].to_numpy(), resamples)
         verdict = "a better" if lo > 0 else "b better" if hi < 0 else "no difference measured"
         rows.append({"task": task, "split": split, "episodes": len(g), "seeds": int(g["seed"].nunique()),
+                     "runs": int(g["train_seed"].nunique()) if by_run else 1,
                      "success_a": float(g["success_a"].mean()), "success_b": float(g["success_b"].mean()),
                      "diff": mean, "diff_lo": lo, "diff_hi": hi, "verdict": verdict})
     return pd.DataFrame(rows)

@@ -29,6 +29,9 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
     from vtpolicy.evaluation import report, rollout
     from vtpolicy.evaluation.policies import config_key
 
+    def train_seed(pol):  # the training seed a policy run records (None: a scripted or foreign policy)
+        return ((getattr(pol, "config", None) or {}).get("training") or {}).get("seed")
+
     labels: dict[str, str] = {}  # configuration key -> the name of its first run
     config_of = {}
     for pol in policies:
@@ -73,7 +76,8 @@ def evaluate(policies: list, tasks: list[str] | None, splits: list[str], seeds: 
                 else:
                     done = rollout.run(pol, jobs, opts, bar.update)
                 for ep in done:
-                    rows.append({**ep.row(), "config": config_of[id(pol)], "sweep": sweep})
+                    rows.append({**ep.row(), "config": config_of[id(pol)], "train_seed": train_seed(pol),
+                                 "sweep": sweep})
         finally:
             bar.close()
     df = pd.DataFrame(rows)

@@ -23,7 +23,7 @@ lint: venv
 	$(VENV)/bin/ruff check .
 
 test: lint
-	$(VENV)/bin/pytest -q -n 2 --dist loadfile
+	$(VENV)/bin/pytest -q -n 2 --dist loadfile --durations=15
 
 clean:
 	rm -rf $(OUT) .pytest_cache

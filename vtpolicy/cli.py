@@ -55,6 +55,7 @@ def _demos(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from vtpolicy import humanlike, replay
     from vtpolicy.distill import command as distill_command
+    from vtpolicy.evaluation import budget as budget_command
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.evaluation import compare as compare_command
     from vtpolicy.experts import command as expert_command
@@ -70,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     distill_command.register(sub)
     eval_command.register(sub)
     compare_command.register(sub)
+    budget_command.register(sub)
     humanlike.register(sub)
     replay.register(sub)
     return p

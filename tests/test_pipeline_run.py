@@ -202,3 +202,23 @@ def test_the_end_of_a_run_says_where_its_results_are(tmp_path, capfd):
     tail = capfd.readouterr().out.split("where to look:")[1].splitlines()
     assert tail[1].split() == [str(tmp_path / "out" / "d"), "the", "tree"]
     assert tail[2].split() == [str(tmp_path / "out" / "nothing.png"), "(missing)"]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "pipelines").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads_and_its_commands_parse(path):
+    """Each step of every config in pipelines/ is a command its CLI's own parser accepts (a mistyped flag
+    or variable would otherwise show only when the step runs, possibly hours into a study)."""
+    import importlib
+
+    cfg = runner.load(path, [])
+    assert cfg["steps"] and cfg["description"]
+    for step in cfg["steps"]:
+        prog, *args = step.argv
+        if prog == "python":
+            assert (ROOT / args[0]).is_file() or args[0] in ("-c", "-m"), f"{step.name}: {args[0]} not found"
+            continue
+        parser = importlib.import_module(runner.ENTRY[prog]).build_parser()
+        try:
+            parser.parse_args(args)
+        except SystemExit:
+            pytest.fail(f"{path.name}: step {step.name!r}: {prog} does not accept {' '.join(args)}")

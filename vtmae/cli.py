@@ -275,7 +275,7 @@ def _run_headroom(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vtmae", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
@@ -308,7 +308,11 @@ def main(argv: list[str] | None = None) -> int:
     _probe_parser(sub)
     _headroom_parser(sub)
 
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     from vtdata.edge import run_edge
 
     return run_edge("vtmae", args.command, lambda: _dispatch(args))

@@ -113,7 +113,7 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(5.5, 3.4))
         for r in (r for r in rows if r["task"] == task):
             c, colour = r["curve"], COLOURS.get(r["obs"])
-            ax.plot(c["grid"], c["mean"], color=colour, label=f"{r['obs']} ({len(r['seeds'])} seeds)")
+            ax.plot(c["grid"], c["mean"], color=colour, label=f"{r['obs']} ({len(r['seeds'])} seed{'s' * (len(r['seeds']) != 1)})")
             if len(r["seeds"]) > 1:
                 ax.fill_between(c["grid"], np.clip(c["low"], 0, 1), np.clip(c["high"], 0, 1), color=colour, alpha=0.2)
         ax.set(xlabel="environment steps", ylabel="training success (last 100 episodes)", ylim=(-0.02, 1.02),

@@ -52,6 +52,8 @@ def local_files(root: Path) -> dict[str, bytes]:
 
 def test_ingest_to_s3_gives_the_local_store_byte_for_byte(recordings, bucket, tmp_path):
     url = f"{bucket}/glove/store"
+    staging = remote.cache_root() / "staging"
+    before = set(staging.glob("*"))  # other tests' runs on this worker, killed ones included
     cli("ingest", *recordings, "--out", url, *INGEST)
     cli("ingest", *recordings, "--out", tmp_path / "local", *INGEST)
     stored = objects(url, lock=True)
@@ -64,8 +66,20 @@ def test_ingest_to_s3_gives_the_local_store_byte_for_byte(recordings, bucket, tm
     again = cli("ingest", *recordings, "--out", url, *INGEST)  # appending: every recording already present
     assert "0 ingested, 3 already present" in again.stdout
     assert objects(url) == stored
-    # no staging folder left in the cache
-    assert not any((remote.cache_root() / "staging").glob("*"))
+    # no staging folder of these runs left in the cache
+    assert set(staging.glob("*")) <= before
+
+
+def test_a_killed_writers_staging_folder_is_removed_by_the_next_writer(tmp_path, monkeypatch):
+    monkeypatch.setenv("VTDATA_CACHE", str(tmp_path / "cache"))
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    first = remote.staging_folder("s3://b/store")
+    (first / "part").write_bytes(b"x")
+    killed = first.with_name(first.name.replace(f"-{os.getpid()}-", f"-{dead.stdout.strip()}-"))
+    first.rename(killed)  # as a writer that process was would have left it
+    live = remote.staging_folder("s3://b/other")  # this process's: alive
+    second = remote.staging_folder("s3://b/store")
+    assert not killed.exists() and live.is_dir() and second.is_dir()
 
 
 @pytest.fixture(scope="module")

@@ -31,6 +31,8 @@ import hashlib
 import os
 import re
 import secrets
+import shutil
+import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -268,11 +270,29 @@ def evict(limit: int | None, keep: Path | None = None) -> int:
 
 
 def staging_folder(url: str) -> Path:
-    """A new local folder where a writer of ``url`` stages its parts (removed when it closes)."""
+    """A new local folder where a writer of ``url`` stages its parts (removed when it closes). Folders
+    that writers killed on this host left behind (their process is gone) are removed first: what they
+    staged was never published, and a rerun stages it again."""
     tag = hashlib.sha1(url.encode()).hexdigest()[:12]
-    path = cache_root() / "staging" / f"{tag}-{os.getpid()}-{secrets.token_hex(4)}"
+    host = re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname())[:40] or "host"
+    root = cache_root() / "staging"
+    for old in root.glob(f"*-{host}-*-*"):
+        pid = old.name.rsplit("-", 2)[-2]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    path = root / f"{tag}-{host}-{os.getpid()}-{secrets.token_hex(4)}"
     path.mkdir(parents=True)
     return path
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
 
 
 def mirror(url: str, manifest_bytes: bytes, doc: dict) -> Path:

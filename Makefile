@@ -10,8 +10,9 @@ $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || python3 -c "import shutil, sys; f = shutil.disk_usage('.').free / 2**30; \
 	  sys.exit(0 if f >= 8 else f'make: {f:.1f} GiB free on this disk; the virtual environment needs about 8 GiB (torch and its CUDA libraries): free some and run make again')"
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	@# uv where it installs (same builds as pip: tools/uv_args.py), pip otherwise
+	( $(PY) -m pip install -q uv && $(VENV)/bin/uv pip install -q --python $(PY) $$($(PY) tools/uv_args.py) -e '.[dev]' ) \
+	  || ( echo "make: uv could not install the environment; pip does"; $(PY) -m pip install -q -e '.[dev]' )
 	touch $@
 
 venv: $(VENV)/.installed

@@ -125,33 +125,51 @@ def load(path: Path, overrides: list[str]) -> dict:
 # -- what is done ------------------------------------------------------------------------------------------
 class State:
     """The steps this runner saw finish: ``{"steps": {name: {"argv", "finished", "seconds"}}}`` in one JSON
-    file, replaced atomically after every change."""
+    file, replaced atomically after every change. Each change is applied to the file as it is then, under
+    a lock, so runners of the same config side by side (e.g. ``--only`` lanes over independent steps)
+    keep each other's records."""
 
     def __init__(self, path: Path | None):
-        self.path, self.steps = path, {}
-        if path is not None and path.is_file():
-            try:
-                self.steps = dict(json.loads(path.read_text(encoding="utf-8"))["steps"])
-            except (ValueError, KeyError, TypeError) as exc:
-                print(f"warning: {path} is unreadable ({exc}); every step counts as not done", file=sys.stderr)
+        self.path = path
+        self.steps = self._read()
+
+    def _read(self) -> dict:
+        if self.path is None or not self.path.is_file():
+            return {}
+        try:
+            return dict(json.loads(self.path.read_text(encoding="utf-8"))["steps"])
+        except (ValueError, KeyError, TypeError) as exc:
+            print(f"warning: {self.path} is unreadable ({exc}); every step counts as not done", file=sys.stderr)
+            return {}
 
     def get(self, name: str) -> dict | None:
         return self.steps.get(name)
 
     def drop(self, name: str) -> None:
-        if self.steps.pop(name, None) is not None:
-            self._save()
+        if name in self.steps:
+            self._change(name, None)
 
     def finished(self, step: Step, seconds: float) -> None:
-        self.steps[step.name] = {"argv": step.argv, "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                 "seconds": round(seconds, 1)}
-        self._save()
+        self._change(step.name, {"argv": step.argv, "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                 "seconds": round(seconds, 1)})
 
-    def _save(self) -> None:
+    def _change(self, name: str, record: dict | None) -> None:
+        def apply() -> None:
+            if record is None:
+                self.steps.pop(name, None)
+            else:
+                self.steps[name] = record
+
         if self.path is None:
-            return
+            return apply()
+        import fcntl
+
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(self.path, {"steps": self.steps}, strict=False, atomic=True)
+        with open(self.path.with_name(self.path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.steps = self._read()
+            apply()
+            write_json(self.path, {"steps": self.steps}, strict=False, atomic=True)
 
 
 def output_problem(path: Path) -> str | None:

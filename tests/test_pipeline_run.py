@@ -222,3 +222,17 @@ def test_every_shipped_config_loads_and_its_commands_parse(path):
             parser.parse_args(args)
         except SystemExit:
             pytest.fail(f"{path.name}: step {step.name!r}: {prog} does not accept {' '.join(args)}")
+
+
+def test_runners_side_by_side_keep_each_others_records(tmp_path, capfd):
+    """Two ``--only`` lanes of one config: each started before the other finished a step, and each
+    records its step into the file as it is then."""
+    path = config(tmp_path)
+    a, b = runner.State(tmp_path / "out" / "state.json"), runner.State(tmp_path / "out" / "state.json")
+    steps = {s.name: s for s in runner.load(path, [])["steps"]}
+    a.finished(steps["make"], 1.0)
+    b.finished(steps["check"], 2.0)  # b read the file before a's record
+    a.drop("tree")
+    assert set(runner.State(tmp_path / "out" / "state.json").steps) == {"make", "check"}
+    b.drop("make")
+    assert set(runner.State(tmp_path / "out" / "state.json").steps) == {"check"}

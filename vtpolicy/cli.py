@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     from vtpolicy.evaluation import budget as budget_command
     from vtpolicy.evaluation import command as eval_command
     from vtpolicy.evaluation import compare as compare_command
+    from vtpolicy.evaluation import lighting as lighting_command
     from vtpolicy.experts import command as expert_command
     from vtpolicy.experts import curves, ship
 
@@ -72,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     eval_command.register(sub)
     compare_command.register(sub)
     budget_command.register(sub)
+    lighting_command.register(sub)
     humanlike.register(sub)
     replay.register(sub)
     return p

@@ -23,10 +23,9 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
-from vtpolicy.evaluation.intervals import CompareError, compare
+from vtpolicy.evaluation.intervals import CompareError, compare, seed_interval
 
 COLOURS = {"online": "tab:green", "offline": "tab:gray"}
 
@@ -71,15 +70,12 @@ def read(evals: list[Path]) -> pd.DataFrame:
 
 def points(df: pd.DataFrame) -> pd.DataFrame:
     """One row per (split, mode, budget): seeds, mean labels, mean success and its t interval over seeds."""
-    from scipy import stats
-
     rows = []
     for (split, mode, budget), g in df.groupby(["split", "mode", "budget"]):
         per_seed = g.groupby("train_seed")["success"].mean()
-        n, mean = len(per_seed), float(per_seed.mean())
-        half = float(stats.t.ppf(0.975, n - 1) * per_seed.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+        ci = seed_interval(per_seed.to_numpy())
         rows.append({"split": split, "mode": mode, "budget": int(budget), "labels": float(g.groupby("train_seed")["labels"].first().mean()),
-                     "seeds": n, "episodes": len(g), "success": mean, "low": mean - half, "high": mean + half})
+                     "seeds": len(per_seed), "episodes": len(g), "success": ci["mean"], "low": ci["low"], "high": ci["high"]})
     return pd.DataFrame(rows)
 
 

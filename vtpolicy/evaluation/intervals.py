@@ -33,6 +33,19 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def seed_interval(values, confidence: float = 0.95) -> dict:
+    """Mean of per-run values (e.g. each training seed's success rate) with the Student-t interval over
+    the runs: ``{"mean", "low", "high"}``; the interval is NaN with fewer than 2 runs."""
+    from scipy import stats
+
+    v = np.asarray(values, np.float64)
+    mean = float(v.mean()) if len(v) else float("nan")
+    if len(v) < 2:
+        return {"mean": mean, "low": float("nan"), "high": float("nan")}
+    half = float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return {"mean": mean, "low": mean - half, "high": mean + half}
+
+
 def paired_bootstrap(diff: np.ndarray, seeds: np.ndarray, resamples: int = 2000, rng_seed: int = 0) -> tuple[float, float, float]:
     """Mean of the per-episode differences ``diff`` and its 95 % interval: resample the seeds with
     replacement, then each chosen seed's episodes with replacement."""

@@ -311,7 +311,8 @@ def setup(tc: TrainConfig) -> tuple[Run, Progress, bool]:
     lr = tc.lr if tc.lr is not None else PRESET_LR.get(tc.preset, tc.base_lr * eff_batch / 256)
     warmup = tc.warmup_steps if tc.warmup_steps is not None else round(tc.warmup_epochs * steps_per_epoch)
     groups = param_groups_weight_decay(model, tc.weight_decay, no_weight_decay_list=model.no_weight_decay())
-    optimizer = torch.optim.AdamW(groups, lr=lr, betas=tuple(tc.betas))
+    # fused: one kernel a step over every tensor (the tiny preset's 92 tensors: ~4x faster than the per-tensor loop on the CPU)
+    optimizer = torch.optim.AdamW(groups, lr=lr, betas=tuple(tc.betas), fused=device.type in ("cpu", "cuda"))
     scheduler = make_schedule(optimizer, warmup, total, tc.min_lr)
 
     progress = Progress(step=0)

@@ -47,7 +47,7 @@ def test_budget_points_intervals_and_the_paired_difference(tmp_path):
     small = diffs[diffs["budget"] == 3000].iloc[0]
     assert small["diff"] == pytest.approx(0.4) and small.runs == 2 and small.episodes == 20
     assert diffs[diffs["budget"] == 12000].iloc[0]["diff"] == 0
-    assert "| train | 3000 | 2995, 2995 |" in r.stdout and (tmp_path / "out" / "budget.png").stat().st_size > 5000
+    assert "| train | 3000 | offline 2995, online 2995 |" in r.stdout and (tmp_path / "out" / "budget.png").stat().st_size > 5000
 
 
 def test_a_policy_outside_a_distill_run_is_one_line(tmp_path):

@@ -100,7 +100,7 @@ def markdown(pts: pd.DataFrame, diffs: pd.DataFrame) -> str:
         cell = {}
         for r in g.itertuples():
             cell[r.mode] = f"{r.success:.2f} [{r.low:.2f}, {r.high:.2f}] ({r.seeds} seeds)"
-        labels = ", ".join(f"{r.labels:.0f}" for r in g.itertuples())
+        labels = ", ".join(f"{r.mode} {r.labels:.0f}" for r in g.itertuples())
         d = diffs[(diffs["budget"] == budget) & (diffs["split"] == split)] if len(diffs) else diffs
         if len(d):  # over tasks: the mean of the per-task differences is not a paired statement; list them
             diff = "; ".join(f"{r.task} {r.diff:+.2f} ({r.diff_lo:+.2f} to {r.diff_hi:+.2f})" for r in d.itertuples())
